@@ -1,0 +1,1 @@
+"""mosmap's pipeline: data I/O, odometry, local map, TSDF, meshes, synthetic drives and the CLI."""

@@ -1,0 +1,1 @@
+"""Scan2Map moving object segmentation (MapMOS) in pure PyTorch."""
