@@ -16,3 +16,7 @@ def version() -> None:
     from importlib.metadata import version as dist_version
 
     typer.echo(dist_version("mosmap"))
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,21 @@
+import pytest
+
+from mapping.atomic import atomic_path, write_text_atomic
+
+
+def test_failed_write_keeps_previous_file(tmp_path):
+    target = tmp_path / "map.txt"
+    write_text_atomic(target, "complete")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("half writ")
+            raise RuntimeError("crash mid-write")
+    assert target.read_text() == "complete"
+    assert [p.name for p in tmp_path.iterdir()] == ["map.txt"]
+
+
+def test_temporary_file_keeps_target_suffix(tmp_path):
+    with atomic_path(tmp_path / "mesh.ply") as tmp:
+        assert tmp.suffix == ".ply" and tmp.name.startswith(".mesh.ply.tmp-")
+        tmp.write_text("ply")
+    assert (tmp_path / "mesh.ply").read_text() == "ply"
