@@ -1,0 +1,87 @@
+"""Trajectory files: KITTI (3x4 row-major per line) and TUM (`t x y z qx qy qz qw` per line).
+
+Poses are (K,4,4) float64 homogeneous transforms world <- frame, metres.
+"""
+
+import os
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mapping.atomic import write_text_atomic
+from mapping.errors import DataError
+
+
+def _numeric_rows(path: str | os.PathLike, width: int, what: str) -> list[tuple[int, np.ndarray]]:
+    """(line number, values) for every non-blank, non-comment line of a text table with `width` numbers."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: {what} file not found")
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        tokens = text.replace(",", " ").split()
+        if len(tokens) != width:
+            raise DataError(f"{path}:{number}: expected {width} numbers in a {what} line, found {len(tokens)}")
+        try:
+            values = np.array([float(token) for token in tokens])
+        except ValueError:
+            raise DataError(f"{path}:{number}: a {what} line holds a value that is not a number: {text!r}") from None
+        if not np.all(np.isfinite(values)):
+            raise DataError(f"{path}:{number}: a {what} line holds NaN or inf")
+        rows.append((number, values))
+    return rows
+
+
+def _check_poses(poses: np.ndarray) -> np.ndarray:
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must have shape (K,4,4), got {poses.shape}")
+    return poses
+
+
+def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
+    """Read a KITTI pose file (12 numbers a line: the top 3x4 of each pose) as (K,4,4) float64."""
+    rows = _numeric_rows(path, 12, "KITTI pose")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    for k, (_, values) in enumerate(rows):
+        poses[k, :3, :4] = values.reshape(3, 4)
+    return poses
+
+
+def write_kitti_poses(path: str | os.PathLike, poses: np.ndarray) -> None:
+    """Write (K,4,4) poses as a KITTI pose file (12 numbers a line, single spaces)."""
+    poses = _check_poses(poses)
+    lines = [" ".join(f"{v:.9e}" for v in pose[:3, :4].ravel()) for pose in poses]
+    write_text_atomic(path, "".join(line + "\n" for line in lines))
+
+
+def read_tum_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory: timestamps (K,) seconds and poses (K,4,4) float64."""
+    rows = _numeric_rows(path, 8, "TUM pose")
+    timestamps = np.array([values[0] for _, values in rows], dtype=np.float64)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    for k, (number, values) in enumerate(rows):
+        quaternion = values[4:8]
+        if np.linalg.norm(quaternion) < 1e-9:
+            raise DataError(f"{path}:{number}: TUM pose line has a zero quaternion")
+        poses[k, :3, :3] = Rotation.from_quat(quaternion).as_matrix()
+        poses[k, :3, 3] = values[1:4]
+    return timestamps, poses
+
+
+def write_tum_poses(path: str | os.PathLike, poses: np.ndarray, timestamps: np.ndarray) -> None:
+    """Write (K,4,4) poses with (K,) timestamps (seconds) as a TUM trajectory."""
+    poses = _check_poses(poses)
+    timestamps = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    if len(timestamps) != len(poses):
+        raise ValueError(f"{len(timestamps)} timestamps for {len(poses)} poses")
+    quaternions = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    lines = [
+        " ".join(f"{v:.9f}" for v in (t, *pose[:3, 3], *q))
+        for t, pose, q in zip(timestamps, poses, quaternions, strict=True)
+    ]
+    write_text_atomic(path, "# timestamp x y z qx qy qz qw\n" + "".join(line + "\n" for line in lines))

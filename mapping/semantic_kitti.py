@@ -1,0 +1,276 @@
+"""SemanticKITTI sequences: scans, labels, calibration, times and poses.
+
+Layout of a sequence folder `<root>/sequences/<seq>/`:
+    velodyne/NNNNNN.bin   float32 (N,4): x y z intensity, metres, LiDAR frame
+    labels/NNNNNN.label   uint32 (N,): semantic class in the low 16 bits, instance id in the high 16
+    calib.txt             `KEY: v1 ... v12` lines; Tr maps LiDAR -> left camera
+    poses.txt             KITTI poses of the left camera (world_cam <- cam), one 3x4 a line
+    times.txt             one timestamp (seconds) a scan
+"""
+
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from mapping.atomic import atomic_path, write_text_atomic
+from mapping.errors import DataError
+from mapping.poses import read_kitti_poses, write_kitti_poses
+
+__all__ = [
+    "DataError",
+    "SemanticKittiSequence",
+    "camera_to_lidar_poses",
+    "is_ignored",
+    "is_moving",
+    "lidar_to_camera_poses",
+    "read_calib",
+    "read_labels",
+    "read_scan",
+    "read_times",
+    "semantic_class",
+    "write_calib",
+    "write_labels",
+    "write_scan",
+    "write_sequence_poses",
+    "write_sequence_scan",
+    "write_times",
+]
+
+STATIC = 9
+MOVING_CLASSES = range(251, 260)
+NONFINITE_POLICIES = ("drop", "error")
+
+
+def _raw_scan(path: str | os.PathLike) -> np.ndarray:
+    """A .bin file as float32 (N,4), every row kept."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: scan file not found")
+    size = path.stat().st_size
+    if size % 16:
+        raise DataError(f"{path}: size {size} bytes is not a multiple of 16 (4 float32 a point); file is truncated or not a KITTI scan")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+
+
+def _finite_rows(points: np.ndarray, path: str | os.PathLike, nonfinite: str) -> np.ndarray:
+    """Boolean (N,) mask of rows whose x y z are finite; warns with the count or raises per `nonfinite`."""
+    if nonfinite not in NONFINITE_POLICIES:
+        raise ValueError(f"nonfinite must be one of {NONFINITE_POLICIES}, got {nonfinite!r}")
+    finite = np.isfinite(points[:, :3]).all(axis=1)
+    bad = int(len(finite) - finite.sum())
+    if bad and nonfinite == "error":
+        raise DataError(f"{path}: {bad} of {len(finite)} points have NaN or inf coordinates")
+    if bad:
+        warnings.warn(f"{path}: dropped {bad} of {len(finite)} points with NaN or inf coordinates", stacklevel=3)
+    return finite
+
+
+def read_scan(path: str | os.PathLike, nonfinite: str = "drop") -> np.ndarray:
+    """Read a KITTI .bin scan as float32 (N,4) x y z intensity.
+
+    Rows with NaN/inf coordinates are dropped with a warning giving their count (`nonfinite="drop"`)
+    or make a DataError (`nonfinite="error"`).
+    """
+    points = _raw_scan(path)
+    return points[_finite_rows(points, path, nonfinite)]
+
+
+def write_scan(path: str | os.PathLike, points: np.ndarray) -> None:
+    """Write (N,4) x y z intensity or (N,3) x y z (intensity 0) as a KITTI .bin, atomically."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] not in (3, 4):
+        raise ValueError(f"points must have shape (N,3) or (N,4), got {points.shape}")
+    if points.shape[1] == 3:
+        points = np.concatenate([points, np.zeros((len(points), 1))], axis=1)
+    with atomic_path(path) as tmp:
+        np.ascontiguousarray(points, dtype=np.float32).tofile(tmp)
+
+
+def read_labels(path: str | os.PathLike, num_points: int | None = None, scan_path: str | os.PathLike | None = None) -> np.ndarray:
+    """Read a .label file as uint32 (N,); with `num_points`, a count that differs is a DataError."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: label file not found")
+    size = path.stat().st_size
+    if size % 4:
+        raise DataError(f"{path}: size {size} bytes is not a multiple of 4 (one uint32 a point)")
+    labels = np.fromfile(path, dtype=np.uint32)
+    if num_points is not None and len(labels) != num_points:
+        against = f"its scan {scan_path}" if scan_path is not None else "the scan"
+        raise DataError(f"{path}: {len(labels)} labels but {against} has {num_points} points")
+    return labels
+
+
+def write_labels(path: str | os.PathLike, labels: np.ndarray) -> None:
+    """Write (N,) labels as a uint32 .label file, atomically."""
+    labels = np.asarray(labels)
+    if labels.ndim != 1:
+        raise ValueError(f"labels must have shape (N,), got {labels.shape}")
+    with atomic_path(path) as tmp:
+        np.ascontiguousarray(labels, dtype=np.uint32).tofile(tmp)
+
+
+def semantic_class(labels: np.ndarray) -> np.ndarray:
+    """The semantic class of each label (the low 16 bits)."""
+    return np.asarray(labels, dtype=np.uint32) & 0xFFFF
+
+
+def is_moving(labels: np.ndarray) -> np.ndarray:
+    """Boolean mask of labels whose class is a SemanticKITTI moving class (251..259)."""
+    classes = semantic_class(labels)
+    return (classes >= MOVING_CLASSES.start) & (classes < MOVING_CLASSES.stop)
+
+
+def is_ignored(labels: np.ndarray) -> np.ndarray:
+    """Boolean mask of labels that are unlabeled or outlier (classes 0 and 1)."""
+    return semantic_class(labels) <= 1
+
+
+def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a KITTI calib.txt as {key: (4,4) float64}; 3x4 matrices get a [0 0 0 1] row."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: calibration file not found")
+    calib = {}
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        key, sep, rest = line.partition(":")
+        if not sep:
+            raise DataError(f"{path}:{number}: expected 'KEY: values', got {line!r}")
+        if key.strip() == "calib_time":
+            continue
+        try:
+            values = np.array([float(v) for v in rest.split()])
+        except ValueError:
+            raise DataError(f"{path}:{number}: {key.strip()} holds a value that is not a number") from None
+        if len(values) not in (12, 16):
+            raise DataError(f"{path}:{number}: {key.strip()} has {len(values)} numbers, expected 12 (3x4) or 16 (4x4)")
+        matrix = np.eye(4)
+        matrix[: len(values) // 4] = values.reshape(-1, 4)
+        calib[key.strip()] = matrix
+    return calib
+
+
+def write_calib(path: str | os.PathLike, calib: dict[str, np.ndarray]) -> None:
+    """Write {key: (4,4) or (3,4)} as KITTI calib.txt (the top 3x4 of each, single spaces)."""
+    lines = []
+    for key, matrix in calib.items():
+        matrix = np.asarray(matrix, dtype=np.float64)
+        if matrix.shape not in ((3, 4), (4, 4)):
+            raise ValueError(f"calibration {key} must be (3,4) or (4,4), got {matrix.shape}")
+        lines.append(f"{key}: " + " ".join(f"{v:.12e}" for v in matrix[:3].ravel()))
+    write_text_atomic(path, "".join(line + "\n" for line in lines))
+
+
+def read_times(path: str | os.PathLike) -> np.ndarray:
+    """Read times.txt as (K,) float64 seconds."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: times file not found")
+    times = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            times.append(float(line))
+        except ValueError:
+            raise DataError(f"{path}:{number}: expected one timestamp in seconds, got {line.strip()!r}") from None
+    return np.array(times, dtype=np.float64)
+
+
+def write_times(path: str | os.PathLike, times: np.ndarray) -> None:
+    """Write (K,) seconds as times.txt (KITTI's `%e` style, one a line)."""
+    write_text_atomic(path, "".join(f"{t:.6e}\n" for t in np.asarray(times, dtype=np.float64).reshape(-1)))
+
+
+def camera_to_lidar_poses(camera_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """KITTI camera-frame poses (K,4,4) to LiDAR poses world <- LiDAR: inv(Tr) @ P_cam @ Tr."""
+    return np.linalg.inv(tr) @ camera_poses @ tr
+
+
+def lidar_to_camera_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """LiDAR poses (K,4,4) to KITTI camera-frame poses: Tr @ P_velo @ inv(Tr)."""
+    return tr @ lidar_poses @ np.linalg.inv(tr)
+
+
+class SemanticKittiSequence:
+    """One sequence of a SemanticKITTI root: `SemanticKittiSequence(root, "00")[i]` is scan i's (N,4) points.
+
+    Points with NaN/inf coordinates are handled per `nonfinite` ("drop" or "error"); `labels(i)` drops
+    the same rows, so scan and labels always match.
+    """
+
+    def __init__(self, root: str | os.PathLike, sequence: str = "00", nonfinite: str = "drop") -> None:
+        self.root = Path(root)
+        self.sequence = str(sequence).zfill(2)
+        self.folder = self.root / "sequences" / self.sequence
+        self.velodyne_dir = self.folder / "velodyne"
+        self.labels_dir = self.folder / "labels"
+        if not self.velodyne_dir.is_dir():
+            raise DataError(f"{self.velodyne_dir}: scan folder not found (expected <root>/sequences/<seq>/velodyne)")
+        if nonfinite not in NONFINITE_POLICIES:
+            raise ValueError(f"nonfinite must be one of {NONFINITE_POLICIES}, got {nonfinite!r}")
+        self.nonfinite = nonfinite
+        self.scan_files = sorted(self.velodyne_dir.glob("*.bin"))
+
+    def __len__(self) -> int:
+        return len(self.scan_files)
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        return self.scan(index)
+
+    def label_file(self, index: int) -> Path:
+        return self.labels_dir / (self.scan_files[index].stem + ".label")
+
+    def scan(self, index: int) -> np.ndarray:
+        """Scan `index` as float32 (N,4) x y z intensity, LiDAR frame."""
+        return read_scan(self.scan_files[index], self.nonfinite)
+
+    def labels(self, index: int) -> np.ndarray:
+        """Labels of scan `index` as uint32 (N,), checked against the scan's point count."""
+        raw = _raw_scan(self.scan_files[index])
+        labels = read_labels(self.label_file(index), len(raw), self.scan_files[index])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return labels[_finite_rows(raw, self.scan_files[index], self.nonfinite)]
+
+    @property
+    def calibration(self) -> dict[str, np.ndarray]:
+        return read_calib(self.folder / "calib.txt")
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        """(K,) seconds, one a scan, from times.txt."""
+        return read_times(self.folder / "times.txt")
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(K,4,4) LiDAR poses world <- LiDAR, converted from the camera-frame poses.txt with calib's Tr."""
+        path = self.folder / "poses.txt"
+        if not path.is_file():
+            raise DataError(f"{path}: poses file not found")
+        calib = self.calibration
+        if "Tr" not in calib:
+            raise DataError(f"{self.folder / 'calib.txt'}: no Tr (LiDAR -> camera) entry")
+        poses = read_kitti_poses(path)
+        if len(poses) != len(self):
+            raise DataError(f"{path}: {len(poses)} poses but {self.velodyne_dir} has {len(self)} scans")
+        return camera_to_lidar_poses(poses, calib["Tr"])
+
+
+def write_sequence_scan(folder: str | os.PathLike, index: int, points: np.ndarray, labels: np.ndarray | None = None) -> None:
+    """Write scan `index` (and its labels) into a sequence folder as velodyne/NNNNNN.bin and labels/NNNNNN.label."""
+    folder = Path(folder)
+    if labels is not None and len(labels) != len(points):
+        raise ValueError(f"{len(labels)} labels for {len(points)} points")
+    write_scan(folder / "velodyne" / f"{index:06d}.bin", points)
+    if labels is not None:
+        write_labels(folder / "labels" / f"{index:06d}.label", labels)
+
+
+def write_sequence_poses(folder: str | os.PathLike, lidar_poses: np.ndarray, tr: np.ndarray) -> None:
+    """Write LiDAR poses (K,4,4) world <- LiDAR as the camera-frame poses.txt that calib's Tr turns back into them."""
+    write_kitti_poses(Path(folder) / "poses.txt", lidar_to_camera_poses(np.asarray(lidar_poses, dtype=np.float64), tr))
