@@ -1,0 +1,166 @@
+"""A whole synthetic drive written as a SemanticKITTI sequence, with its ground truth.
+
+`simulate(out, sensor, scans, seed)` writes under `out/sequences/00/`:
+    velodyne/NNNNNN.bin      float32 x y z intensity in the LiDAR frame at each point's firing time (not deskewed)
+    labels/NNNNNN.label      uint32: 9 static world; agents get their moving class (252 car, 253 bicyclist,
+                             254 person, 258 truck/van, 259 other vehicle/bus) while moving at that instant
+                             (> 0.1 m/s), their resting class (10, 31, 30, 18, 20) otherwise; agent instance
+                             id (agent id + 1) in the upper 16 bits
+    timestamps/NNNNNN.npy    float32 (N,) seconds of each point since the start of its sweep, in [0, period)
+    poses.txt                KITTI camera-frame poses; with calib.txt's Tr they give the LiDAR pose
+                             (world <- LiDAR) at the END of each sweep, KISS-ICP's deskew reference
+    calib.txt                KITTI's P0-P3 and its (non-identity) Tr
+    times.txt                the time of each pose: end of sweep k = (k + 1) * period seconds
+    static_mesh.ply          everything that never moves (parked cars included), world frame
+    agents.json              sensor, agents, classes, boxes and trajectories (samples every 0.05 s, to be
+                             interpolated linearly: pose = Rz(yaw) Ry(pitch) Rx(roll), position = ground
+                             point under the box centre)
+and `out/poses/00.txt` (a copy of poses.txt where kiss-icp's KITTI loader looks for it).
+The world frame is the LiDAR frame of pose 0. Same seed, same bytes.
+"""
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mapping.atomic import atomic_path, write_text_atomic
+from mapping.ply import write_ply_mesh
+from mapping.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
+from mapping.simulation.agents import SAMPLE_DT, Agent, AgentFactory, EgoMotion
+from mapping.simulation.raycast import AgentAtlas, SweepCaster
+from mapping.simulation.routes import Path as RoutePath
+from mapping.simulation.routes import grid_route, lane_corners
+from mapping.simulation.sensors import SENSORS, Sensor
+from mapping.simulation.static_scene import NEAR_ROUTE, StaticSceneBuilder
+from mapping.simulation.streets import EGO_STREET_OFFSET, LANE_WIDTH, StreetGrid, Terrain
+from mapping.simulation.trajectory import SpeedPlan, Stop, Trajectory, plan_motion
+
+# KITTI odometry sequence 00's calibration (LiDAR -> left camera, and the camera projections).
+KITTI_TR = np.array(
+    [
+        [4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
+        [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
+        [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+KITTI_P0 = np.array([[718.856, 0.0, 607.1928, 0.0], [0.0, 718.856, 185.2157, 0.0], [0.0, 0.0, 1.0, 0.0]])
+EGO_BACKWARD = 80.0  # metres of ego path behind the origin (room for followers)
+EGO_DT = 0.01
+
+
+@dataclass
+class World:
+    """Everything one drive needs: the ego's trajectory, the static scene, the agents."""
+
+    sensor: Sensor
+    scans: int
+    ego: Trajectory
+    static_mesh: object
+    agents: list[Agent]
+
+
+def _ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, period: float) -> EgoMotion:
+    """The ego's route and arc length over time: constant speed through the origin at the end of sweep 0,
+    then speed changes, slow-downs in turns and stops before some junctions."""
+    start_speed = float(rng.uniform(6.0, 10.0))
+    length = EGO_BACKWARD + 14.0 * (duration + 12.0) + 100.0
+    waypoints = grid_route(grid, rng, np.array([-EGO_BACKWARD, EGO_STREET_OFFSET]), np.array([1.0, 0.0]), length, 0.45, EGO_BACKWARD + 45.0)
+    path = RoutePath.from_polyline(lane_corners(waypoints, LANE_WIDTH / 2), radius=9.0)
+    free_from = EGO_BACKWARD + 45.0
+    cruise = np.full(len(path.s), start_speed)
+    position = free_from
+    while position < path.length:
+        span = rng.uniform(40, 120)
+        cruise[(path.s >= position) & (path.s < position + span)] = rng.uniform(6.0, 13.9)
+        position += span
+    stops = []
+    for x_street in grid.x_streets:
+        for y_street in grid.y_streets:
+            distance = np.linalg.norm(path.xy - [y_street.offset, x_street.offset], axis=1)
+            index = int(np.argmin(distance))
+            s_stop = path.s[index] - 14.0
+            if distance[index] < 4.0 and s_stop > free_from and rng.random() < 0.4:
+                stops.append(Stop(float(s_stop), float(rng.uniform(1.0, 4.0))))
+    times = np.arange(0.0, duration + 10.0, EGO_DT)
+    s, _ = plan_motion(path, SpeedPlan(cruise, accel=1.5, decel=2.5, start_speed=start_speed, stops=tuple(stops)), times, EGO_BACKWARD - start_speed * period)
+    return EgoMotion(path, times, s, start_speed, waypoints)
+
+
+def _ego_trajectory(motion: EgoMotion, terrain: Terrain, mount_height: float) -> Trajectory:
+    x, y, heading = motion.path.at(motion.s)
+    pitch, roll = terrain.slope_angles(x, y, heading, 1.4)
+    position = np.stack([x, y, terrain.hills(x, y) + mount_height], axis=1)
+    speed = np.gradient(motion.s, motion.times)
+    return Trajectory(0.0, EGO_DT, position, heading, pitch, roll, speed, motion.s - motion.s[0])
+
+
+def build_world(sensor: Sensor, scans: int, seed: int) -> World:
+    """Generate the street scene, the ego drive and the agents for `scans` sweeps of `sensor`."""
+    layout_rng, agent_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    duration = scans * sensor.period
+    grid = StreetGrid.generate(layout_rng, EGO_BACKWARD + 14.0 * (duration + 12.0) + 300.0)
+    motion = _ego_motion(layout_rng, grid, duration, sensor.period)
+    terrain = Terrain.generate(layout_rng, grid, -sensor.mount_height)
+    driven = motion.path.s <= float(np.interp(duration + 1.0, motion.times, motion.s)) + 40.0
+    route_xy = motion.path.xy[driven & (motion.path.s >= EGO_BACKWARD - 40.0)]
+    low, high = route_xy.min(axis=0) - NEAR_ROUTE, route_xy.max(axis=0) + NEAR_ROUTE
+    scene = StaticSceneBuilder(layout_rng, grid, terrain, route_xy).build((low[0], high[0], low[1], high[1]))
+    factory = AgentFactory(agent_rng, grid, terrain, motion, duration)
+    factory.add_ego_lane_companions()
+    factory.add_oncoming(3 + int(duration / 2.5))
+    factory.add_cross_traffic(2)
+    factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
+    factory.add_pedestrians(4 + int(duration / 1.5), 2)
+    return World(sensor, scans, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents)
+
+
+def _agents_document(world: World, seed: int) -> dict:
+    sensor = asdict(world.sensor)
+    return {
+        "format": "mosmap synthetic drive 1",
+        "seed": seed,
+        "sensor": sensor,
+        "scans": world.scans,
+        "scan_period": world.sensor.period,
+        "frame": "world = LiDAR frame of pose 0; agent pose = Rz(yaw) Ry(pitch) Rx(roll) about the ground point under the box centre",
+        "sample_dt": SAMPLE_DT,
+        "moving_speed": 0.1,
+        "agents": [agent.to_json() for agent in world.agents],
+    }
+
+
+def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, seed: int = 0, progress: Callable[[int, int], None] | None = None) -> Path:
+    """Simulate a labelled drive into the SemanticKITTI root `out`; returns the sequence folder."""
+    if sensor not in SENSORS:
+        raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
+    if scans < 1:
+        raise ValueError(f"scans must be at least 1, got {scans}")
+    model = SENSORS[sensor]
+    world = build_world(model, scans, seed)
+    folder = Path(out) / "sequences" / "00"
+    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas())
+    noise_seeds = np.random.SeedSequence([seed, 1]).spawn(scans)
+    for k in range(scans):
+        sweep = caster.cast(world.ego, k * model.period, k, np.random.default_rng(noise_seeds[k]))
+        write_sequence_scan(folder, k, np.column_stack([sweep.points, sweep.intensity]), sweep.labels)
+        with atomic_path(folder / "timestamps" / f"{k:06d}.npy") as tmp:
+            np.save(tmp, sweep.times)
+        if progress is not None:
+            progress(k + 1, scans)
+    pose_times = (np.arange(scans) + 1) * model.period
+    state = world.ego.sample(pose_times)
+    from mapping.simulation.geometry import poses_from
+
+    lidar_poses = poses_from(state["position"], state["yaw"], state["pitch"], state["roll"])
+    write_calib(folder / "calib.txt", {"P0": KITTI_P0, "P1": KITTI_P0, "P2": KITTI_P0, "P3": KITTI_P0, "Tr": KITTI_TR})
+    write_sequence_poses(folder, lidar_poses, KITTI_TR)
+    write_text_atomic(Path(out) / "poses" / "00.txt", (folder / "poses.txt").read_text())
+    write_times(folder / "times.txt", pose_times)
+    write_ply_mesh(folder / "static_mesh.ply", world.static_mesh.vertices, world.static_mesh.triangles)
+    write_text_atomic(folder / "agents.json", json.dumps(_agents_document(world, seed)))
+    return folder
