@@ -1,5 +1,7 @@
 """The `mosmap` command line. Commands import their heavy dependencies lazily to keep start-up fast."""
 
+from pathlib import Path
+
 import typer
 
 app = typer.Typer(help="Turn recorded LiDAR drives into clean static maps and meshes.", no_args_is_help=True)
@@ -16,6 +18,31 @@ def version() -> None:
     from importlib.metadata import version as dist_version
 
     typer.echo(dist_version("mosmap"))
+
+
+SENSOR_NAMES = ("hdl64", "vlp32", "os1-128", "livox-mid40", "livox-avia")
+
+
+@app.command()
+def simulate(
+    out: Path = typer.Argument(..., help="SemanticKITTI root to write (OUT/sequences/00/...)."),
+    sensor: str = typer.Option("hdl64", "--sensor", "-s", help=f"LiDAR model: {', '.join(SENSOR_NAMES)}."),
+    scans: int = typer.Option(100, "--scans", "-n", help="Number of scans (sweeps) to simulate."),
+    seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same bytes."),
+) -> None:
+    """Simulate a labelled drive through a procedural street scene with moving and parked agents."""
+    if sensor not in SENSOR_NAMES:
+        raise typer.BadParameter(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSOR_NAMES)}", param_hint="--sensor")
+    if scans < 1:
+        raise typer.BadParameter(f"must be at least 1, got {scans}", param_hint="--scans")
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from mapping.simulation import simulate as run_simulation
+
+    with Progress(TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()) as bar:
+        task = bar.add_task(f"{sensor} seed {seed}", total=scans)
+        folder = run_simulation(out, sensor, scans, seed, progress=lambda done, _total: bar.update(task, completed=done))
+    typer.echo(f"wrote {scans} scans to {folder}")
 
 
 if __name__ == "__main__":

@@ -85,3 +85,25 @@ def write_tum_poses(path: str | os.PathLike, poses: np.ndarray, timestamps: np.n
         for t, pose, q in zip(timestamps, poses, quaternions, strict=True)
     ]
     write_text_atomic(path, "# timestamp x y z qx qy qz qw\n" + "".join(line + "\n" for line in lines))
+
+
+def interpolate_poses(pose_times: np.ndarray, poses: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Poses (N,4,4) at `times` (N,) seconds from (K,4,4) `poses` at sorted `pose_times` (K,).
+
+    Translation is linear and rotation spherical-linear between the two neighbouring poses; outside
+    the span the first or last pair is extrapolated at constant velocity (K >= 2), which is how a
+    sweep that starts before the first pose is deskewed.
+    """
+    pose_times = np.asarray(pose_times, dtype=np.float64)
+    poses = _check_poses(poses)
+    times = np.asarray(times, dtype=np.float64)
+    if len(poses) < 2:
+        raise ValueError("interpolating poses needs at least two of them")
+    index = np.clip(np.searchsorted(pose_times, times, side="right") - 1, 0, len(poses) - 2)
+    fraction = (times - pose_times[index]) / (pose_times[index + 1] - pose_times[index])
+    start = Rotation.from_matrix(poses[index, :3, :3])
+    relative = (start.inv() * Rotation.from_matrix(poses[index + 1, :3, :3])).as_rotvec()
+    out = np.tile(np.eye(4), (len(times), 1, 1))
+    out[:, :3, :3] = (start * Rotation.from_rotvec(relative * fraction[:, None])).as_matrix()
+    out[:, :3, 3] = poses[index, :3, 3] + (poses[index + 1, :3, 3] - poses[index, :3, 3]) * fraction[:, None]
+    return out

@@ -94,3 +94,18 @@ def test_bad_ply_is_an_error_naming_the_file(tmp_path):
         read_ply_points(tmp_path / "x.ply")
     with pytest.raises(DataError, match=r"y\.ply: PLY file not found"):
         read_ply_points(tmp_path / "y.ply")
+
+
+def test_interpolate_poses_is_exact_for_constant_motion():
+    from mapping.poses import interpolate_poses
+
+    def pose(t):
+        out = np.eye(4)
+        out[:3, :3] = Rotation.from_rotvec([0.1 * t, 0.0, 0.3 * t]).as_matrix()
+        out[:3, 3] = [10 * t, 2 * t, 0.5]
+        return out
+
+    knots = np.array([0.0, 0.1, 0.2])
+    queries = np.array([-0.05, 0.03, 0.1, 0.17, 0.26])
+    got = interpolate_poses(knots, np.stack([pose(t) for t in knots]), queries)
+    np.testing.assert_allclose(got, np.stack([pose(t) for t in queries]), atol=1e-12)

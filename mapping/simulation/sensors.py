@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+CHANNEL_SPREAD = 0.08  # Livox multi-channel: tracks spread over this share of the half field of view
+
 
 @dataclass(frozen=True)
 class Sensor:
@@ -54,9 +56,12 @@ class Sensor:
     def _livox(self, scan_index: int) -> tuple[np.ndarray, np.ndarray]:
         shots = int(round(self.points_per_second * self.period / self.channels))
         times = np.arange(shots) * (self.period / shots)
-        channel_lag = np.arange(self.channels) * 0.0137
-        pattern_time = scan_index * self.period + times[:, None] + channel_lag[None, :]
+        pattern_time = scan_index * self.period + times[:, None]
         deflection = sum(a * np.exp(2j * np.pi * f * pattern_time) for a, f in zip(self.amplitudes, self.frequencies_hz, strict=True))
+        if self.channels > 1:
+            # the channels' lasers sit side by side: parallel tracks, offset across the pattern
+            track = 1j * CHANNEL_SPREAD * (np.arange(self.channels) / (self.channels - 1) * 2 - 1)
+            deflection = (1 - CHANNEL_SPREAD) * deflection + track[None, :]
         half_h, half_v = np.deg2rad(self.fov_deg[0]) / 2, np.deg2rad(self.fov_deg[1]) / 2
         if self.circular:
             off_axis = np.abs(deflection) * half_h
@@ -82,6 +87,6 @@ SENSORS: dict[str, Sensor] = {
     ),
     "livox-avia": Sensor(
         "livox-avia", 0.1, 1.60, 1.0, 190.0, 0.02, 0.01, points_per_second=240_000, channels=6, fov_deg=(70.4, 77.2),
-        frequencies_hz=(17.3, -58.9, 131.7), amplitudes=(0.5, 0.3, 0.2),
+        frequencies_hz=(53.1, -127.3, 211.9), amplitudes=(0.5, 0.3, 0.2),
     ),
 }
