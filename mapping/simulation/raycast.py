@@ -107,7 +107,11 @@ class SweepCaster:
         t_hit, primitive, normal = _cast(self.static_scene, ray_origins, flat_dirs)
         reflectivity = self.static_reflectivity[np.minimum(primitive, len(self.static_reflectivity) - 1)]
         labels = np.full(len(t_hit), STATIC_LABEL, dtype=np.uint32)
-        self._cast_agents(sweep_start + group_times, origins, world_dirs, t_hit, normal, reflectivity, labels)
+        centre = local_dirs.mean(axis=1)
+        centre /= np.linalg.norm(centre, axis=1, keepdims=True)
+        spread = np.arccos(np.clip(np.einsum("gbi,gi->gb", local_dirs, centre).min(axis=1), -1, 1))
+        fan = (np.einsum("gij,gj->gi", rotation, centre), spread)
+        self._cast_agents(sweep_start + group_times, origins, world_dirs, fan, t_hit, normal, reflectivity, labels)
 
         local = local_dirs.reshape(-1, 3)
         cos_incidence = np.abs(np.einsum("ij,ij->i", normal, flat_dirs))
@@ -120,8 +124,13 @@ class SweepCaster:
         times = np.repeat(group_times, beams)[keep]
         return Sweep((local[keep] * ranges[:, None]).astype(np.float32), intensity.astype(np.float32), labels[keep], times.astype(np.float32))
 
-    def _cast_agents(self, times: np.ndarray, origins: np.ndarray, world_dirs: np.ndarray, t_hit: np.ndarray, normal: np.ndarray, reflectivity: np.ndarray, labels: np.ndarray) -> None:
-        """Cast the rays that may meet an agent in the atlas and keep hits nearer than the static ones (in place)."""
+    def _cast_agents(self, times: np.ndarray, origins: np.ndarray, world_dirs: np.ndarray, fan: tuple[np.ndarray, np.ndarray], t_hit: np.ndarray, normal: np.ndarray, reflectivity: np.ndarray, labels: np.ndarray) -> None:
+        """Cast the rays that may meet an agent in the atlas and keep hits nearer than the static ones (in place).
+
+        `fan` is each ray group's central world direction (G,3) and angular half-width (G,) radians: groups
+        whose fan misses an agent's bounding cone are skipped before single rays are tested.
+        """
+        fan_centre, fan_spread = fan
         groups, beams = world_dirs.shape[:2]
         ray_ids, atlas_origins, atlas_dirs, bodies, agent_ids, moving = [], [], [], [], [], []
         for agent in self.agents:
@@ -133,11 +142,16 @@ class SweepCaster:
             if distance.min() > self.sensor.max_range + radius:
                 continue
             towards = offset / np.maximum(distance, 1e-6)[:, None]
-            cos_cone = np.cos(np.arcsin(np.clip(radius / np.maximum(distance, 1e-6), 0, 1)))
-            inside = np.einsum("gbi,gi->gb", world_dirs, towards) >= cos_cone[:, None]
-            group, beam = np.nonzero(inside)
-            if not len(group):
+            cone = np.arcsin(np.clip(radius / np.maximum(distance, 1e-6), 0, 1))
+            cos_to_fan = np.einsum("gi,gi->g", fan_centre, towards)
+            near_groups = np.nonzero(cos_to_fan >= np.cos(np.minimum(cone + fan_spread, np.pi)))[0]
+            if not len(near_groups):
                 continue
+            inside = np.einsum("gbi,gi->gb", world_dirs[near_groups], towards[near_groups]) >= np.cos(cone[near_groups])[:, None]
+            hit_group, beam = np.nonzero(inside)
+            if not len(hit_group):
+                continue
+            group = near_groups[hit_group]
             body = rotation_matrices(state["yaw"][group], state["pitch"][group], state["roll"][group])
             entry = self.atlas.entries_for(agent, state["speed"][group], state["distance"][group])
             local_origin = np.einsum("kji,kj->ki", body, origins[group] - state["position"][group]) + self.atlas.offsets[entry]

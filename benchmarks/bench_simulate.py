@@ -1,0 +1,64 @@
+"""Simulation speed: seconds and points per scan for every sensor, and the 100-scan hdl64 drive.
+
+    flock /tmp/mosmap-heavy.lock python benchmarks/bench_simulate.py [--scans 20] [--drive-scans 100]
+
+Per sensor it simulates a short drive and reports the median time between consecutive scans written
+(ray casting, labels, noise, writing) and the median points per scan; then it times a whole
+`simulate(out, "hdl64", 100, seed)` call (scene generation included) against the 60 s target.
+Prints a JSON object, then a table.
+"""
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mapping.simulation import SENSORS, simulate
+
+DRIVE_TARGET_S = 60.0
+
+
+def sensor_figures(out: Path, sensor: str, scans: int, seed: int) -> dict:
+    marks = []
+    start = time.perf_counter()
+    simulate(out, sensor, scans, seed, progress=lambda done, total: marks.append(time.perf_counter()))
+    total = time.perf_counter() - start
+    points = [(p.stat().st_size // 16) for p in sorted((out / "sequences" / "00" / "velodyne").glob("*.bin"))]
+    return {
+        "seconds_per_scan": float(np.median(np.diff(marks))),
+        "points_per_scan": int(np.median(points)),
+        "points_min": int(min(points)),
+        "points_max": int(max(points)),
+        "setup_seconds": float(marks[0] - start),
+        "total_seconds": total,
+        "scans": scans,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scans", type=int, default=20, help="scans a sensor for the per-scan figures")
+    parser.add_argument("--drive-scans", type=int, default=100, help="scans of the timed hdl64 drive")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-simulate-") as tmp:
+        sensors = {name: sensor_figures(Path(tmp) / name, name, args.scans, args.seed) for name in SENSORS}
+        start = time.perf_counter()
+        simulate(Path(tmp) / "drive", "hdl64", args.drive_scans, args.seed)
+        drive_seconds = time.perf_counter() - start
+    result = {
+        "sensors": sensors,
+        "hdl64_drive": {"scans": args.drive_scans, "seconds": drive_seconds, "target_seconds": DRIVE_TARGET_S, "ratio_to_target": drive_seconds / DRIVE_TARGET_S},
+    }
+    print(json.dumps(result, indent=2))
+    print(f"\n{'sensor':<12} {'s/scan':>8} {'points/scan':>12} {'min':>8} {'max':>8} {'setup s':>8}")
+    for name, row in sensors.items():
+        print(f"{name:<12} {row['seconds_per_scan']:>8.3f} {row['points_per_scan']:>12,} {row['points_min']:>8,} {row['points_max']:>8,} {row['setup_seconds']:>8.2f}")
+    print(f"\nhdl64 drive of {args.drive_scans} scans: {drive_seconds:.1f} s (target < {DRIVE_TARGET_S:.0f} s, ratio {drive_seconds / DRIVE_TARGET_S:.2f})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,186 @@
+"""A simulated drive: layout, loaders, poses against scans and mesh, labels against agent boxes, determinism."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mapping.cli import app
+from mapping.ply import read_ply_mesh
+from mapping.poses import interpolate_poses, read_kitti_poses
+from mapping.semantic_kitti import SemanticKittiSequence, is_moving, read_calib, semantic_class
+from mapping.simulation.drive import build_world
+from mapping.simulation.geometry import poses_from, rotation_matrices
+from mapping.simulation.sensors import SENSORS
+from mapping.simulation.trajectory import Trajectory
+
+SCANS = 5
+PERIOD = 0.1
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory) -> Path:
+    """`mosmap simulate OUT --sensor hdl64 --scans 5 --seed 0`, run through the CLI."""
+    out = tmp_path_factory.mktemp("drive")
+    result = CliRunner().invoke(app, ["simulate", str(out), "--sensor", "hdl64", "--scans", str(SCANS), "--seed", "0"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def sequence(drive) -> SemanticKittiSequence:
+    return SemanticKittiSequence(drive, "00")
+
+
+@pytest.fixture(scope="module")
+def world_points(sequence):
+    """Per scan: points deskewed into the world frame with the true poses, labels and absolute point times."""
+    poses, pose_times = sequence.poses, sequence.timestamps
+    out = []
+    for k in range(len(sequence)):
+        points = sequence.scan(k)[:, :3].astype(np.float64)
+        times = pose_times[k] - PERIOD + np.load(sequence.folder / "timestamps" / f"{k:06d}.npy")
+        at = interpolate_poses(pose_times, poses, times)
+        world = np.einsum("nij,nj->ni", at[:, :3, :3], points) + at[:, :3, 3]
+        out.append((points, world, sequence.labels(k), times))
+    return out
+
+
+@pytest.fixture(scope="module")
+def mesh_scene(sequence):
+    import open3d as o3d
+
+    vertices, triangles = read_ply_mesh(sequence.folder / "static_mesh.ply")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(vertices.astype(np.float32), triangles.astype(np.uint32))
+    return scene
+
+
+def test_output_layout(drive, sequence):
+    folder = drive / "sequences" / "00"
+    for name in ("poses.txt", "calib.txt", "times.txt", "static_mesh.ply", "agents.json"):
+        assert (folder / name).is_file(), name
+    for sub, suffix in (("velodyne", ".bin"), ("labels", ".label"), ("timestamps", ".npy")):
+        assert sorted(p.name for p in (folder / sub).iterdir()) == [f"{k:06d}{suffix}" for k in range(SCANS)]
+    assert len(sequence) == SCANS
+    np.testing.assert_allclose(sequence.timestamps, (np.arange(SCANS) + 1) * PERIOD)
+    for k in range(SCANS):
+        times = np.load(folder / "timestamps" / f"{k:06d}.npy")
+        assert len(times) == len(sequence.scan(k)) == len(sequence.labels(k))
+        assert times.min() >= 0 and times.max() < PERIOD
+
+
+def test_kiss_icp_kitti_loader_reads_the_drive(drive, sequence):
+    from kiss_icp.datasets.kitti import KITTIOdometryDataset
+
+    dataset = KITTIOdometryDataset(str(drive), "00")
+    assert len(dataset) == SCANS
+    for k in (0, SCANS - 1):
+        frame, _ = dataset[k]
+        assert frame.shape == (len(sequence.labels(k)), 3)
+    np.testing.assert_allclose(dataset.gt_poses, sequence.poses, atol=1e-5)
+
+
+def test_poses_txt_is_in_the_camera_frame_and_tr_turns_it_into_the_true_lidar_poses(drive, sequence):
+    folder = drive / "sequences" / "00"
+    tr = read_calib(folder / "calib.txt")["Tr"]
+    assert not np.allclose(tr, np.eye(4), atol=0.1), "KITTI-like, non-identity Tr"
+    camera = read_kitti_poses(folder / "poses.txt")
+    world = build_world(SENSORS["hdl64"], SCANS, 0)
+    state = world.ego.sample((np.arange(SCANS) + 1) * PERIOD)
+    truth = poses_from(state["position"], state["yaw"], state["pitch"], state["roll"])
+    np.testing.assert_allclose(np.linalg.inv(tr) @ camera @ tr, truth, atol=1e-6)
+    np.testing.assert_allclose(sequence.poses[0], np.eye(4), atol=1e-6)
+    assert np.linalg.norm(truth[-1, :3, 3] - truth[0, :3, 3]) > 1.5, "the ego drives"
+    assert not np.allclose(camera[1:, :3, 3], truth[1:, :3, 3], atol=0.1)
+
+
+def test_deskewed_static_points_lie_on_the_static_mesh(world_points, mesh_scene, sequence):
+    poses = sequence.poses
+    for k, (points, world, labels, _) in enumerate(world_points):
+        static = semantic_class(labels) == 9
+        distance = mesh_scene.compute_distance(world[static].astype(np.float32)).numpy()
+        assert np.median(distance) < 0.02 and np.percentile(distance, 90) < 0.05, f"scan {k}"
+        skewed = points[static] @ poses[k][:3, :3].T + poses[k][:3, 3]
+        skewed_distance = mesh_scene.compute_distance(skewed.astype(np.float32)).numpy()
+        assert np.percentile(skewed_distance, 90) > 1.5 * np.percentile(distance, 90), "scans carry the motion within the sweep"
+
+
+def test_consecutive_scans_align_with_the_true_poses(world_points):
+    from scipy.spatial import cKDTree
+
+    for (p0, w0, l0, _), (p1, w1, l1, _) in zip(world_points[:-1], world_points[1:], strict=True):
+        near0 = (semantic_class(l0) == 9) & (np.linalg.norm(p0, axis=1) < 20)
+        near1 = (semantic_class(l1) == 9) & (np.linalg.norm(p1, axis=1) < 20)
+        distance, _ = cKDTree(w0[near0]).query(w1[near1])
+        assert np.median(distance) < 0.05
+
+
+def agent_frame(agent: dict, world: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N,3) in the agent's body frame at their own times, and the agent's speed then."""
+    state = Trajectory.from_json(agent["trajectory"]).sample(times)
+    rotation = rotation_matrices(state["yaw"], state["pitch"], state["roll"])
+    return np.einsum("nji,nj->ni", rotation, world - state["position"]), state["speed"]
+
+
+def in_box(local: np.ndarray, box: dict, margin: float) -> np.ndarray:
+    return (np.abs(local[:, 0]) <= box["length"] / 2 + margin) & (np.abs(local[:, 1]) <= box["width"] / 2 + margin) & (local[:, 2] >= -margin) & (local[:, 2] <= box["height"] + margin)
+
+
+def test_moving_labels_lie_on_agents_moving_at_that_instant(world_points, sequence):
+    agents = json.loads((sequence.folder / "agents.json").read_text())["agents"]
+    moving_total = 0
+    for _, world, labels, times in world_points:
+        moving = is_moving(labels)
+        instance = (labels >> 16).astype(np.int64) - 1
+        assert (instance[moving] >= 0).all(), "every moving point names its agent"
+        moving_total += moving.sum()
+        for agent in agents:
+            mine = instance == agent["id"]
+            if not mine.any():
+                continue
+            local, speed = agent_frame(agent, world[mine], times[mine])
+            assert in_box(local, agent["box"], 0.15).all(), f"agent {agent['id']} points outside its box"
+            classes = semantic_class(labels[mine])
+            np.testing.assert_array_equal(classes, np.where(speed > 0.1, agent["moving_class"], agent["static_class"]))
+    assert moving_total > 1000
+
+
+def test_static_points_are_not_on_moving_agents(world_points, sequence):
+    agents = json.loads((sequence.folder / "agents.json").read_text())["agents"]
+    for _, world, labels, times in world_points:
+        static = semantic_class(labels) == 9
+        for agent in agents:
+            local, speed = agent_frame(agent, world[static], times[static])
+            assert not (in_box(local, agent["box"], -0.15) & (speed > 0.1)).any()
+
+
+def test_static_mesh_holds_parked_cars(sequence):
+    vertices, triangles = read_ply_mesh(sequence.folder / "static_mesh.ply")
+    world = build_world(SENSORS["hdl64"], SCANS, 0)
+    assert len(triangles) == len(world.static_mesh.triangles)
+    from mapping.simulation.meshes import MATERIAL_ID
+
+    assert (world.static_mesh.materials == MATERIAL_ID["tyre"]).sum() >= 4 * 24, "several parked cars"
+
+
+def test_same_seed_same_bytes_other_seed_other_drive(tmp_path):
+    from mapping.simulation import simulate
+
+    runs = [simulate(tmp_path / name, "vlp32", 3, seed) for name, seed in (("a", 3), ("b", 3), ("c", 4))]
+    files = sorted(p.relative_to(runs[0]) for p in runs[0].rglob("*") if p.is_file())
+    assert len(files) == 3 * 3 + 5
+    for name in files:
+        assert (runs[0] / name).read_bytes() == (runs[1] / name).read_bytes(), name
+    assert (runs[0] / "velodyne/000000.bin").read_bytes() != (runs[2] / "velodyne/000000.bin").read_bytes()
+
+
+def test_cli_rejects_unknown_sensor_and_empty_drive(tmp_path):
+    runner = CliRunner()
+    unknown = runner.invoke(app, ["simulate", str(tmp_path), "--sensor", "hdl32"])
+    assert unknown.exit_code != 0 and "unknown sensor 'hdl32'" in unknown.output
+    empty = runner.invoke(app, ["simulate", str(tmp_path), "--scans", "0"])
+    assert empty.exit_code != 0 and "at least 1" in empty.output
+    assert not (tmp_path / "sequences").exists()
