@@ -47,11 +47,6 @@ class Agent:
     def static_class(self) -> int:
         return CLASSES[self.kind][1]
 
-    def circles(self) -> tuple[np.ndarray, float]:
-        """Centres along the body (C,) in metres from its centre, and their radius: a footprint for collision checks."""
-        count = max(1, int(np.ceil(self.length / self.width)) + 1)
-        return np.linspace(-(self.length - self.width) / 2, (self.length - self.width) / 2, count), self.width / 2
-
     def to_json(self) -> dict:
         return {
             "id": self.id,

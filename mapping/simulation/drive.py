@@ -30,7 +30,9 @@ import numpy as np
 from mapping.atomic import atomic_path, write_text_atomic
 from mapping.ply import write_ply_mesh
 from mapping.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
-from mapping.simulation.agents import SAMPLE_DT, Agent, AgentFactory, EgoMotion
+from mapping.simulation.agents import MOVING_SPEED, SAMPLE_DT, Agent, AgentFactory, EgoMotion
+from mapping.simulation.geometry import poses_from
+from mapping.simulation.meshes import Mesh
 from mapping.simulation.raycast import AgentAtlas, SweepCaster
 from mapping.simulation.routes import Path as RoutePath
 from mapping.simulation.routes import grid_route, lane_corners
@@ -60,7 +62,7 @@ class World:
     sensor: Sensor
     scans: int
     ego: Trajectory
-    static_mesh: object
+    static_mesh: Mesh
     agents: list[Agent]
 
 
@@ -70,7 +72,7 @@ def _ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, per
     start_speed = float(rng.uniform(6.0, 10.0))
     length = EGO_BACKWARD + 14.0 * (duration + 12.0) + 100.0
     waypoints = grid_route(grid, rng, np.array([-EGO_BACKWARD, EGO_STREET_OFFSET]), np.array([1.0, 0.0]), length, 0.45, EGO_BACKWARD + 45.0)
-    path = RoutePath.from_polyline(lane_corners(waypoints, LANE_WIDTH / 2), radius=9.0)
+    path = RoutePath.from_polyline(lane_corners(waypoints, LANE_WIDTH / 2))
     free_from = EGO_BACKWARD + 45.0
     cruise = np.full(len(path.s), start_speed)
     position = free_from
@@ -78,14 +80,19 @@ def _ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, per
         span = rng.uniform(40, 120)
         cruise[(path.s >= position) & (path.s < position + span)] = rng.uniform(6.0, 13.9)
         position += span
-    stops = []
+    candidates = []
     for x_street in grid.x_streets:
         for y_street in grid.y_streets:
             distance = np.linalg.norm(path.xy - [y_street.offset, x_street.offset], axis=1)
             index = int(np.argmin(distance))
-            s_stop = path.s[index] - 14.0
-            if distance[index] < 4.0 and s_stop > free_from and rng.random() < 0.4:
-                stops.append(Stop(float(s_stop), float(rng.uniform(1.0, 4.0))))
+            if distance[index] < 4.0 and path.s[index] - 14.0 > free_from:
+                candidates.append(float(path.s[index] - 14.0))
+    candidates.sort()
+    chosen = [s_stop for s_stop in candidates if rng.random() < 0.4]
+    reachable = [s_stop for s_stop in candidates if s_stop < free_from + 6.0 * duration]
+    if reachable and not any(s_stop < free_from + 6.0 * duration for s_stop in chosen):
+        chosen.append(reachable[0])
+    stops = [Stop(s_stop, float(rng.uniform(1.0, 4.0))) for s_stop in sorted(chosen)]
     times = np.arange(0.0, duration + 10.0, EGO_DT)
     s, _ = plan_motion(path, SpeedPlan(cruise, accel=1.5, decel=2.5, start_speed=start_speed, stops=tuple(stops)), times, EGO_BACKWARD - start_speed * period)
     return EgoMotion(path, times, s, start_speed, waypoints)
@@ -129,7 +136,7 @@ def _agents_document(world: World, seed: int) -> dict:
         "scan_period": world.sensor.period,
         "frame": "world = LiDAR frame of pose 0; agent pose = Rz(yaw) Ry(pitch) Rx(roll) about the ground point under the box centre",
         "sample_dt": SAMPLE_DT,
-        "moving_speed": 0.1,
+        "moving_speed": MOVING_SPEED,
         "agents": [agent.to_json() for agent in world.agents],
     }
 
@@ -154,8 +161,6 @@ def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, se
             progress(k + 1, scans)
     pose_times = (np.arange(scans) + 1) * model.period
     state = world.ego.sample(pose_times)
-    from mapping.simulation.geometry import poses_from
-
     lidar_poses = poses_from(state["position"], state["yaw"], state["pitch"], state["roll"])
     write_calib(folder / "calib.txt", {"P0": KITTI_P0, "P1": KITTI_P0, "P2": KITTI_P0, "P3": KITTI_P0, "Tr": KITTI_TR})
     write_sequence_poses(folder, lidar_poses, KITTI_TR)

@@ -7,6 +7,8 @@ import numpy as np
 from mapping.simulation.streets import StreetGrid
 
 SAMPLE_SPACING = 0.25
+LEFT_TURN_RADIUS = 9.0  # metres, lane centre
+RIGHT_TURN_RADIUS = 5.0
 
 
 @dataclass
@@ -29,8 +31,8 @@ class Path:
         return Path(s, points, np.concatenate([heading, heading[-1:]]))
 
     @staticmethod
-    def from_polyline(corners: np.ndarray, radius: float = 8.0) -> "Path":
-        """Straight legs between `corners` (K,2), each corner replaced by a circular arc of `radius` metres."""
+    def from_polyline(corners: np.ndarray, radius: float = LEFT_TURN_RADIUS, right_radius: float = RIGHT_TURN_RADIUS) -> "Path":
+        """Straight legs between `corners` (K,2), each corner replaced by a circular arc (metres; right turns tighter)."""
         corners = np.asarray(corners, dtype=np.float64)
         points = [corners[0]]
         for a, b, c in zip(corners[:-2], corners[1:-1], corners[2:], strict=True):
@@ -40,7 +42,7 @@ class Path:
             if abs(turn) < 1e-6:
                 points.append(b)
                 continue
-            r = min(radius, 0.45 * min(np.linalg.norm(b - a), np.linalg.norm(c - b)) / np.tan(abs(turn) / 2))
+            r = min(radius if turn > 0 else right_radius, 0.45 * min(np.linalg.norm(b - a), np.linalg.norm(c - b)) / np.tan(abs(turn) / 2))
             tangent = r * np.tan(abs(turn) / 2)
             start = b - u1 * tangent
             normal = np.sign(turn) * np.array([-u1[1], u1[0]])

@@ -33,6 +33,7 @@ VEHICLES = {
     "bus": VehicleSpec(11.5, 2.50, 3.10, 0.00, 0.97, 1.10, 0.48),
 }
 CAR_SHAPES = ("sedan", "hatchback", "suv")
+CROWN_CLEARANCE = 3.4
 
 
 def vehicle_mesh(spec: VehicleSpec) -> Mesh:
@@ -90,10 +91,10 @@ def cyclist_mesh() -> Mesh:
 
 
 def tree_mesh(rng: np.random.Generator, height: float, crown_radius: float) -> Mesh:
-    """A trunk and a lumpy crown."""
-    trunk_height = height - 1.3 * crown_radius
-    trunk = cylinder(rng.uniform(0.12, 0.25), trunk_height + 0.3 * crown_radius, 8, "bark")
-    crown = blob([0, 0, trunk_height + crown_radius], [crown_radius, crown_radius * rng.uniform(0.85, 1.15), crown_radius * rng.uniform(0.8, 1.2)], rng, 0.2, 2)
+    """A trunk and a lumpy crown whose lowest leaves clear a bus (`CROWN_CLEARANCE` metres)."""
+    centre = max(height - crown_radius, CROWN_CLEARANCE + 1.45 * crown_radius)
+    trunk = cylinder(rng.uniform(0.12, 0.25), centre, 8, "bark")
+    crown = blob([0, 0, centre], [crown_radius, crown_radius * rng.uniform(0.85, 1.15), crown_radius * rng.uniform(0.8, 1.2)], rng, 0.2, 2)
     return Mesh.concatenate([trunk, crown])
 
 

@@ -1,0 +1,104 @@
+"""The generated world: ego drive, agent behaviours and speeds, parking manoeuvres, gait, scene content."""
+
+import numpy as np
+import pytest
+
+from mapping.simulation.agents import MOVING_SPEED, PARKING_OFFSET
+from mapping.simulation.drive import _ego_motion, build_world
+from mapping.simulation.meshes import MATERIAL_ID
+from mapping.simulation.raycast import AgentAtlas
+from mapping.simulation.sensors import SENSORS
+from mapping.simulation.streets import CURB_HEIGHT, StreetGrid, Terrain
+
+DURATION = 30.0
+
+
+@pytest.fixture(scope="module")
+def world():
+    return build_world(SENSORS["hdl64"], int(DURATION / 0.1), seed=0)
+
+
+def during(agent) -> np.ndarray:
+    return agent.trajectory.speed[: int(DURATION / agent.trajectory.dt) + 1]
+
+
+def lateral_offset(xy: np.ndarray, grid: StreetGrid) -> float:
+    """Distance from a point to the nearest street centre line."""
+    return min(min(abs(xy[1] - s.offset) for s in grid.x_streets), min(abs(xy[0] - s.offset) for s in grid.y_streets))
+
+
+def test_ego_drive_turns_stops_and_changes_speed():
+    rng = np.random.default_rng(5)
+    grid = StreetGrid.generate(rng, 1500.0)
+    motion = _ego_motion(rng, grid, 90.0, 0.1)
+    speed = np.gradient(motion.s, motion.times)[motion.times < 90]
+    _, _, heading = motion.path.at(motion.s[motion.times < 90])
+    assert (speed < 0.05).any(), "stops"
+    assert speed.max() > 8 and np.percentile(speed[speed > 1], 10) < 0.7 * speed.max(), "speed changes"
+    assert np.ptp(heading) > np.pi / 3, "turns"
+    assert np.interp(0.1, motion.times, motion.s) == pytest.approx(80.0, abs=1e-6), "at the origin when sweep 0 ends"
+
+
+def test_agents_cover_every_behaviour_and_all_move_during_the_drive(world):
+    behaviours = {agent.behaviour for agent in world.agents}
+    assert {"oncoming", "cross", "parks", "leaves_spot", "walks", "crosses_street"} <= behaviours
+    assert {"car", "pedestrian", "cyclist"} <= {agent.kind for agent in world.agents}
+    for agent in world.agents:
+        assert (during(agent) > MOVING_SPEED).any(), f"agent {agent.id} never moves"
+    stop_and_go = [a for a in world.agents if (during(a) <= MOVING_SPEED).any() and (during(a) > MOVING_SPEED).any()]
+    assert len(stop_and_go) >= 5
+
+
+def test_agent_speeds_are_realistic(world):
+    limits = {"car": 14.5, "van": 14.5, "bus": 14.5, "cyclist": 7.5, "pedestrian": 1.7}
+    for agent in world.agents:
+        assert agent.trajectory.speed.max() <= limits[agent.kind], (agent.kind, agent.behaviour)
+
+
+def test_parking_agents_end_in_and_leaving_agents_start_from_a_parking_lane(world):
+    parks = [a for a in world.agents if a.behaviour == "parks"]
+    leaves = [a for a in world.agents if a.behaviour == "leaves_spot"]
+    assert parks and leaves
+    rng = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[0])
+    grid = StreetGrid.generate(rng, 80.0 + 14.0 * (DURATION + 12.0) + 300.0)
+    for agent in parks:
+        assert agent.trajectory.speed[-1] == 0 and agent.trajectory.speed[0] > 1
+        assert lateral_offset(agent.trajectory.position[-1], grid) == pytest.approx(PARKING_OFFSET, abs=0.05)
+    for agent in leaves:
+        assert agent.trajectory.speed[0] == 0 and agent.trajectory.speed.max() > 3
+        assert lateral_offset(agent.trajectory.position[0], grid) == pytest.approx(PARKING_OFFSET, abs=0.05)
+
+
+def test_walking_pedestrians_swing_their_legs():
+    atlas = AgentAtlas()
+    world = build_world(SENSORS["hdl64"], 50, seed=2)
+    walker = next(a for a in world.agents if a.kind == "pedestrian" and a.trajectory.speed.max() > 1.0)
+    entries = atlas.entries_for(walker, walker.trajectory.speed, walker.trajectory.distance)
+    walking = walker.trajectory.speed > 1.0
+    assert len(np.unique(entries[walking])) >= 5
+    standing = walker.trajectory.speed < 0.01
+    if standing.any():
+        assert np.all(entries[standing] == atlas.entry[f"{walker.shape}/{4}"]), "legs together at rest"
+
+
+def test_static_scene_has_the_street_furniture(world):
+    materials = np.bincount(world.static_mesh.materials, minlength=len(MATERIAL_ID))
+    for name in ("asphalt", "sidewalk", "facade", "glass", "foliage", "bark", "metal", "sign", "wood", "concrete", "tyre"):
+        assert materials[MATERIAL_ID[name]] > 0, name
+
+
+def test_terrain_has_slopes_and_curbs_but_is_flat_at_the_start():
+    rng = np.random.default_rng(0)
+    grid = StreetGrid.generate(rng, 500.0)
+    terrain = Terrain.generate(rng, grid, -1.73)
+    assert terrain.surface(np.array(0.0), np.array(0.0)) == pytest.approx(-1.73)
+    pitch, roll = terrain.slope_angles(np.array([0.0]), np.array([0.0]), np.array([0.0]))
+    assert pitch[0] == 0 and roll[0] == 0
+    x = np.linspace(-400, 400, 2001)
+    heights = terrain.hills(x, np.full_like(x, 1.75))
+    assert np.ptp(heights) > 0.5 and np.abs(np.diff(heights) / np.diff(x)).max() < 0.08
+    street = grid.x_streets[1]
+    x = np.array((grid.y_streets[1].offset + grid.y_streets[2].offset) / 2)
+    inside, outside = street.offset + street.half_road - 0.05, street.offset + street.half_road + 0.05
+    step = terrain.surface(x, np.array(outside)) - terrain.surface(x, np.array(inside))
+    assert step == pytest.approx(CURB_HEIGHT, abs=0.02)
