@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mapping.simulation.agents import MOVING_SPEED, PARKING_OFFSET
-from mapping.simulation.drive import _ego_motion, build_world
+from mapping.simulation.drive import ego_motion, build_world
 from mapping.simulation.meshes import MATERIAL_ID
 from mapping.simulation.raycast import AgentAtlas
 from mapping.simulation.sensors import SENSORS
@@ -30,7 +30,7 @@ def lateral_offset(xy: np.ndarray, grid: StreetGrid) -> float:
 def test_ego_drive_turns_stops_and_changes_speed():
     rng = np.random.default_rng(5)
     grid = StreetGrid.generate(rng, 1500.0)
-    motion = _ego_motion(rng, grid, 90.0, 0.1)
+    motion = ego_motion(rng, grid, 90.0, 0.1)
     speed = np.gradient(motion.s, motion.times)[motion.times < 90]
     _, _, heading = motion.path.at(motion.s[motion.times < 90])
     assert (speed < 0.05).any(), "stops"
@@ -59,8 +59,7 @@ def test_parking_agents_end_in_and_leaving_agents_start_from_a_parking_lane(worl
     parks = [a for a in world.agents if a.behaviour == "parks"]
     leaves = [a for a in world.agents if a.behaviour == "leaves_spot"]
     assert parks and leaves
-    rng = np.random.default_rng(np.random.SeedSequence(0).spawn(2)[0])
-    grid = StreetGrid.generate(rng, 80.0 + 14.0 * (DURATION + 12.0) + 300.0)
+    grid = world.grid
     for agent in parks:
         assert agent.trajectory.speed[-1] == 0 and agent.trajectory.speed[0] > 1
         assert lateral_offset(agent.trajectory.position[-1], grid) == pytest.approx(PARKING_OFFSET, abs=0.05)

@@ -61,12 +61,14 @@ class World:
 
     sensor: Sensor
     scans: int
+    grid: StreetGrid
+    terrain: Terrain
     ego: Trajectory
     static_mesh: Mesh
     agents: list[Agent]
 
 
-def _ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, period: float) -> EgoMotion:
+def ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, period: float) -> EgoMotion:
     """The ego's route and arc length over time: constant speed through the origin at the end of sweep 0,
     then speed changes, slow-downs in turns and stops before some junctions."""
     start_speed = float(rng.uniform(6.0, 10.0))
@@ -111,7 +113,7 @@ def build_world(sensor: Sensor, scans: int, seed: int) -> World:
     layout_rng, agent_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     duration = scans * sensor.period
     grid = StreetGrid.generate(layout_rng, EGO_BACKWARD + 14.0 * (duration + 12.0) + 300.0)
-    motion = _ego_motion(layout_rng, grid, duration, sensor.period)
+    motion = ego_motion(layout_rng, grid, duration, sensor.period)
     terrain = Terrain.generate(layout_rng, grid, -sensor.mount_height)
     driven = motion.path.s <= float(np.interp(duration + 1.0, motion.times, motion.s)) + 40.0
     route_xy = motion.path.xy[driven & (motion.path.s >= EGO_BACKWARD - 40.0)]
@@ -123,7 +125,7 @@ def build_world(sensor: Sensor, scans: int, seed: int) -> World:
     factory.add_cross_traffic(2)
     factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
     factory.add_pedestrians(4 + int(duration / 1.5), 2)
-    return World(sensor, scans, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents)
+    return World(sensor, scans, grid, terrain, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents)
 
 
 def _agents_document(world: World, seed: int) -> dict:
