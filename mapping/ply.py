@@ -1,21 +1,18 @@
 """PLY point clouds (vertices of any PLY, mesh or cloud), read and written with Open3D."""
 
 import os
-from pathlib import Path
 
 import numpy as np
 
 from mapping.atomic import atomic_path
-from mapping.errors import DataError
+from mapping.errors import DataError, existing_file
 
 
 def read_ply_points(path: str | os.PathLike) -> np.ndarray:
     """Read the vertices of a PLY file as (N,3) float64 metres."""
     import open3d as o3d
 
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: PLY file not found")
+    path = existing_file(path, "PLY")
     with path.open("rb") as handle:
         if handle.read(4).rstrip() != b"ply":
             raise DataError(f"{path}: not a PLY file (missing the 'ply' header line)")

@@ -4,20 +4,17 @@ Poses are (K,4,4) float64 homogeneous transforms world <- frame, metres.
 """
 
 import os
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mapping.atomic import write_text_atomic
-from mapping.errors import DataError
+from mapping.errors import DataError, existing_file
 
 
 def _numeric_rows(path: str | os.PathLike, width: int, what: str) -> list[tuple[int, np.ndarray]]:
     """(line number, values) for every non-blank, non-comment line of a text table with `width` numbers."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: {what} file not found")
+    path = existing_file(path, what)
     rows = []
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         text = line.strip()

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.atomic import atomic_path, write_text_atomic
-from mapping.errors import DataError
+from mapping.errors import DataError, existing_file
 from mapping.poses import read_kitti_poses, write_kitti_poses
 
 __all__ = [
@@ -43,15 +43,19 @@ MOVING_CLASSES = range(251, 260)
 NONFINITE_POLICIES = ("drop", "error")
 
 
+def _records(path: str | os.PathLike, dtype: type, width: int, what: str, layout: str) -> np.ndarray:
+    """A binary file of fixed-size records as (N,) or (N,width) `dtype`; a partial record is a DataError."""
+    path = existing_file(path, what)
+    size, record = path.stat().st_size, np.dtype(dtype).itemsize * width
+    if size % record:
+        raise DataError(f"{path}: size {size} bytes is not a multiple of {record} ({layout}); file is truncated or not a {what} file")
+    values = np.fromfile(path, dtype=dtype)
+    return values.reshape(-1, width) if width > 1 else values
+
+
 def _raw_scan(path: str | os.PathLike) -> np.ndarray:
     """A .bin file as float32 (N,4), every row kept."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: scan file not found")
-    size = path.stat().st_size
-    if size % 16:
-        raise DataError(f"{path}: size {size} bytes is not a multiple of 16 (4 float32 a point); file is truncated or not a KITTI scan")
-    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    return _records(path, np.float32, 4, "scan", "4 float32 a point")
 
 
 def _finite_rows(points: np.ndarray, path: str | os.PathLike, nonfinite: str) -> np.ndarray:
@@ -90,13 +94,7 @@ def write_scan(path: str | os.PathLike, points: np.ndarray) -> None:
 
 def read_labels(path: str | os.PathLike, num_points: int | None = None, scan_path: str | os.PathLike | None = None) -> np.ndarray:
     """Read a .label file as uint32 (N,); with `num_points`, a count that differs is a DataError."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: label file not found")
-    size = path.stat().st_size
-    if size % 4:
-        raise DataError(f"{path}: size {size} bytes is not a multiple of 4 (one uint32 a point)")
-    labels = np.fromfile(path, dtype=np.uint32)
+    labels = _records(path, np.uint32, 1, "label", "one uint32 a point")
     if num_points is not None and len(labels) != num_points:
         against = f"its scan {scan_path}" if scan_path is not None else "the scan"
         raise DataError(f"{path}: {len(labels)} labels but {against} has {num_points} points")
@@ -130,9 +128,7 @@ def is_ignored(labels: np.ndarray) -> np.ndarray:
 
 def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Read a KITTI calib.txt as {key: (4,4) float64}; 3x4 matrices get a [0 0 0 1] row."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: calibration file not found")
+    path = existing_file(path, "calibration")
     calib = {}
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         if not line.strip():
@@ -167,9 +163,7 @@ def write_calib(path: str | os.PathLike, calib: dict[str, np.ndarray]) -> None:
 
 def read_times(path: str | os.PathLike) -> np.ndarray:
     """Read times.txt as (K,) float64 seconds."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: times file not found")
+    path = existing_file(path, "times")
     times = []
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         if not line.strip():
@@ -250,8 +244,7 @@ class SemanticKittiSequence:
     def poses(self) -> np.ndarray:
         """(K,4,4) LiDAR poses world <- LiDAR, converted from the camera-frame poses.txt with calib's Tr."""
         path = self.folder / "poses.txt"
-        if not path.is_file():
-            raise DataError(f"{path}: poses file not found")
+        existing_file(path, "poses")
         calib = self.calibration
         if "Tr" not in calib:
             raise DataError(f"{self.folder / 'calib.txt'}: no Tr (LiDAR -> camera) entry")
