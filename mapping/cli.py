@@ -29,6 +29,7 @@ def simulate(
     sensor: str = typer.Option("hdl64", "--sensor", "-s", help=f"LiDAR model: {', '.join(SENSOR_NAMES)}."),
     scans: int = typer.Option(100, "--scans", "-n", help="Number of scans (sweeps) to simulate."),
     seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same bytes."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a sequence in OUT that simulate did not write (an earlier simulated drive is always replaced)."),
 ) -> None:
     """Simulate a labelled drive through a procedural street scene with moving and parked agents."""
     if sensor not in SENSOR_NAMES:
@@ -41,7 +42,10 @@ def simulate(
 
     with Progress(TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()) as bar:
         task = bar.add_task(f"{sensor} seed {seed}", total=scans)
-        folder = run_simulation(out, sensor, scans, seed, progress=lambda done, _total: bar.update(task, completed=done))
+        try:
+            folder = run_simulation(out, sensor, scans, seed, progress=lambda done, _total: bar.update(task, completed=done), overwrite=overwrite)
+        except FileExistsError as error:
+            raise typer.BadParameter(f"{error} (pass --overwrite to replace it)", param_hint="OUT") from None
     typer.echo(f"wrote {scans} scans to {folder}")
 
 

@@ -184,3 +184,20 @@ def test_cli_rejects_unknown_sensor_and_empty_drive(tmp_path):
     empty = runner.invoke(app, ["simulate", str(tmp_path), "--scans", "0"])
     assert empty.exit_code != 0 and "at least 1" in empty.output
     assert not (tmp_path / "sequences").exists()
+
+
+def test_simulate_replaces_its_own_drive_but_not_other_data(tmp_path):
+    from mapping.semantic_kitti import write_scan
+
+    runner = CliRunner()
+    first = runner.invoke(app, ["simulate", str(tmp_path / "sim"), "--sensor", "livox-mid40", "--scans", "3"])
+    assert first.exit_code == 0, first.output
+    again = runner.invoke(app, ["simulate", str(tmp_path / "sim"), "--sensor", "livox-mid40", "--scans", "1"])
+    assert again.exit_code == 0, again.output
+    assert len(SemanticKittiSequence(tmp_path / "sim")) == 1 and len(list((tmp_path / "sim/sequences/00/labels").iterdir())) == 1
+    write_scan(tmp_path / "real/sequences/00/velodyne/000000.bin", np.ones((10, 4)))
+    refused = runner.invoke(app, ["simulate", str(tmp_path / "real"), "--scans", "1"])
+    assert refused.exit_code != 0 and "simulate did not write" in refused.output
+    assert (tmp_path / "real/sequences/00/velodyne/000000.bin").stat().st_size == 160
+    forced = runner.invoke(app, ["simulate", str(tmp_path / "real"), "--sensor", "livox-mid40", "--scans", "1", "--overwrite"])
+    assert forced.exit_code == 0, forced.output

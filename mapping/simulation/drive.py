@@ -131,7 +131,7 @@ def build_world(sensor: Sensor, scans: int, seed: int) -> World:
 def _agents_document(world: World, seed: int) -> dict:
     sensor = asdict(world.sensor)
     return {
-        "format": "mosmap synthetic drive 1",
+        "format": FORMAT,
         "seed": seed,
         "sensor": sensor,
         "scans": world.scans,
@@ -143,15 +143,39 @@ def _agents_document(world: World, seed: int) -> dict:
     }
 
 
-def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, seed: int = 0, progress: Callable[[int, int], None] | None = None) -> Path:
+SCAN_FOLDERS = {"velodyne": ".bin", "labels": ".label", "timestamps": ".npy"}
+
+
+FORMAT = "mosmap synthetic drive 1"
+
+
+def _is_simulated(folder: Path) -> bool:
+    try:
+        return json.loads((folder / "agents.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _prepare(folder: Path, overwrite: bool) -> None:
+    """Never mix two drives in one folder: an earlier simulated drive is replaced, any other sequence
+    (real data, say) is kept and refused unless `overwrite`."""
+    old = [p for sub, suffix in SCAN_FOLDERS.items() if (folder / sub).is_dir() for p in (folder / sub).glob(f"*{suffix}")]
+    if old and not (overwrite or _is_simulated(folder)):
+        raise FileExistsError(f"{folder} already holds a sequence that simulate did not write ({len(old)} scan files); choose another folder or overwrite it")
+    for path in old:
+        path.unlink()
+
+
+def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, seed: int = 0, progress: Callable[[int, int], None] | None = None, overwrite: bool = False) -> Path:
     """Simulate a labelled drive into the SemanticKITTI root `out`; returns the sequence folder."""
     if sensor not in SENSORS:
         raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
     if scans < 1:
         raise ValueError(f"scans must be at least 1, got {scans}")
     model = SENSORS[sensor]
-    world = build_world(model, scans, seed)
     folder = Path(out) / "sequences" / "00"
+    _prepare(folder, overwrite)
+    world = build_world(model, scans, seed)
     caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas())
     noise_seeds = np.random.SeedSequence([seed, 1]).spawn(scans)
     for k in range(scans):
