@@ -81,7 +81,7 @@ class StaticSceneBuilder:
                 elif roll < 0.75:
                     self.place(_sign(self.rng), xy, facing)
                 elif roll < 0.85:
-                    self.place(bush_mesh(self.rng, self.rng.uniform(0.5, 1.0)), xy, 0.0)
+                    self.place(bush_mesh(self.rng, self.rng.uniform(0.35, 0.6)), xy, 0.0)
             position += self.rng.uniform(7.0, 16.0)
 
     def _parking(self, street: Street, start: float, end: float, side: float) -> list[ParkingSpot]:
@@ -167,7 +167,9 @@ class StaticSceneBuilder:
         self.parts.extend(parts)
 
     def _gap_filler(self, front: np.ndarray, along: np.ndarray, width: float) -> None:
+        """A wall, a fence or a hedge (set back into the lot, clear of the sidewalk) across a gap between buildings."""
         yaw = float(np.arctan2(along[1], along[0]))
+        inward = np.array([-along[1], along[0]])
         ground = float(self.terrain.surface(np.array(front[0]), np.array(front[1])))
         roll = self.rng.random()
         if roll < 0.4:
@@ -177,7 +179,7 @@ class StaticSceneBuilder:
             self.parts.append(_fence(front, along, width, ground))
         else:
             for offset in np.arange(-width / 2 + 0.8, width / 2 - 0.5, 1.4):
-                self.place(bush_mesh(self.rng, self.rng.uniform(0.6, 1.0)), front + along * offset, 0.0)
+                self.place(bush_mesh(self.rng, self.rng.uniform(0.6, 1.0)), front + along * offset + inward * 1.7, 0.0)
 
 
 def _facade(rng: np.random.Generator, front: np.ndarray, along: np.ndarray, outward: np.ndarray, width: float, base: float, height: float) -> Mesh:
