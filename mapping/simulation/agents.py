@@ -13,7 +13,7 @@ import numpy as np
 
 from mapping.simulation.geometry import smoothstep
 from mapping.simulation.routes import Path, grid_route, lane_corners
-from mapping.simulation.shapes import CAR_SHAPES, VEHICLES
+from mapping.simulation.shapes import CAR_SHAPES, VEHICLES, pedestrian_box
 from mapping.simulation.streets import LANE_WIDTH, PARKING_WIDTH, StreetGrid, Terrain
 from mapping.simulation.trajectory import SpeedPlan, Stop, Trajectory, plan_motion
 
@@ -103,7 +103,7 @@ def _dimensions(shape: str, height: float = 1.75) -> tuple[float, float, float]:
         return spec.length, spec.width, spec.height
     if shape == "cyclist":
         return 1.8, 0.6, 1.75
-    return 0.5, 0.5, height
+    return (*pedestrian_box(height), height)
 
 
 class AgentFactory:

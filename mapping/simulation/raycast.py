@@ -17,13 +17,10 @@ from mapping.simulation.agents import MOVING_SPEED, PEDESTRIAN_HEIGHTS, Agent
 from mapping.simulation.geometry import rotation_matrices
 from mapping.simulation.meshes import REFLECTIVITY, Mesh
 from mapping.simulation.sensors import Sensor
-from mapping.simulation.shapes import VEHICLES, cyclist_mesh, pedestrian_mesh, vehicle_mesh
+from mapping.simulation.shapes import GAIT_POSES, MAX_SWING, STRIDE, VEHICLES, cyclist_mesh, pedestrian_mesh, vehicle_mesh
 from mapping.simulation.trajectory import Trajectory
 
 STATIC_LABEL = 9
-GAIT_POSES = 9
-MAX_SWING = 0.45  # radians: leg swing of a brisk walk
-STRIDE = 1.4  # metres a gait cycle
 ATLAS_SPACING = 700.0
 
 

@@ -34,6 +34,9 @@ VEHICLES = {
 }
 CAR_SHAPES = ("sedan", "hatchback", "suv")
 CROWN_CLEARANCE = 3.4
+GAIT_POSES = 9  # leg swings a pedestrian mesh comes in, from -MAX_SWING to +MAX_SWING
+MAX_SWING = 0.45  # radians: leg swing of a brisk walk
+STRIDE = 1.4  # metres a gait cycle
 
 
 def vehicle_mesh(spec: VehicleSpec) -> Mesh:
@@ -76,6 +79,12 @@ def pedestrian_mesh(height: float, swing: float) -> Mesh:
     torso = boxes([[0, 0, (hip + shoulder + 0.05 * scale) / 2]], [[0.24 * scale, 0.40 * scale, shoulder + 0.05 * scale - hip]], 0.0, "cloth")
     head = sphere([0, 0, height - 0.12 * scale], 0.115 * scale, "skin")
     return Mesh.concatenate([*legs, *arms, torso, head])
+
+
+def pedestrian_box(height: float) -> tuple[float, float]:
+    """(length, width) metres of the box around a pedestrian in every gait pose."""
+    extent = np.abs(pedestrian_mesh(height, MAX_SWING).vertices).max(axis=0)
+    return 2 * float(extent[0]), 2 * float(extent[1])
 
 
 def cyclist_mesh() -> Mesh:
