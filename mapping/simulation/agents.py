@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.simulation.geometry import smoothstep
-from mapping.simulation.routes import Path, grid_route, lane_corners
+from mapping.simulation.routes import Path, grid_route, junctions_along, lane_corners
 from mapping.simulation.shapes import CAR_SHAPES, VEHICLES, pedestrian_box
 from mapping.simulation.streets import LANE_WIDTH, PARKING_WIDTH, StreetGrid, Terrain
 from mapping.simulation.trajectory import SpeedPlan, Stop, Trajectory, plan_motion
@@ -201,16 +201,7 @@ class AgentFactory:
 
     def junctions_on_route(self) -> list[tuple[np.ndarray, float, int]]:
         """(junction centre, ego arc length there, axis of the ego's street there) for junctions the ego passes."""
-        out = []
-        for x_street in self.grid.x_streets:
-            for y_street in self.grid.y_streets:
-                centre = np.array([y_street.offset, x_street.offset])
-                distance = np.linalg.norm(self.ego.path.xy - centre, axis=1)
-                index = int(np.argmin(distance))
-                if distance[index] < 4.0:
-                    heading = self.ego.path.heading[index]
-                    out.append((centre, float(self.ego.path.s[index]), 0 if abs(np.cos(heading)) > 0.7 else 1))
-        return sorted(out, key=lambda item: item[1])
+        return [(centre, s, 0 if abs(np.cos(heading)) > 0.7 else 1) for centre, s, heading in junctions_along(self.ego.path, self.grid)]
 
     def add_cross_traffic(self, per_junction: int) -> None:
         """Vehicles on the cross streets of the ego's junctions, passing near the time the ego gets there."""

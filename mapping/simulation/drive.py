@@ -35,7 +35,7 @@ from mapping.simulation.geometry import poses_from
 from mapping.simulation.meshes import Mesh
 from mapping.simulation.raycast import AgentAtlas, SweepCaster
 from mapping.simulation.routes import Path as RoutePath
-from mapping.simulation.routes import grid_route, lane_corners
+from mapping.simulation.routes import grid_route, junctions_along, lane_corners
 from mapping.simulation.sensors import SENSORS, Sensor
 from mapping.simulation.static_scene import NEAR_ROUTE, StaticSceneBuilder
 from mapping.simulation.streets import EGO_STREET_OFFSET, LANE_WIDTH, StreetGrid, Terrain
@@ -82,14 +82,7 @@ def ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, peri
         span = rng.uniform(40, 120)
         cruise[(path.s >= position) & (path.s < position + span)] = rng.uniform(6.0, 13.9)
         position += span
-    candidates = []
-    for x_street in grid.x_streets:
-        for y_street in grid.y_streets:
-            distance = np.linalg.norm(path.xy - [y_street.offset, x_street.offset], axis=1)
-            index = int(np.argmin(distance))
-            if distance[index] < 4.0 and path.s[index] - 14.0 > free_from:
-                candidates.append(float(path.s[index] - 14.0))
-    candidates.sort()
+    candidates = [s_junction - 14.0 for _, s_junction, _ in junctions_along(path, grid) if s_junction - 14.0 > free_from]
     chosen = [s_stop for s_stop in candidates if rng.random() < 0.4]
     reachable = [s_stop for s_stop in candidates if s_stop < free_from + 6.0 * duration]
     if reachable and not any(s_stop < free_from + 6.0 * duration for s_stop in chosen):

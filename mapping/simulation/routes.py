@@ -124,3 +124,16 @@ def lane_corners(waypoints: list[np.ndarray], lateral: float) -> np.ndarray:
         corners.append(points[k] + lateral * (rights[k - 1] if same else rights[k - 1] + rights[k]))
     corners.append(points[-1] + rights[-1] * lateral)
     return np.array(corners)
+
+
+def junctions_along(path: Path, grid: StreetGrid, within: float = 4.0) -> list[tuple[np.ndarray, float, float]]:
+    """(junction centre (2,), arc length, heading) where `path` passes within `within` metres of a junction, in path order."""
+    out = []
+    for x_street in grid.x_streets:
+        for y_street in grid.y_streets:
+            centre = np.array([y_street.offset, x_street.offset])
+            distance = np.linalg.norm(path.xy - centre, axis=1)
+            index = int(np.argmin(distance))
+            if distance[index] < within:
+                out.append((centre, float(path.s[index]), float(path.heading[index])))
+    return sorted(out, key=lambda item: item[1])
