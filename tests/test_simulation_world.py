@@ -101,3 +101,14 @@ def test_terrain_has_slopes_and_curbs_but_is_flat_at_the_start():
     inside, outside = street.offset + street.half_road - 0.05, street.offset + street.half_road + 0.05
     step = terrain.surface(x, np.array(outside)) - terrain.surface(x, np.array(inside))
     assert step == pytest.approx(CURB_HEIGHT, abs=0.02)
+
+
+def test_lane_markings_are_dashed_centre_lines_outside_junctions():
+    grid = StreetGrid.generate(np.random.default_rng(0), 500.0)
+    street = grid.x_streets[1]
+    a, b = grid.y_streets[1], grid.y_streets[2]
+    along = np.arange(a.offset + a.half_width + 1, b.offset - b.half_width - 1, 0.5)
+    on_line = grid.on_marking(along, np.full_like(along, street.offset))
+    assert 0.3 < on_line.mean() < 0.7, "dashed"
+    assert not grid.on_marking(along, np.full_like(along, street.offset + 1.0)).any()
+    assert not grid.on_marking(np.array([a.offset + 0.5]), np.array([street.offset])).any(), "no paint inside junctions"

@@ -169,7 +169,7 @@ def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, se
     folder = Path(out) / "sequences" / "00"
     _prepare(folder, overwrite)
     world = build_world(model, scans, seed)
-    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas())
+    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid)
     noise_seeds = np.random.SeedSequence([seed, 1]).spawn(scans)
     for k in range(scans):
         sweep = caster.cast(world.ego, k * model.period, k, np.random.default_rng(noise_seeds[k]))

@@ -15,12 +15,14 @@ import numpy as np
 
 from mapping.simulation.agents import MOVING_SPEED, PEDESTRIAN_HEIGHTS, Agent
 from mapping.simulation.geometry import rotation_matrices
-from mapping.simulation.meshes import REFLECTIVITY, Mesh
+from mapping.simulation.meshes import MATERIAL_ID, REFLECTIVITY, Mesh
 from mapping.simulation.sensors import Sensor
 from mapping.simulation.shapes import GAIT_POSES, MAX_SWING, STRIDE, VEHICLES, cyclist_mesh, pedestrian_mesh, vehicle_mesh
+from mapping.simulation.streets import StreetGrid
 from mapping.simulation.trajectory import Trajectory
 
 STATIC_LABEL = 9
+MARKING_REFLECTIVITY = 0.7  # road paint
 ATLAS_SPACING = 700.0
 
 
@@ -82,8 +84,10 @@ class Sweep:
 class SweepCaster:
     """Casts sweeps of one sensor in one static scene with a set of agents."""
 
-    def __init__(self, sensor: Sensor, static_mesh: Mesh, agents: list[Agent], atlas: AgentAtlas) -> None:
+    def __init__(self, sensor: Sensor, static_mesh: Mesh, agents: list[Agent], atlas: AgentAtlas, grid: StreetGrid | None = None) -> None:
         self.sensor = sensor
+        self.grid = grid
+        self.asphalt = np.asarray(static_mesh.materials == MATERIAL_ID["asphalt"])
         self.static_scene = _scene(static_mesh)
         self.static_reflectivity = REFLECTIVITY[static_mesh.materials]
         self.atlas = atlas
@@ -102,7 +106,12 @@ class SweepCaster:
         flat_dirs = world_dirs.reshape(-1, 3)
 
         t_hit, primitive, normal = _cast(self.static_scene, ray_origins, flat_dirs)
-        reflectivity = self.static_reflectivity[np.minimum(primitive, len(self.static_reflectivity) - 1)]
+        static_hit = np.minimum(primitive, len(self.static_reflectivity) - 1)
+        reflectivity = self.static_reflectivity[static_hit]
+        if self.grid is not None:
+            road = np.isfinite(t_hit) & self.asphalt[static_hit]
+            where = ray_origins[road] + flat_dirs[road] * t_hit[road, None]
+            reflectivity[np.nonzero(road)[0][self.grid.on_marking(where[:, 0], where[:, 1])]] = MARKING_REFLECTIVITY
         labels = np.full(len(t_hit), STATIC_LABEL, dtype=np.uint32)
         centre = local_dirs.mean(axis=1)
         centre /= np.linalg.norm(centre, axis=1, keepdims=True)

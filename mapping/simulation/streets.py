@@ -78,6 +78,18 @@ class StreetGrid:
         widths = np.array([s.half_width for s in cross])
         return np.min(np.abs(np.asarray(position)[..., None] - centres) - widths, axis=-1)
 
+    def on_marking(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Boolean mask of road points on painted lines: the dashed centre line (3 m on, 3 m off, 12 cm wide)
+        and the solid lines at the parking lanes' edge, outside junctions."""
+        marked = np.zeros(np.shape(x), dtype=bool)
+        for streets, across, along in ((self.x_streets, y, x), (self.y_streets, x, y)):
+            for street in streets:
+                offset = np.abs(across - street.offset)
+                dashed = (offset < 0.06) & (np.mod(along, 6.0) < 3.0)
+                edge = street.parking & (np.abs(offset - LANE_WIDTH) < 0.06)
+                marked |= (dashed | edge) & (self.junction_distance(street.axis, along) > 0)
+        return marked
+
     def classify(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boolean masks (road, sidewalk) for points (x, y)."""
         road = np.zeros(np.shape(x), dtype=bool)
