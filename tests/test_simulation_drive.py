@@ -157,6 +157,17 @@ def test_static_points_are_not_on_moving_agents(world_points, sequence):
             assert not (in_box(local, agent["box"], -0.15) & (speed > 0.1)).any()
 
 
+def test_agents_file_reads_back_the_simulated_agents(sequence):
+    from mapping.simulation.agents import read_agents
+
+    world = build_world(SENSORS["hdl64"], SCANS, 0)
+    agents = read_agents(sequence.folder / "agents.json")
+    assert [(a.id, a.kind, a.behaviour, a.length) for a in agents] == [(a.id, a.kind, a.behaviour, a.length) for a in world.agents]
+    for mine, truth in zip(agents, world.agents, strict=True):
+        np.testing.assert_array_equal(mine.trajectory.position, truth.trajectory.position)
+        np.testing.assert_array_equal(mine.trajectory.yaw, truth.trajectory.yaw)
+
+
 def test_static_mesh_holds_parked_cars(sequence):
     vertices, triangles = read_ply_mesh(sequence.folder / "static_mesh.ply")
     world = build_world(SENSORS["hdl64"], SCANS, 0)

@@ -7,6 +7,8 @@ drive, cars that leave a spot, cyclists, pedestrians walking on sidewalks and ac
 standing and then walking. Candidates that would collide with the ego or an accepted agent are dropped.
 """
 
+import json
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +61,21 @@ class Agent:
             "box": {"length": self.length, "width": self.width, "height": self.height},
             "trajectory": self.trajectory.to_json(),
         }
+
+
+def read_agents(path: str | os.PathLike) -> list[Agent]:
+    """The agents of a simulated drive from its agents.json, trajectories included."""
+    from mapping.errors import DataError, existing_file
+
+    path = existing_file(path, "agents")
+    try:
+        document = json.loads(path.read_text())
+        return [
+            Agent(a["id"], a["kind"], a["shape"], a["behaviour"], Trajectory.from_json(a["trajectory"]), a["box"]["length"], a["box"]["width"], a["box"]["height"])
+            for a in document["agents"]
+        ]
+    except (ValueError, KeyError, TypeError) as error:
+        raise DataError(f"{path}: not a simulated drive's agents file ({error!r})") from None
 
 
 @dataclass
