@@ -81,14 +81,26 @@ class StreetGrid:
     def on_marking(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Boolean mask of road points on painted lines: the dashed centre line (3 m on, 3 m off, 12 cm wide)
         and the solid lines at the parking lanes' edge, outside junctions."""
-        marked = np.zeros(np.shape(x), dtype=bool)
-        for streets, across, along in ((self.x_streets, y, x), (self.y_streets, x, y)):
-            for street in streets:
-                offset = np.abs(across - street.offset)
-                dashed = (offset < 0.06) & (np.mod(along, 6.0) < 3.0)
-                edge = street.parking & (np.abs(offset - LANE_WIDTH) < 0.06)
-                marked |= (dashed | edge) & (self.junction_distance(street.axis, along) > 0)
+        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+        marked = np.zeros(x.shape, dtype=bool)
+        for axis, across, along in ((0, y, x), (1, x, y)):
+            street = self._nearest(axis, across)
+            offset = np.abs(across - np.array([s.offset for s in self.streets(axis)])[street])
+            parking = np.array([s.parking for s in self.streets(axis)])[street]
+            cross = self._nearest(1 - axis, along)
+            cross_offsets = np.array([s.offset for s in self.streets(1 - axis)])
+            cross_widths = np.array([s.half_width for s in self.streets(1 - axis)])
+            outside_junction = np.abs(along - cross_offsets[cross]) > cross_widths[cross]
+            dashed = (offset < 0.06) & (np.mod(along, 6.0) < 3.0)
+            edge = parking & (np.abs(offset - LANE_WIDTH) < 0.06)
+            marked |= (dashed | edge) & outside_junction
         return marked
+
+    def _nearest(self, axis: int, coordinate: np.ndarray) -> np.ndarray:
+        """Index of the street of `axis` whose centre line is nearest each coordinate (streets are sorted)."""
+        offsets = np.array([s.offset for s in self.streets(axis)])
+        right = np.clip(np.searchsorted(offsets, coordinate), 1, len(offsets) - 1)
+        return np.where(np.abs(coordinate - offsets[right - 1]) <= np.abs(coordinate - offsets[right]), right - 1, right)
 
     def classify(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boolean masks (road, sidewalk) for points (x, y)."""
