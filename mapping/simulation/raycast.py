@@ -95,9 +95,10 @@ class SweepCaster:
         self.agents = agents
 
     def cast(self, ego: Trajectory, sweep_start: float, scan_index: int, rng: np.random.Generator) -> Sweep:
+        """Sweep `scan_index`, starting at `sweep_start` seconds, from the ego trajectory; `rng` draws noise and dropout."""
         sensor = self.sensor
         group_times, local_dirs = sensor.firing(scan_index, rng)
-        groups, beams = local_dirs.shape[:2]
+        beams = local_dirs.shape[1]
         pose = ego.sample(sweep_start + group_times)
         rotation = rotation_matrices(pose["yaw"], pose["pitch"], pose["roll"])
         origins = pose["position"]
@@ -137,7 +138,7 @@ class SweepCaster:
         whose fan misses an agent's bounding cone are skipped before single rays are tested.
         """
         fan_centre, fan_spread = fan
-        groups, beams = world_dirs.shape[:2]
+        beams = world_dirs.shape[1]
         ray_ids, atlas_origins, atlas_dirs, bodies, agent_ids, moving = [], [], [], [], [], []
         for agent in self.agents:
             state = agent.trajectory.sample(times)
