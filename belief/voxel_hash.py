@@ -1,0 +1,274 @@
+"""A growable voxel hash: int64 voxel keys -> dense rows of per-voxel data (numba, open addressing).
+
+Keys pack the integer voxel coordinates `floor(p / voxel_size)` into 21 bits an axis (about +-1048k voxels,
++-262 km at 0.25 m). Slots use linear probing with tombstones; a row is the index into the per-voxel
+columns (numpy arrays whose first axis is the row) that the owner declares. Removed rows go on a free
+stack and are zeroed, so a recycled row always starts from zero; the slot table and the columns are
+rebuilt smaller when many voxels were removed, so memory follows the live voxel count, not the history.
+"""
+
+from collections.abc import Mapping
+
+import numba
+import numpy as np
+
+AXIS_BITS = 21
+AXIS_OFFSET = 1 << (AXIS_BITS - 1)
+AXIS_MASK = (1 << AXIS_BITS) - 1
+EMPTY = -1
+TOMBSTONE = -2
+MAX_LOAD = 0.5
+_HASH_MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)
+_MIN_SLOT_BITS = 10
+_MIN_ROWS = 1024
+
+
+@numba.njit(cache=True)
+def _pack_keys(points: np.ndarray, inv_voxel: float) -> tuple[np.ndarray, int]:
+    """(N,3) metres -> (N,) int64 keys; second value is the first bad row (non-finite or too far), or -1."""
+    n = points.shape[0]
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        packed = np.int64(0)
+        for axis in range(3):
+            v = points[i, axis] * inv_voxel
+            if not (np.abs(v) < AXIS_OFFSET - 1):
+                return keys, i
+            packed = (packed << AXIS_BITS) | (np.int64(np.floor(v)) + AXIS_OFFSET)
+        keys[i] = packed
+    return keys, -1
+
+
+@numba.njit(cache=True, inline="always")
+def key_index(key: np.int64, axis: int) -> np.int64:
+    """Integer voxel coordinate along `axis` (0, 1, 2 = x, y, z) of a packed key."""
+    return ((key >> (AXIS_BITS * (2 - axis))) & AXIS_MASK) - AXIS_OFFSET
+
+
+@numba.njit(cache=True)
+def unpack_keys(keys: np.ndarray) -> np.ndarray:
+    """(N,) int64 keys -> (N,3) int64 integer voxel coordinates."""
+    coords = np.empty((keys.shape[0], 3), np.int64)
+    for i in range(keys.shape[0]):
+        for axis in range(3):
+            coords[i, axis] = key_index(keys[i], axis)
+    return coords
+
+
+@numba.njit(cache=True, inline="always")
+def _home_slot(key: np.int64, shift: np.uint64) -> np.int64:
+    return np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> shift)
+
+
+@numba.njit(cache=True)
+def _find_rows(slot_keys, slot_rows, shift, keys):
+    """Row of every key, -1 where the key is absent."""
+    mask = slot_keys.shape[0] - 1
+    rows = np.empty(keys.shape[0], np.int64)
+    for i in range(keys.shape[0]):
+        key = keys[i]
+        s = _home_slot(key, shift)
+        row = -1
+        while True:
+            k = slot_keys[s]
+            if k == key:
+                row = slot_rows[s]
+                break
+            if k == EMPTY:
+                break
+            s = (s + 1) & mask
+        rows[i] = row
+    return rows
+
+
+@numba.njit(cache=True)
+def _find_or_insert_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_free, keys):
+    """Row of every key, inserting absent keys with rows popped from the free stack.
+
+    Returns (rows, n_free, n_new_slots): the caller guarantees enough free rows and empty slots.
+    """
+    mask = slot_keys.shape[0] - 1
+    rows = np.empty(keys.shape[0], np.int64)
+    new_slots = 0
+    for i in range(keys.shape[0]):
+        key = keys[i]
+        s = _home_slot(key, shift)
+        reuse = -1
+        while True:
+            k = slot_keys[s]
+            if k == key:
+                rows[i] = slot_rows[s]
+                break
+            if k == EMPTY:
+                if reuse < 0:
+                    reuse = s
+                    new_slots += 1
+                n_free -= 1
+                row = free_rows[n_free]
+                slot_keys[reuse] = key
+                slot_rows[reuse] = row
+                row_keys[row] = key
+                rows[i] = row
+                break
+            if k == TOMBSTONE and reuse < 0:
+                reuse = s
+            s = (s + 1) & mask
+    return rows, n_free, new_slots
+
+
+@numba.njit(cache=True)
+def _remove_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_free, rows):
+    """Tombstone the slots of `rows`, mark the rows free and push them on the free stack; returns n_free."""
+    mask = slot_keys.shape[0] - 1
+    for i in range(rows.shape[0]):
+        row = rows[i]
+        key = row_keys[row]
+        s = _home_slot(key, shift)
+        while slot_keys[s] != key:
+            s = (s + 1) & mask
+        slot_keys[s] = TOMBSTONE
+        row_keys[row] = EMPTY
+        free_rows[n_free] = row
+        n_free += 1
+    return n_free
+
+
+@numba.njit(cache=True)
+def _fill_slots(slot_keys, slot_rows, shift, row_keys):
+    """Insert every live row (row_keys >= 0) into an empty slot table."""
+    mask = slot_keys.shape[0] - 1
+    for row in range(row_keys.shape[0]):
+        key = row_keys[row]
+        if key < 0:
+            continue
+        s = _home_slot(key, shift)
+        while slot_keys[s] != EMPTY:
+            s = (s + 1) & mask
+        slot_keys[s] = key
+        slot_rows[s] = row
+
+
+def _pow2_at_least(n: int, minimum: int) -> int:
+    return max(minimum, 1 << max(0, int(n - 1).bit_length()))
+
+
+class VoxelHash:
+    """Voxel keys mapped to rows of owner-declared per-voxel columns.
+
+    `columns` maps a name to `(shape_per_voxel, dtype)`; `self.columns[name]` is then an array of shape
+    `(row_capacity, *shape_per_voxel)`. Rows of live voxels are `self.live_rows()`.
+    """
+
+    def __init__(self, voxel_size: float, columns: Mapping[str, tuple[tuple[int, ...], type]]):
+        if not voxel_size > 0:
+            raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+        self.voxel_size = float(voxel_size)
+        self._column_specs = dict(columns)
+        self.columns = {name: np.zeros((_MIN_ROWS, *shape), dtype) for name, (shape, dtype) in columns.items()}
+        self.row_keys = np.full(_MIN_ROWS, EMPTY, np.int64)
+        self._set_free_rows(np.empty(0, np.int64), first_unused=0)
+        self._rebuild_slots(1 << _MIN_SLOT_BITS)
+
+    def __len__(self) -> int:
+        return self.row_keys.shape[0] - self.n_free
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the table and the columns (what pruning releases)."""
+        arrays = [self.slot_keys, self.slot_rows, self.row_keys, self.free_rows, *self.columns.values()]
+        return sum(a.nbytes for a in arrays)
+
+    def keys(self, points: np.ndarray) -> np.ndarray:
+        """(N,3) metres -> (N,) int64 voxel keys; a clear error for non-finite or out-of-range points."""
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+        keys, bad = _pack_keys(points, 1.0 / self.voxel_size)
+        if bad >= 0:
+            limit = (AXIS_OFFSET - 1) * self.voxel_size
+            raise ValueError(f"point {bad} = {points[bad].tolist()} is not finite or beyond +-{limit:.0f} m")
+        return keys
+
+    def find(self, keys: np.ndarray) -> np.ndarray:
+        """(N,) keys -> (N,) rows, -1 where the voxel is unknown."""
+        return _find_rows(self.slot_keys, self.slot_rows, self._shift, keys)
+
+    def find_or_insert(self, keys: np.ndarray) -> np.ndarray:
+        """(N,) keys -> (N,) rows, creating zeroed rows for new voxels."""
+        self._reserve(keys.shape[0])
+        rows, self.n_free, new_slots = _find_or_insert_rows(
+            self.slot_keys, self.slot_rows, self._shift, self.row_keys, self.free_rows, self.n_free, keys
+        )
+        self._used_slots += new_slots
+        return rows
+
+    def live_rows(self) -> np.ndarray:
+        """(V,) rows of the voxels present, in row order."""
+        return np.flatnonzero(self.row_keys >= 0)
+
+    def voxel_centers(self, rows: np.ndarray) -> np.ndarray:
+        """(R,) rows -> (R,3) voxel centres in metres."""
+        return (unpack_keys(self.row_keys[rows]) + 0.5) * self.voxel_size
+
+    def remove(self, rows: np.ndarray) -> None:
+        """Drop the voxels in `rows` (unique, live); their columns are zeroed for reuse."""
+        if rows.shape[0] == 0:
+            return
+        self.n_free = _remove_rows(
+            self.slot_keys, self.slot_rows, self._shift, self.row_keys, self.free_rows, self.n_free, rows
+        )
+        for column in self.columns.values():
+            column[rows] = 0
+        if len(self) < self.row_keys.shape[0] // 4 and self.row_keys.shape[0] > _MIN_ROWS:
+            self._compact_rows()
+        elif self._used_slots > 2 * max(len(self), 1) and self.slot_keys.shape[0] > (1 << _MIN_SLOT_BITS):
+            self._rebuild_slots(self._slot_count_for(len(self)))
+
+    def _slot_count_for(self, n_keys: int) -> int:
+        return _pow2_at_least(int(np.ceil(n_keys / MAX_LOAD)) + 1, 1 << _MIN_SLOT_BITS)
+
+    def _reserve(self, n_new: int) -> None:
+        """Make room for up to `n_new` new voxels: enough free rows and empty slots under the load limit."""
+        if self.n_free < n_new:
+            self._resize_rows(_pow2_at_least(len(self) + n_new, _MIN_ROWS))
+        if self._used_slots + n_new > MAX_LOAD * self.slot_keys.shape[0]:
+            self._rebuild_slots(self._slot_count_for(len(self) + n_new))
+
+    def _resize_rows(self, capacity: int) -> None:
+        """Grow the columns to `capacity` rows, keeping row numbers."""
+        old = self.row_keys.shape[0]
+        for name, column in self.columns.items():
+            grown = np.zeros((capacity, *column.shape[1:]), column.dtype)
+            grown[:old] = column
+            self.columns[name] = grown
+        self.row_keys = np.concatenate([self.row_keys, np.full(capacity - old, EMPTY, np.int64)])
+        self._set_free_rows(self.free_rows[: self.n_free], first_unused=old)
+
+    def _compact_rows(self) -> None:
+        """Move the live rows to the front and shrink the columns to fit them (rare; after big prunes)."""
+        live = self.live_rows()
+        capacity = _pow2_at_least(2 * live.shape[0], _MIN_ROWS)
+        for name, column in self.columns.items():
+            shrunk = np.zeros((capacity, *column.shape[1:]), column.dtype)
+            shrunk[: live.shape[0]] = column[live]
+            self.columns[name] = shrunk
+        live_keys = self.row_keys[live]
+        self.row_keys = np.full(capacity, EMPTY, np.int64)
+        self.row_keys[: live.shape[0]] = live_keys
+        self._set_free_rows(np.empty(0, np.int64), first_unused=live.shape[0])
+        self._rebuild_slots(self._slot_count_for(live.shape[0]))
+
+    def _set_free_rows(self, free: np.ndarray, first_unused: int) -> None:
+        """Free stack = `free` plus every row from `first_unused` on, popped lowest row first."""
+        capacity = self.row_keys.shape[0]
+        unused = np.arange(capacity - 1, first_unused - 1, -1, dtype=np.int64)
+        self.n_free = free.shape[0] + unused.shape[0]
+        self.free_rows = np.empty(capacity, np.int64)
+        self.free_rows[: self.n_free] = np.concatenate([free, unused])
+
+    def _rebuild_slots(self, n_slots: int) -> None:
+        self.slot_keys = np.full(n_slots, EMPTY, np.int64)
+        self.slot_rows = np.empty(n_slots, np.int64)
+        self._shift = np.uint64(64 - (n_slots.bit_length() - 1))
+        _fill_slots(self.slot_keys, self.slot_rows, self._shift, self.row_keys)
+        self._used_slots = len(self)
