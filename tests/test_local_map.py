@@ -1,0 +1,100 @@
+"""LocalMap against a brute-force reference: a Python dict of point lists per voxel."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mapping.local_map import LocalMap
+
+
+class DictLocalMap:
+    def __init__(self, voxel_size, max_points_per_voxel, max_range):
+        self.voxel_size, self.cap, self.max_range = voxel_size, max_points_per_voxel, max_range
+        self.voxels: dict[tuple[int, int, int], list[tuple[tuple[float, ...], int]]] = {}
+
+    def voxel(self, p):
+        return tuple(math.floor(c / self.voxel_size) for c in p)
+
+    def add(self, points, scan_index):
+        for p in points:
+            stored = self.voxels.setdefault(self.voxel(p), [])
+            if len(stored) < self.cap:
+                stored.append((tuple(p), scan_index))
+
+    def prune(self, center):
+        for v, stored in list(self.voxels.items()):
+            if np.linalg.norm(np.array(stored[0][0]) - center) > self.max_range:
+                del self.voxels[v]
+
+
+def grouped(local_map: LocalMap, ref: DictLocalMap):
+    points, scans = local_map.points_and_timestamps()
+    np.testing.assert_array_equal(points, local_map.points())
+    np.testing.assert_array_equal(scans, local_map.timestamps())
+    out: dict = {}
+    for p, s in zip(points, scans):
+        out.setdefault(ref.voxel(p), []).append((tuple(p), int(s)))
+    return out
+
+
+def test_add_and_prune_match_dict_reference_over_a_drive():
+    rng = np.random.default_rng(0)
+    local_map, ref = LocalMap(0.5, 5, 8.0), DictLocalMap(0.5, 5, 8.0)
+    for scan in range(30):
+        center = np.array([0.7 * scan, -0.2 * scan, 0.0])
+        points = center + rng.normal(0, 4.0, (2000, 3))
+        local_map.add(points, scan)
+        ref.add(points, scan)
+        local_map.prune(center)
+        ref.prune(center)
+        assert grouped(local_map, ref) == ref.voxels
+        assert local_map.n_voxels == len(ref.voxels)
+        assert len(local_map) == sum(len(v) for v in ref.voxels.values())
+
+
+def test_full_voxels_keep_their_oldest_points():
+    local_map = LocalMap(voxel_size=1.0, max_points_per_voxel=3, max_range=100.0)
+    local_map.add(np.full((2, 3), 0.5), scan_index=7)
+    local_map.add(np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [0.3, 0.3, 0.3], [3.5, 0.5, 0.5]]), scan_index=8)
+    np.testing.assert_array_equal(local_map.timestamps(), [7, 7, 8, 8])
+    np.testing.assert_allclose(local_map.points()[2], [0.1, 0.1, 0.1])
+
+
+def test_prune_measures_first_point_not_voxel_centre():
+    local_map = LocalMap(voxel_size=1.0, max_points_per_voxel=20, max_range=10.0)
+    local_map.add(np.array([[10.0, 0.0, 0.0], [10.9, 0.0, 0.0]]), scan_index=0)  # one voxel, centre 10.5 m
+    local_map.add(np.array([[11.1, 0.0, 0.0]]), scan_index=0)
+    local_map.prune(np.zeros(3))
+    np.testing.assert_allclose(local_map.points(), [[10.0, 0.0, 0.0], [10.9, 0.0, 0.0]])
+
+
+def test_memory_is_bounded_by_range_on_a_long_drive():
+    """1000 scans of a small ring sensor driving straight: voxel count and bytes plateau."""
+    rng = np.random.default_rng(1)
+    local_map = LocalMap(voxel_size=0.5, max_points_per_voxel=20, max_range=20.0)
+    angles = np.linspace(0, 2 * np.pi, 512, endpoint=False)
+    counts, sizes = {}, {}
+    for scan in range(1, 1001):
+        center = np.array([0.5 * scan, 0.0, 0.0])
+        ranges = rng.uniform(2.0, 19.0, angles.shape[0])
+        ring = np.stack([ranges * np.cos(angles), ranges * np.sin(angles), rng.uniform(-1.5, 1.5, angles.shape[0])], 1)
+        local_map.add(center + ring, scan)
+        local_map.prune(center)
+        counts[scan], sizes[scan] = local_map.n_voxels, local_map.nbytes
+    assert abs(counts[1000] - counts[300]) < 0.1 * counts[300]
+    assert sizes[1000] <= 2 * sizes[300]
+    # a point of scan s lies at most 19 m ahead of x = 0.5 s, so it is gone once 20 m behind the sensor
+    assert local_map.timestamps().min() >= 1000 - (19 + 20) / 0.5 - 1
+
+
+def test_empty_map_and_bad_input():
+    local_map = LocalMap()
+    assert local_map.points().shape == (0, 3) and local_map.timestamps().shape == (0,)
+    local_map.add(np.empty((0, 3)), 0)
+    with pytest.raises(ValueError, match="not finite"):
+        local_map.add(np.array([[np.inf, 0.0, 0.0]]), 0)
+    with pytest.raises(ValueError, match="center"):
+        local_map.prune(np.zeros(2))
+    with pytest.raises(ValueError, match="max_points_per_voxel"):
+        LocalMap(max_points_per_voxel=0)
