@@ -1,0 +1,169 @@
+"""KISS-ICP odometry as MapMOS uses it: pose, deskewed scan and downsampled points for the local map.
+
+A thin layer over `kiss_icp.kiss_icp.KissICP` (1.3): the registration, adaptive threshold and KISS-ICP's
+own voxel map are KISS-ICP's; this layer adds what the MOS pipeline needs from each scan and KISS-ICP's
+`register_frame` does not return (the 0.5-voxel downsampled frame that goes into the map, and which
+input points survived the range crop), and it guards deskewing: KISS-ICP normalises timestamps by
+their spread, so constant timestamps give NaN motion (and an abort inside Sophus); such scans, and
+scans without timestamps, are registered without deskewing.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from kiss_icp.config import KISSConfig
+from kiss_icp.kiss_icp import KissICP
+from kiss_icp.preprocess import Preprocessor
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class OdometryConfig(BaseModel):
+    """Odometry settings; the defaults are MapMOS's (KITTI-style spinning LiDAR, 10 Hz).
+
+    Livox and other solid-state sensors (small field of view, non-repetitive pattern, no sweep) track
+    better with a finer map and shorter range, and have no sweep to deskew, for example
+    `OdometryConfig(voxel_size=0.25, max_range=50.0, min_range=1.0, deskew=False)` (0.2-0.3 m voxels;
+    KISS-ICP users report Livox drift with the 0.5-1 m default).
+    Deskewing needs per-point timestamps; it is off by default, as in MapMOS.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    min_range: float = Field(3.0, ge=0.0, description="points closer than this (metres) are dropped")
+    max_range: float = Field(100.0, gt=0.0, description="points farther than this (metres) are dropped")
+    deskew: bool = Field(False, description="motion-compensate scans that carry per-point timestamps")
+    voxel_size: float = Field(0.5, gt=0.0, description="KISS-ICP map voxel (metres)")
+    max_points_per_voxel: int = Field(20, ge=1)
+    initial_threshold: float = Field(2.0, gt=0.0, description="initial correspondence threshold (metres)")
+    min_motion_th: float = Field(0.1, ge=0.0, description="motion (metres) below which the threshold is not adapted")
+    max_num_iterations: int = Field(500, ge=1)
+    convergence_criterion: float = Field(1e-4, gt=0.0)
+    max_num_threads: int = Field(0, ge=0, description="0: all cores")
+
+    @model_validator(mode="after")
+    def _ranges_ordered(self) -> "OdometryConfig":
+        if self.min_range >= self.max_range:
+            raise ValueError(f"min_range ({self.min_range}) must be below max_range ({self.max_range})")
+        return self
+
+    def to_kiss_config(self) -> KISSConfig:
+        """The equivalent `kiss_icp.config.KISSConfig`."""
+        config = KISSConfig()
+        config.data.min_range = self.min_range
+        config.data.max_range = self.max_range
+        config.data.deskew = self.deskew
+        config.mapping.voxel_size = self.voxel_size
+        config.mapping.max_points_per_voxel = self.max_points_per_voxel
+        config.adaptive_threshold.initial_threshold = self.initial_threshold
+        config.adaptive_threshold.min_motion_th = self.min_motion_th
+        config.registration.max_num_iterations = self.max_num_iterations
+        config.registration.convergence_criterion = self.convergence_criterion
+        config.registration.max_num_threads = self.max_num_threads
+        return config
+
+
+@dataclass(frozen=True)
+class OdometryResult:
+    """One registered scan.
+
+    pose: (4,4) world <- sensor. points: (N,3) deskewed (when deskewing applied) and range-cropped scan
+    in the sensor frame, full resolution, what MapMOS segments and fuses. kept: (N,) int64 index of each
+    of those points in the input scan (for writing per-point labels of the full scan). map_points: (K,3)
+    world-frame points for the local map, KISS-ICP's frame downsampled at half the map voxel (the points
+    KISS-ICP adds to its own map). deskewed: whether motion compensation was applied.
+    """
+
+    pose: np.ndarray
+    points: np.ndarray
+    kept: np.ndarray
+    map_points: np.ndarray
+    deskewed: bool
+
+    @property
+    def position(self) -> np.ndarray:
+        """(3,) sensor position in the world frame, metres."""
+        return self.pose[:3, 3]
+
+    def world_points(self) -> np.ndarray:
+        """(N,3) `points` in the world frame."""
+        return transform(self.points, self.pose)
+
+
+def transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Apply a (4,4) rigid transform to (N,3) points."""
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def timestamps_usable(timestamps: np.ndarray | None, n_points: int) -> bool:
+    """Whether per-point timestamps can drive deskewing: one finite value a point, with some spread."""
+    if timestamps is None or np.size(timestamps) == 0:
+        return False
+    if np.size(timestamps) != n_points:
+        raise ValueError(f"got {np.size(timestamps)} timestamps for {n_points} points")
+    if not np.isfinite(timestamps).all():
+        return False
+    return bool(np.ptp(timestamps) > 0)
+
+
+class Odometry:
+    """KISS-ICP registration of a stream of scans, one `register` call a scan."""
+
+    def __init__(self, config: OdometryConfig | None = None):
+        self.config = config or OdometryConfig()
+        self.kiss = KissICP(self.config.to_kiss_config())
+        # Deskew only; range cropping happens here so that the kept indices are known.
+        self._deskewer = Preprocessor(
+            max_range=np.inf, min_range=-1.0, deskew=True, max_num_threads=self.config.max_num_threads
+        )
+        self._poses: list[np.ndarray] = []
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(K,4,4) world <- sensor pose of every scan registered so far."""
+        return np.array(self._poses).reshape(-1, 4, 4)
+
+    def register(self, points: np.ndarray, timestamps: np.ndarray | None = None) -> OdometryResult:
+        """Register one scan: (N,3) sensor-frame metres, optional (N,) per-point times in any unit."""
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"scan points must have shape (N, 3), got {points.shape}")
+        if not np.isfinite(points).all():
+            raise ValueError("scan points contain NaN or infinity")
+        kiss = self.kiss
+        deskew = self.config.deskew and timestamps_usable(timestamps, points.shape[0])
+        if deskew:
+            frame = self._deskewer.preprocess(points, np.asarray(timestamps, np.float64), kiss.last_delta)
+        else:
+            frame = points
+        squared_range = np.einsum("ij,ij->i", frame, frame)
+        kept = np.flatnonzero((squared_range > self.config.min_range**2) & (squared_range < self.config.max_range**2))
+        if kept.shape[0] == 0:
+            raise ValueError(
+                f"no point of the scan lies between {self.config.min_range} and {self.config.max_range} m"
+            )
+        frame = np.ascontiguousarray(frame[kept])
+
+        # KissICP.register_frame's steps, keeping the downsampled frame it adds to its map.
+        source, frame_downsample = kiss.voxelize(frame)
+        sigma = kiss.adaptive_threshold.get_threshold()
+        initial_guess = kiss.last_pose @ kiss.last_delta
+        new_pose = kiss.registration.align_points_to_map(
+            points=source,
+            voxel_map=kiss.local_map,
+            initial_guess=initial_guess,
+            max_correspondance_distance=3 * sigma,
+            kernel=sigma,
+        )
+        kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
+        kiss.local_map.update(frame_downsample, new_pose)
+        kiss.last_delta = np.linalg.inv(kiss.last_pose) @ new_pose
+        kiss.last_pose = new_pose
+
+        self._poses.append(new_pose)
+        return OdometryResult(
+            pose=new_pose.copy(),
+            points=frame,
+            kept=kept,
+            map_points=transform(frame_downsample, new_pose),
+            deskewed=deskew,
+        )

@@ -1,0 +1,83 @@
+"""Odometry on real KITTI scans: same poses as KISS-ICP's own loop, sensible motion, no NaN from timestamps."""
+
+import numpy as np
+import pytest
+from kiss_icp.kiss_icp import KissICP
+from scipy.spatial import cKDTree
+
+from mapping.odometry import Odometry, OdometryConfig
+
+N_SCANS = 8
+
+
+@pytest.fixture(scope="module")
+def kitti_scans(shared_data):
+    paths = sorted((shared_data / "kitti_city_22" / "velodyne").glob("*.bin"))[:N_SCANS]
+    return [np.fromfile(p, np.float32).reshape(-1, 4)[:, :3].astype(np.float64) for p in paths]
+
+
+def test_poses_match_kiss_icp_and_motion_is_sensible(kitti_scans):
+    config = OdometryConfig()
+    odometry, kiss = Odometry(config), KissICP(config.to_kiss_config())
+    for scan in kitti_scans:
+        result = odometry.register(scan)
+        frame, _ = kiss.register_frame(scan, np.array([]))
+        np.testing.assert_allclose(result.pose, kiss.last_pose, atol=1e-6)
+        np.testing.assert_allclose(result.points, frame)
+        ranges = np.linalg.norm(scan[result.kept], axis=1)
+        assert ranges.min() > 3.0 and ranges.max() < 100.0
+        assert result.map_points.shape[0] < result.points.shape[0] and not result.deskewed
+    poses = odometry.poses
+    assert poses.shape == (N_SCANS, 4, 4)
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    # a car in city traffic at 10 Hz: moving, well under 3 m a scan, mostly straight ahead, level
+    assert 0.2 < np.median(steps) < 3.0
+    assert abs(poses[-1, 0, 3]) > 3 * abs(poses[-1, 1, 3]) and abs(poses[-1, 2, 3]) < 1.0
+    np.testing.assert_allclose(poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1), np.tile(np.eye(3), (N_SCANS, 1, 1)), atol=1e-9)
+
+
+def test_map_points_are_registered_scan_points_at_half_voxel_spacing(kitti_scans):
+    result = Odometry().register(kitti_scans[0])
+    distance, _ = cKDTree(result.world_points()).query(result.map_points)
+    assert result.map_points.shape[0] > 1000 and distance.max() < 1e-9
+    voxels = np.floor(result.map_points / 0.25)
+    assert np.unique(voxels, axis=0).shape[0] == voxels.shape[0]
+
+
+def unusable_timestamps(kind: str, n: int) -> np.ndarray | None:
+    return {"none": None, "empty": np.array([]), "constant": np.full(n, 0.05), "nan": np.full(n, np.nan)}[kind]
+
+
+@pytest.mark.parametrize("kind", ["none", "empty", "constant", "nan"])
+def test_unusable_timestamps_are_not_deskewed_and_give_no_nan(kitti_scans, kind):
+    plain = Odometry(OdometryConfig(deskew=False))
+    guarded = Odometry(OdometryConfig(deskew=True))
+    for scan in kitti_scans[:3]:
+        expected = plain.register(scan)
+        result = guarded.register(scan, unusable_timestamps(kind, scan.shape[0]))
+        assert not result.deskewed
+        assert np.isfinite(result.points).all() and np.isfinite(result.pose).all()
+        np.testing.assert_allclose(result.pose, expected.pose, atol=1e-9)
+
+
+def test_deskewing_with_real_spread_moves_points(kitti_scans):
+    odometry = Odometry(OdometryConfig(deskew=True))
+    for scan in kitti_scans[:3]:
+        azimuth = np.arctan2(scan[:, 1], scan[:, 0])
+        result = odometry.register(scan, (np.pi - azimuth) / (2 * np.pi) * 0.1)
+    assert result.deskewed and np.isfinite(result.points).all()
+    assert np.abs(result.points - scan[result.kept]).max() > 0.05
+
+
+def test_bad_input_is_rejected_clearly():
+    odometry = Odometry()
+    with pytest.raises(ValueError, match="shape"):
+        odometry.register(np.zeros((10, 4)))
+    with pytest.raises(ValueError, match="NaN"):
+        odometry.register(np.full((10, 3), np.nan))
+    with pytest.raises(ValueError, match="no point"):
+        odometry.register(np.full((10, 3), 0.5))
+    with pytest.raises(ValueError, match="timestamps"):
+        Odometry(OdometryConfig(deskew=True)).register(np.full((10, 3), 5.0), np.zeros(3))
+    with pytest.raises(ValueError, match="min_range"):
+        OdometryConfig(min_range=50.0, max_range=10.0)
