@@ -8,6 +8,7 @@ their spread, so constant timestamps give NaN motion (and an abort inside Sophus
 scans without timestamps, are registered without deskewing.
 """
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,8 @@ from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
 from kiss_icp.preprocess import Preprocessor
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from mapping.poses import write_kitti_poses, write_tum_poses
 
 
 class OdometryConfig(BaseModel):
@@ -121,6 +124,15 @@ class Odometry:
     def poses(self) -> np.ndarray:
         """(K,4,4) world <- sensor pose of every scan registered so far."""
         return np.array(self._poses).reshape(-1, 4, 4)
+
+    def write_kitti_poses(self, path: str | os.PathLike) -> None:
+        """Write the poses so far as a KITTI pose file (sensor frame, no camera calibration applied)."""
+        write_kitti_poses(path, self.poses)
+
+    def write_tum_poses(self, path: str | os.PathLike, timestamps: np.ndarray | None = None) -> None:
+        """Write the poses so far as a TUM trajectory; (K,) timestamps in seconds, default the scan index."""
+        poses = self.poses
+        write_tum_poses(path, poses, np.arange(len(poses), dtype=np.float64) if timestamps is None else timestamps)
 
     def register(self, points: np.ndarray, timestamps: np.ndarray | None = None) -> OdometryResult:
         """Register one scan: (N,3) sensor-frame metres, optional (N,) per-point times in any unit."""

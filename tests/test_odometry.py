@@ -6,6 +6,7 @@ from kiss_icp.kiss_icp import KissICP
 from scipy.spatial import cKDTree
 
 from mapping.odometry import Odometry, OdometryConfig
+from mapping.poses import read_kitti_poses, read_tum_poses
 
 N_SCANS = 8
 
@@ -34,6 +35,18 @@ def test_poses_match_kiss_icp_and_motion_is_sensible(kitti_scans):
     assert 0.2 < np.median(steps) < 3.0
     assert abs(poses[-1, 0, 3]) > 3 * abs(poses[-1, 1, 3]) and abs(poses[-1, 2, 3]) < 1.0
     np.testing.assert_allclose(poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1), np.tile(np.eye(3), (N_SCANS, 1, 1)), atol=1e-9)
+
+
+def test_poses_export_as_kitti_and_tum(kitti_scans, tmp_path):
+    odometry = Odometry()
+    for scan in kitti_scans[:3]:
+        odometry.register(scan)
+    odometry.write_kitti_poses(tmp_path / "poses_kitti.txt")
+    odometry.write_tum_poses(tmp_path / "poses_tum.txt", timestamps=[0.0, 0.1, 0.2])
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "poses_kitti.txt"), odometry.poses, atol=1e-8)
+    times, poses = read_tum_poses(tmp_path / "poses_tum.txt")
+    np.testing.assert_allclose(times, [0.0, 0.1, 0.2])
+    np.testing.assert_allclose(poses, odometry.poses, atol=1e-7)
 
 
 def test_map_points_are_registered_scan_points_at_half_voxel_spacing(kitti_scans):
