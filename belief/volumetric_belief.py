@@ -80,7 +80,7 @@ class VolumetricBelief:
         self.max_range = float(max_range)
         self._hash = VoxelHash(
             voxel_size,
-            {"log_odds": ((), np.float64), "logit_sum": ((), np.float64), "hit_count": ((), np.int64)},
+            {"log_odds": ((), np.float64), "logit_sum": ((), np.float64), "hit_count": ((), np.int32)},
         )
 
     @property
@@ -118,7 +118,7 @@ class VolumetricBelief:
         center = np.asarray(center, dtype=np.float64).reshape(-1)
         if center.shape != (3,) or not np.isfinite(center).all():
             raise ValueError(f"center must be 3 finite numbers, got {center.tolist()}")
-        far = _rows_farther_than(self._hash.row_keys, self.voxel_size, center, self.max_range)
+        far = _rows_farther_than(self._hash.row_keys[: self._hash.row_span], self.voxel_size, center, self.max_range)
         self._hash.remove(far)
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray]:

@@ -82,10 +82,10 @@ def _find_rows(slot_keys, slot_rows, shift, keys):
 
 
 @numba.njit(cache=True)
-def _find_or_insert_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_free, keys):
+def _find_or_insert_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_free, row_span, keys):
     """Row of every key, inserting absent keys with rows popped from the free stack.
 
-    Returns (rows, n_free, n_new_slots): the caller guarantees enough free rows and empty slots.
+    Returns (rows, n_free, row_span, n_new_slots): the caller guarantees enough free rows and empty slots.
     """
     mask = slot_keys.shape[0] - 1
     rows = np.empty(keys.shape[0], np.int64)
@@ -105,6 +105,8 @@ def _find_or_insert_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_fre
                     new_slots += 1
                 n_free -= 1
                 row = free_rows[n_free]
+                if row >= row_span:
+                    row_span = row + 1
                 slot_keys[reuse] = key
                 slot_rows[reuse] = row
                 row_keys[row] = key
@@ -113,7 +115,7 @@ def _find_or_insert_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_fre
             if k == TOMBSTONE and reuse < 0:
                 reuse = s
             s = (s + 1) & mask
-    return rows, n_free, new_slots
+    return rows, n_free, row_span, new_slots
 
 
 @numba.njit(cache=True)
@@ -152,11 +154,17 @@ def _pow2_at_least(n: int, minimum: int) -> int:
     return max(minimum, 1 << max(0, int(n - 1).bit_length()))
 
 
+def _row_capacity_for(n_rows: int) -> int:
+    return max(_MIN_ROWS, -(-n_rows // _MIN_ROWS) * _MIN_ROWS)
+
+
 class VoxelHash:
     """Voxel keys mapped to rows of owner-declared per-voxel columns.
 
     `columns` maps a name to `(shape_per_voxel, dtype)`; `self.columns[name]` is then an array of shape
-    `(row_capacity, *shape_per_voxel)`. Rows of live voxels are `self.live_rows()`.
+    `(row_capacity, *shape_per_voxel)`. Rows of live voxels are `self.live_rows()`; every live row is
+    below `self.row_span` (never-used rows are handed out lowest first), so per-row kernels scan only
+    that prefix.
     """
 
     def __init__(self, voxel_size: float, columns: Mapping[str, tuple[tuple[int, ...], type]]):
@@ -166,7 +174,8 @@ class VoxelHash:
         self._column_specs = dict(columns)
         self.columns = {name: np.zeros((_MIN_ROWS, *shape), dtype) for name, (shape, dtype) in columns.items()}
         self.row_keys = np.full(_MIN_ROWS, EMPTY, np.int64)
-        self._set_free_rows(np.empty(0, np.int64), first_unused=0)
+        self.row_span = 0
+        self._set_free_rows(np.empty(0, np.int32), first_unused=0)
         self._rebuild_slots(1 << _MIN_SLOT_BITS)
 
     def __len__(self) -> int:
@@ -196,15 +205,15 @@ class VoxelHash:
     def find_or_insert(self, keys: np.ndarray) -> np.ndarray:
         """(N,) keys -> (N,) rows, creating zeroed rows for new voxels."""
         self._reserve(keys.shape[0])
-        rows, self.n_free, new_slots = _find_or_insert_rows(
-            self.slot_keys, self.slot_rows, self._shift, self.row_keys, self.free_rows, self.n_free, keys
+        rows, self.n_free, self.row_span, new_slots = _find_or_insert_rows(
+            self.slot_keys, self.slot_rows, self._shift, self.row_keys, self.free_rows, self.n_free, self.row_span, keys
         )
         self._used_slots += new_slots
         return rows
 
     def live_rows(self) -> np.ndarray:
         """(V,) rows of the voxels present, in row order."""
-        return np.flatnonzero(self.row_keys >= 0)
+        return np.flatnonzero(self.row_keys[: self.row_span] >= 0)
 
     def voxel_centers(self, rows: np.ndarray) -> np.ndarray:
         """(R,) rows -> (R,3) voxel centres in metres."""
@@ -230,7 +239,7 @@ class VoxelHash:
     def _reserve(self, n_new: int) -> None:
         """Make room for up to `n_new` new voxels: enough free rows and empty slots under the load limit."""
         if self.n_free < n_new:
-            self._resize_rows(_pow2_at_least(len(self) + n_new, _MIN_ROWS))
+            self._resize_rows(_row_capacity_for(max(len(self) + n_new, 3 * self.row_keys.shape[0] // 2)))
         if self._used_slots + n_new > MAX_LOAD * self.slot_keys.shape[0]:
             self._rebuild_slots(self._slot_count_for(len(self) + n_new))
 
@@ -247,7 +256,7 @@ class VoxelHash:
     def _compact_rows(self) -> None:
         """Move the live rows to the front and shrink the columns to fit them (rare; after big prunes)."""
         live = self.live_rows()
-        capacity = _pow2_at_least(2 * live.shape[0], _MIN_ROWS)
+        capacity = _row_capacity_for(2 * live.shape[0])
         for name, column in self.columns.items():
             shrunk = np.zeros((capacity, *column.shape[1:]), column.dtype)
             shrunk[: live.shape[0]] = column[live]
@@ -255,20 +264,21 @@ class VoxelHash:
         live_keys = self.row_keys[live]
         self.row_keys = np.full(capacity, EMPTY, np.int64)
         self.row_keys[: live.shape[0]] = live_keys
-        self._set_free_rows(np.empty(0, np.int64), first_unused=live.shape[0])
+        self.row_span = live.shape[0]
+        self._set_free_rows(np.empty(0, np.int32), first_unused=live.shape[0])
         self._rebuild_slots(self._slot_count_for(live.shape[0]))
 
     def _set_free_rows(self, free: np.ndarray, first_unused: int) -> None:
-        """Free stack = `free` plus every row from `first_unused` on, popped lowest row first."""
+        """Free stack = every row from `first_unused` on (popped lowest first) under the reusable `free`."""
         capacity = self.row_keys.shape[0]
-        unused = np.arange(capacity - 1, first_unused - 1, -1, dtype=np.int64)
+        unused = np.arange(capacity - 1, first_unused - 1, -1, dtype=np.int32)
         self.n_free = free.shape[0] + unused.shape[0]
-        self.free_rows = np.empty(capacity, np.int64)
-        self.free_rows[: self.n_free] = np.concatenate([free, unused])
+        self.free_rows = np.empty(capacity, np.int32)
+        self.free_rows[: self.n_free] = np.concatenate([unused, free])
 
     def _rebuild_slots(self, n_slots: int) -> None:
         self.slot_keys = np.full(n_slots, EMPTY, np.int64)
-        self.slot_rows = np.empty(n_slots, np.int64)
+        self.slot_rows = np.empty(n_slots, np.int32)
         self._shift = np.uint64(64 - (n_slots.bit_length() - 1))
         _fill_slots(self.slot_keys, self.slot_rows, self._shift, self.row_keys)
         self._used_slots = len(self)

@@ -114,8 +114,9 @@ class LocalMap:
         center = np.asarray(center, dtype=np.float64).reshape(-1)
         if center.shape != (3,) or not np.isfinite(center).all():
             raise ValueError(f"center must be 3 finite numbers, got {center.tolist()}")
-        columns = self._hash.columns
-        self._hash.remove(_rows_with_first_point_farther_than(columns["count"], columns["points"], center, self.max_range))
+        span, columns = self._hash.row_span, self._hash.columns
+        far = _rows_with_first_point_farther_than(columns["count"][:span], columns["points"][:span], center, self.max_range)
+        self._hash.remove(far)
 
     def points_and_timestamps(self) -> tuple[np.ndarray, np.ndarray]:
         """All map points (M,3) metres and the scan index of each (M,), in one pass."""

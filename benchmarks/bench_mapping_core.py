@@ -1,0 +1,168 @@
+"""Speed of the per-scan mapping core on real KITTI scans: odometry, local map, volumetric belief.
+
+For every scan of ../shared/data/kitti_city_22 (HDL-64E, about 120k points):
+- odometry: `mapping.odometry.Odometry.register` against KISS-ICP's own loop (`KissICP.register_frame`,
+  what `kiss_icp_pipeline` runs per scan) on the same scans in the same run, alternating passes;
+- local map: `LocalMap.add` of the downsampled registered frame + `LocalMap.prune`, and reading the map
+  back (`points_and_timestamps`, what the network needs every scan);
+- belief: `VolumetricBelief.update` with all scan points plus a share of the map points (MapMOS fuses
+  only the map points predicted moving; `--map-share` of them, default 10 %), then `query` of all scan
+  points, then `prune`; once on an empty belief and once on one prefilled with `--prefill` voxels (a
+  long drive's belief at 150 m holds far more voxels than 22 scans leave, and a big table is slower).
+Prints a JSON object (medians over scans, Hz = 1 / median seconds) and a table.
+
+    flock /tmp/mosmap-heavy.lock python benchmarks/bench_mapping_core.py
+"""
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from kiss_icp.kiss_icp import KissICP
+
+from belief import VolumetricBelief
+from mapping.local_map import LocalMap
+from mapping.odometry import Odometry, OdometryConfig
+
+DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_city_22"
+
+
+def load_scans(folder: Path) -> list[np.ndarray]:
+    paths = sorted((folder / "velodyne").glob("*.bin"))
+    if not paths:
+        raise SystemExit(f"{folder}: no velodyne/*.bin scans found")
+    return [np.fromfile(p, np.float32).reshape(-1, 4)[:, :3].astype(np.float64) for p in paths]
+
+
+def timed(fn, *args):
+    start = time.perf_counter()
+    out = fn(*args)
+    return time.perf_counter() - start, out
+
+
+def bench_odometry(scans, config: OdometryConfig, passes: int) -> tuple[dict, list]:
+    """Per-scan seconds of our wrapper and of KISS-ICP's own loop, alternating full passes."""
+    ours, theirs, results = [], [], []
+    for _ in range(passes):
+        odometry = Odometry(config)
+        results = []
+        for scan in scans:
+            seconds, result = timed(odometry.register, scan)
+            ours.append(seconds)
+            results.append(result)
+        kiss = KissICP(config.to_kiss_config())
+        for scan in scans:
+            theirs.append(timed(kiss.register_frame, scan, np.array([]))[0])
+    return {
+        "mosmap_odometry_ms": 1e3 * np.median(ours),
+        "kiss_icp_register_frame_ms": 1e3 * np.median(theirs),
+        "mosmap_odometry_hz": 1 / np.median(ours),
+        "kiss_icp_register_frame_hz": 1 / np.median(theirs),
+        "odometry_time_ratio_ours_over_kiss": np.median(ours) / np.median(theirs),
+    }, results
+
+
+def bench_local_map(results, config: OdometryConfig) -> tuple[dict, list[tuple[np.ndarray, np.ndarray]]]:
+    local_map = LocalMap(config.voxel_size, config.max_points_per_voxel, config.max_range)
+    add_prune, read, maps = [], [], []
+    for index, result in enumerate(results):
+        seconds_read, map_state = timed(local_map.points_and_timestamps)
+        maps.append(map_state)
+        start = time.perf_counter()
+        local_map.add(result.map_points, index)
+        local_map.prune(result.position)
+        add_prune.append(time.perf_counter() - start)
+        read.append(seconds_read)
+    return {
+        "local_map_add_prune_ms": 1e3 * np.median(add_prune),
+        "local_map_add_prune_hz": 1 / np.median(add_prune),
+        "local_map_read_ms": 1e3 * np.median(read),
+        "local_map_points_after_all_scans": len(local_map),
+        "local_map_voxels_after_all_scans": local_map.n_voxels,
+        "map_points_added_per_scan_median": int(np.median([r.map_points.shape[0] for r in results])),
+    }, maps
+
+
+def prefilled_belief(n_voxels: int, rng: np.random.Generator) -> VolumetricBelief:
+    """A belief already holding `n_voxels` voxels within 140 m, 20-40 m above the street (stand-in for a
+    long drive's history; they never coincide with the scans' voxels)."""
+    belief = VolumetricBelief(voxel_size=0.25, max_range=150.0)
+    radius, angle = 140.0 * np.sqrt(rng.random(n_voxels)), rng.uniform(0, 2 * np.pi, n_voxels)
+    points = np.stack([radius * np.cos(angle), radius * np.sin(angle), rng.uniform(20.0, 40.0, n_voxels)], 1)
+    belief.update(points, rng.normal(size=n_voxels))
+    return belief
+
+
+def bench_belief(results, maps, map_share: float, rng: np.random.Generator, prefill: int = 0) -> dict:
+    belief = prefilled_belief(prefill, rng)
+    update_query, prune, fused = [], [], []
+    for result, (map_points, _) in zip(results, maps):
+        scan_world = result.world_points()
+        moving_map = map_points[rng.random(map_points.shape[0]) < map_share]
+        points = np.concatenate([scan_world, moving_map])
+        logits = rng.normal(-2.0, 3.0, points.shape[0])
+        start = time.perf_counter()
+        belief.update(points, logits)
+        belief.query(scan_world)
+        update_query.append(time.perf_counter() - start)
+        prune.append(timed(belief.prune, result.position)[0])
+        fused.append(points.shape[0])
+    total = np.median(np.add(update_query, prune))
+    return {
+        "belief_points_fused_per_scan_median": int(np.median(fused)),
+        "belief_update_query_ms": 1e3 * np.median(update_query),
+        "belief_update_query_hz": 1 / np.median(update_query),
+        "belief_prune_ms": 1e3 * np.median(prune),
+        "belief_update_query_prune_hz": 1 / total,
+        "belief_voxels_after_all_scans": len(belief),
+        "belief_megabytes_after_all_scans": belief.nbytes / 2**20,
+    }
+
+
+def warm_up_jit(scan: np.ndarray) -> None:
+    """Load (or compile, the first time) the numba kernels so the first scan is not timed with them."""
+    belief, local_map = VolumetricBelief(), LocalMap()
+    belief.update(scan[:100], np.zeros(100))
+    belief.query(scan[:100])
+    belief.prune(np.zeros(3))
+    local_map.add(scan[:100], 0)
+    local_map.points_and_timestamps()
+    local_map.prune(np.zeros(3))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder with velodyne/*.bin")
+    parser.add_argument("--passes", type=int, default=2, help="odometry passes over the scans (alternating)")
+    parser.add_argument("--map-share", type=float, default=0.10, help="share of map points fused (predicted moving)")
+    parser.add_argument(
+        "--prefill", type=int, default=2_000_000, help="also time a belief prefilled with this many voxels (0: skip)"
+    )
+    parser.add_argument("--json-out", type=Path, help="also write the JSON here")
+    args = parser.parse_args()
+
+    scans = load_scans(args.data)
+    config = OdometryConfig()
+    warm_up_jit(scans[0])
+    report = {"data": str(args.data), "scans": len(scans), "points_per_scan_median": int(np.median([len(s) for s in scans]))}
+    odometry_report, results = bench_odometry(scans, config, args.passes)
+    local_map_report, maps = bench_local_map(results, config)
+    report |= odometry_report | local_map_report
+    report |= bench_belief(results, maps, args.map_share, np.random.default_rng(0))
+    if args.prefill:
+        prefilled = bench_belief(results, maps, args.map_share, np.random.default_rng(0), args.prefill)
+        report |= {f"prefilled_{k}": v for k, v in prefilled.items() if k != "belief_points_fused_per_scan_median"}
+    report = {k: (round(float(v), 3) if isinstance(v, (float, np.floating)) else v) for k, v in report.items()}
+
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.json_out:
+        args.json_out.write_text(text + "\n")
+    width = max(map(len, report))
+    print("\n" + "\n".join(f"{k:<{width}}  {v}" for k, v in report.items()))
+
+
+if __name__ == "__main__":
+    main()
