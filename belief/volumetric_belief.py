@@ -46,23 +46,20 @@ def _gather_or_zero(values, rows):
 
 
 @numba.njit(cache=True)
-def _rows_farther_than(row_keys, voxel_size, center, max_range):
-    """Live rows whose voxel centre is farther than max_range from center (strictly)."""
-    far = np.empty(row_keys.shape[0], np.int64)
-    n_far = 0
+def _far_mask(row_keys, voxel_size, center, max_range):
+    """(R,) bool: the row is live and its voxel centre is farther than max_range from center (strictly).
+
+    Branch-free so that the compiler vectorises it: this pass over every voxel is most of `prune`.
+    """
+    far = np.empty(row_keys.shape[0], np.bool_)
     limit = max_range * max_range
     for row in range(row_keys.shape[0]):
         key = row_keys[row]
-        if key < 0:
-            continue
-        d2 = 0.0
-        for axis in range(3):
-            delta = (key_index(key, axis) + 0.5) * voxel_size - center[axis]
-            d2 += delta * delta
-        if d2 > limit:
-            far[n_far] = row
-            n_far += 1
-    return far[:n_far]
+        dx = (key_index(key, 0) + 0.5) * voxel_size - center[0]
+        dy = (key_index(key, 1) + 0.5) * voxel_size - center[1]
+        dz = (key_index(key, 2) + 0.5) * voxel_size - center[2]
+        far[row] = (key >= 0) & (dx * dx + dy * dy + dz * dz > limit)
+    return far
 
 
 class VolumetricBelief:
@@ -118,8 +115,8 @@ class VolumetricBelief:
         center = np.asarray(center, dtype=np.float64).reshape(-1)
         if center.shape != (3,) or not np.isfinite(center).all():
             raise ValueError(f"center must be 3 finite numbers, got {center.tolist()}")
-        far = _rows_farther_than(self._hash.row_keys[: self._hash.row_span], self.voxel_size, center, self.max_range)
-        self._hash.remove(far)
+        far = _far_mask(self._hash.row_keys[: self._hash.row_span], self.voxel_size, center, self.max_range)
+        self._hash.remove(np.flatnonzero(far))
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray]:
         """Every voxel: centres (V,3) metres and log-odds (V,)."""

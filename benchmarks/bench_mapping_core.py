@@ -97,8 +97,9 @@ def prefilled_belief(n_voxels: int, rng: np.random.Generator) -> VolumetricBelie
 
 def bench_belief(results, maps, map_share: float, rng: np.random.Generator, prefill: int = 0) -> dict:
     belief = prefilled_belief(prefill, rng)
-    update_query, prune, fused = [], [], []
+    update_query, prune, fused, growth = [], [], [], []
     for result, (map_points, _) in zip(results, maps):
+        before = len(belief)
         scan_world = result.world_points()
         moving_map = map_points[rng.random(map_points.shape[0]) < map_share]
         points = np.concatenate([scan_world, moving_map])
@@ -109,6 +110,7 @@ def bench_belief(results, maps, map_share: float, rng: np.random.Generator, pref
         update_query.append(time.perf_counter() - start)
         prune.append(timed(belief.prune, result.position)[0])
         fused.append(points.shape[0])
+        growth.append(len(belief) - before)
     total = np.median(np.add(update_query, prune))
     return {
         "belief_points_fused_per_scan_median": int(np.median(fused)),
@@ -117,6 +119,7 @@ def bench_belief(results, maps, map_share: float, rng: np.random.Generator, pref
         "belief_prune_ms": 1e3 * np.median(prune),
         "belief_update_query_prune_hz": 1 / total,
         "belief_voxels_after_all_scans": len(belief),
+        "belief_new_voxels_per_scan_median": int(np.median(growth[1:])),
         "belief_megabytes_after_all_scans": belief.nbytes / 2**20,
     }
 
@@ -153,7 +156,7 @@ def main() -> None:
     report |= bench_belief(results, maps, args.map_share, np.random.default_rng(0))
     if args.prefill:
         prefilled = bench_belief(results, maps, args.map_share, np.random.default_rng(0), args.prefill)
-        report |= {f"prefilled_{k}": v for k, v in prefilled.items() if k != "belief_points_fused_per_scan_median"}
+        report |= {f"prefilled_{k}": v for k, v in prefilled.items() if "voxels" in k or "ms" in k or "hz" in k}
     report = {k: (round(float(v), 3) if isinstance(v, (float, np.floating)) else v) for k, v in report.items()}
 
     text = json.dumps(report, indent=2)

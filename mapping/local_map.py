@@ -43,21 +43,16 @@ def _gather_points(counts, slots, slot_scans, rows):
 
 
 @numba.njit(cache=True)
-def _rows_with_first_point_farther_than(counts, slots, center, max_range):
-    far = np.empty(counts.shape[0], np.int64)
-    n_far = 0
+def _first_point_far_mask(counts, slots, center, max_range):
+    """(R,) bool: the row holds points and its first point is farther than max_range from center."""
+    far = np.empty(counts.shape[0], np.bool_)
     limit = max_range * max_range
     for row in range(counts.shape[0]):
-        if counts[row] == 0:
-            continue
-        d2 = 0.0
-        for axis in range(3):
-            delta = slots[row, 0, axis] - center[axis]
-            d2 += delta * delta
-        if d2 > limit:
-            far[n_far] = row
-            n_far += 1
-    return far[:n_far]
+        dx = slots[row, 0, 0] - center[0]
+        dy = slots[row, 0, 1] - center[1]
+        dz = slots[row, 0, 2] - center[2]
+        far[row] = (counts[row] > 0) & (dx * dx + dy * dy + dz * dz > limit)
+    return far
 
 
 class LocalMap:
@@ -115,8 +110,8 @@ class LocalMap:
         if center.shape != (3,) or not np.isfinite(center).all():
             raise ValueError(f"center must be 3 finite numbers, got {center.tolist()}")
         span, columns = self._hash.row_span, self._hash.columns
-        far = _rows_with_first_point_farther_than(columns["count"][:span], columns["points"][:span], center, self.max_range)
-        self._hash.remove(far)
+        far = _first_point_far_mask(columns["count"][:span], columns["points"][:span], center, self.max_range)
+        self._hash.remove(np.flatnonzero(far))
 
     def points_and_timestamps(self) -> tuple[np.ndarray, np.ndarray]:
         """All map points (M,3) metres and the scan index of each (M,), in one pass."""
