@@ -13,7 +13,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from belief.voxel_hash import VoxelHash, key_index
+from belief.voxel_hash import VoxelHash, VoxelHashBacked, as_center, key_index
 
 _FORMAT = "mosmap-volumetric-belief-v1"
 
@@ -62,7 +62,7 @@ def _far_mask(row_keys, voxel_size, center, max_range):
     return far
 
 
-class VolumetricBelief:
+class VolumetricBelief(VoxelHashBacked):
     """Voxel hash of log-odds that points are moving, fused with a binary Bayes filter.
 
     >>> belief = VolumetricBelief(voxel_size=0.25, max_range=150.0)
@@ -79,15 +79,6 @@ class VolumetricBelief:
             voxel_size,
             {"log_odds": ((), np.float64), "logit_sum": ((), np.float64), "hit_count": ((), np.int32)},
         )
-
-    @property
-    def voxel_size(self) -> float:
-        return self._hash.voxel_size
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes of memory held by the belief."""
-        return self._hash.nbytes
 
     def __len__(self) -> int:
         return len(self._hash)
@@ -112,9 +103,7 @@ class VolumetricBelief:
 
     def prune(self, center: np.ndarray) -> None:
         """Drop every voxel whose centre is farther than max_range from `center` (3,) metres."""
-        center = np.asarray(center, dtype=np.float64).reshape(-1)
-        if center.shape != (3,) or not np.isfinite(center).all():
-            raise ValueError(f"center must be 3 finite numbers, got {center.tolist()}")
+        center = as_center(center)
         far = _far_mask(self._hash.row_keys[: self._hash.row_span], self.voxel_size, center, self.max_range)
         self._hash.remove(np.flatnonzero(far))
 

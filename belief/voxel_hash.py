@@ -150,6 +150,14 @@ def _fill_slots(slot_keys, slot_rows, shift, row_keys):
         slot_rows[s] = row
 
 
+def as_center(center) -> np.ndarray:
+    """A pruning centre as a (3,) float64 array; a clear error for anything else."""
+    array = np.asarray(center, dtype=np.float64).reshape(-1)
+    if array.shape != (3,) or not np.isfinite(array).all():
+        raise ValueError(f"center must be 3 finite numbers, got {array.tolist()}")
+    return array
+
+
 def _pow2_at_least(n: int, minimum: int) -> int:
     return max(minimum, 1 << max(0, int(n - 1).bit_length()))
 
@@ -282,3 +290,19 @@ class VoxelHash:
         self._shift = np.uint64(64 - (n_slots.bit_length() - 1))
         _fill_slots(self.slot_keys, self.slot_rows, self._shift, self.row_keys)
         self._used_slots = len(self)
+
+
+class VoxelHashBacked:
+    """Base of the structures kept in a `VoxelHash` at `self._hash` (the belief, the local map)."""
+
+    _hash: VoxelHash
+
+    @property
+    def voxel_size(self) -> float:
+        """Voxel edge, metres."""
+        return self._hash.voxel_size
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of memory held (what pruning bounds)."""
+        return self._hash.nbytes

@@ -10,7 +10,7 @@ MapMOS measure.
 import numba
 import numpy as np
 
-from belief.voxel_hash import VoxelHash
+from belief.voxel_hash import VoxelHash, VoxelHashBacked, as_center
 
 
 @numba.njit(cache=True)
@@ -55,7 +55,7 @@ def _first_point_far_mask(counts, slots, center, max_range):
     return far
 
 
-class LocalMap:
+class LocalMap(VoxelHashBacked):
     """Timestamped points of past scans on a voxel hash, bounded per voxel and by range.
 
     >>> local_map = LocalMap(voxel_size=0.5, max_points_per_voxel=20, max_range=100.0)
@@ -80,15 +80,6 @@ class LocalMap:
             },
         )
 
-    @property
-    def voxel_size(self) -> float:
-        return self._hash.voxel_size
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes of memory held by the map."""
-        return self._hash.nbytes
-
     def __len__(self) -> int:
         """Number of points in the map."""
         return int(self._hash.columns["count"].sum())
@@ -106,9 +97,7 @@ class LocalMap:
 
     def prune(self, center: np.ndarray) -> None:
         """Drop every voxel whose first point is farther than max_range from `center` (3,) metres."""
-        center = np.asarray(center, dtype=np.float64).reshape(-1)
-        if center.shape != (3,) or not np.isfinite(center).all():
-            raise ValueError(f"center must be 3 finite numbers, got {center.tolist()}")
+        center = as_center(center)
         span, columns = self._hash.row_span, self._hash.columns
         far = _first_point_far_mask(columns["count"][:span], columns["points"][:span], center, self.max_range)
         self._hash.remove(np.flatnonzero(far))

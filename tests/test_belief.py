@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from belief import VolumetricBelief
+from tests.ring_sensor import assert_plateau, ring_drive
 
 
 class DictBelief:
@@ -104,19 +105,14 @@ def test_memory_is_bounded_by_range_on_a_long_drive():
     """1000 scans of a small ring sensor driving straight: voxel count and bytes plateau."""
     rng = np.random.default_rng(3)
     belief = VolumetricBelief(voxel_size=0.25, max_range=15.0)
-    angles = np.linspace(0, 2 * np.pi, 720, endpoint=False)
     counts, sizes = {}, {}
-    for scan in range(1, 1001):
-        center = np.array([0.5 * scan, 0.0, 1.5])
-        ranges = rng.uniform(3.0, 14.0, angles.shape[0])
-        ring = np.stack([ranges * np.cos(angles), ranges * np.sin(angles), rng.uniform(-1.5, 1.0, angles.shape[0])], 1)
-        belief.update(center + ring, rng.normal(size=angles.shape[0]))
+    for scan, center, points in ring_drive(1000, 720, (3.0, 14.0), (0.0, 2.5), step=0.5, seed=3):
+        belief.update(points, rng.normal(size=points.shape[0]))
         belief.prune(center)
         counts[scan], sizes[scan] = len(belief), belief.nbytes
-    assert abs(counts[1000] - counts[300]) < 0.1 * counts[300]
-    assert sizes[1000] <= 2 * sizes[300]
+    assert_plateau(counts, sizes)
     centers, _ = belief.voxels()
-    assert np.linalg.norm(centers - [500.0, 0.0, 1.5], axis=1).max() <= 15.0
+    assert np.linalg.norm(centers - center, axis=1).max() <= 15.0
 
 
 def test_save_load_round_trip(tmp_path):

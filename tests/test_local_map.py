@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mapping.local_map import LocalMap
+from tests.ring_sensor import assert_plateau, ring_drive
 
 
 class DictLocalMap:
@@ -71,19 +72,13 @@ def test_prune_measures_first_point_not_voxel_centre():
 
 def test_memory_is_bounded_by_range_on_a_long_drive():
     """1000 scans of a small ring sensor driving straight: voxel count and bytes plateau."""
-    rng = np.random.default_rng(1)
     local_map = LocalMap(voxel_size=0.5, max_points_per_voxel=20, max_range=20.0)
-    angles = np.linspace(0, 2 * np.pi, 512, endpoint=False)
     counts, sizes = {}, {}
-    for scan in range(1, 1001):
-        center = np.array([0.5 * scan, 0.0, 0.0])
-        ranges = rng.uniform(2.0, 19.0, angles.shape[0])
-        ring = np.stack([ranges * np.cos(angles), ranges * np.sin(angles), rng.uniform(-1.5, 1.5, angles.shape[0])], 1)
-        local_map.add(center + ring, scan)
+    for scan, center, points in ring_drive(1000, 512, (2.0, 19.0), (-1.5, 1.5), step=0.5, seed=1):
+        local_map.add(points, scan)
         local_map.prune(center)
         counts[scan], sizes[scan] = local_map.n_voxels, local_map.nbytes
-    assert abs(counts[1000] - counts[300]) < 0.1 * counts[300]
-    assert sizes[1000] <= 2 * sizes[300]
+    assert_plateau(counts, sizes)
     # a point of scan s lies at most 19 m ahead of x = 0.5 s, so it is gone once 20 m behind the sensor
     assert local_map.timestamps().min() >= 1000 - (19 + 20) / 0.5 - 1
 
