@@ -179,7 +179,6 @@ class VoxelHash:
         if not voxel_size > 0:
             raise ValueError(f"voxel_size must be positive, got {voxel_size}")
         self.voxel_size = float(voxel_size)
-        self._column_specs = dict(columns)
         self.columns = {name: np.zeros((_MIN_ROWS, *shape), dtype) for name, (shape, dtype) in columns.items()}
         self.row_keys = np.full(_MIN_ROWS, EMPTY, np.int64)
         self.row_span = 0
