@@ -1,6 +1,7 @@
 """Speed of the per-scan mapping core on real KITTI scans: odometry, local map, volumetric belief.
 
-For every scan of ../shared/data/kitti_city_22 (HDL-64E, about 120k points):
+For every scan of ../shared/data/kitti_city_22 (HDL-64E, about 120k points) and of a simulated HDL-64E drive
+(`mapping.simulation`, `--sim-scans` scans, longer than the 22 real ones, so the map reaches a typical size):
 - odometry: `mapping.odometry.Odometry.register` against KISS-ICP's own loop (`KissICP.register_frame`,
   what `kiss_icp_pipeline` runs per scan) on the same scans in the same run, alternating passes;
 - local map: `LocalMap.add` of the downsampled registered frame + `LocalMap.prune`, and reading the map
@@ -16,6 +17,7 @@ Prints a JSON object (medians over scans, Hz = 1 / median seconds) and a table.
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -43,24 +45,26 @@ def timed(fn, *args):
 
 
 def bench_odometry(scans, config: OdometryConfig, passes: int) -> tuple[dict, list]:
-    """Per-scan seconds of our wrapper and of KISS-ICP's own loop, alternating full passes."""
+    """Per-scan seconds of our wrapper and of KISS-ICP's own loop, run in lockstep on each scan (the order
+    swapped every scan) so that load from other processes hits both alike."""
     ours, theirs, results = [], [], []
     for _ in range(passes):
-        odometry = Odometry(config)
+        odometry, kiss = Odometry(config), KissICP(config.to_kiss_config())
         results = []
-        for scan in scans:
+        for index, scan in enumerate(scans):
+            if index % 2:
+                theirs.append(timed(kiss.register_frame, scan, np.array([]))[0])
             seconds, result = timed(odometry.register, scan)
             ours.append(seconds)
             results.append(result)
-        kiss = KissICP(config.to_kiss_config())
-        for scan in scans:
-            theirs.append(timed(kiss.register_frame, scan, np.array([]))[0])
+            if not index % 2:
+                theirs.append(timed(kiss.register_frame, scan, np.array([]))[0])
     return {
         "mosmap_odometry_ms": 1e3 * np.median(ours),
         "kiss_icp_register_frame_ms": 1e3 * np.median(theirs),
         "mosmap_odometry_hz": 1 / np.median(ours),
         "kiss_icp_register_frame_hz": 1 / np.median(theirs),
-        "odometry_time_ratio_ours_over_kiss": np.median(ours) / np.median(theirs),
+        "odometry_time_ratio_ours_over_kiss": np.median(np.divide(ours, theirs)),
     }, results
 
 
@@ -135,9 +139,41 @@ def warm_up_jit(scan: np.ndarray) -> None:
     local_map.prune(np.zeros(3))
 
 
+def simulated_hdl64(n_scans: int, folder: Path) -> Path:
+    """A simulated HDL-64E street drive (mapping.simulation) written under `folder`."""
+    from mapping.simulation.drive import simulate
+
+    return simulate(folder, "hdl64", scans=n_scans, seed=0)
+
+
+def bench_drive(scans: list[np.ndarray], args: argparse.Namespace) -> dict:
+    """Every figure for one drive."""
+    config = OdometryConfig()
+    report = {"scans": len(scans), "points_per_scan_median": int(np.median([len(s) for s in scans]))}
+    odometry_report, results = bench_odometry(scans, config, args.passes)
+    local_map_report, maps = bench_local_map(results, config)
+    report |= odometry_report | local_map_report
+    report |= bench_belief(results, maps, args.map_share, np.random.default_rng(0))
+    if args.prefill:
+        prefilled = bench_belief(results, maps, args.map_share, np.random.default_rng(0), args.prefill)
+        kept = ("update_query_ms", "update_query_hz", "prune_ms", "update_query_prune_hz", "voxels_after", "megabytes")
+        report |= {f"prefilled_{k}": v for k, v in prefilled.items() if any(word in k for word in kept)}
+    return {k: (round(float(v), 3) if isinstance(v, (float, np.floating)) else v) for k, v in report.items()}
+
+
+def print_table(reports: dict[str, dict]) -> None:
+    names = list(reports)
+    keys = list(dict.fromkeys(k for r in reports.values() for k in r))
+    width = max(map(len, keys))
+    print(f"\n{'':<{width}}  " + "  ".join(f"{n:>16}" for n in names))
+    for k in keys:
+        print(f"{k:<{width}}  " + "  ".join(f"{str(reports[n].get(k, '')):>16}" for n in names))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder with velodyne/*.bin")
+    parser.add_argument("--sim-scans", type=int, default=60, help="also run on a simulated HDL-64E drive of this many scans (0: skip)")
     parser.add_argument("--passes", type=int, default=2, help="odometry passes over the scans (alternating)")
     parser.add_argument("--map-share", type=float, default=0.10, help="share of map points fused (predicted moving)")
     parser.add_argument(
@@ -146,25 +182,18 @@ def main() -> None:
     parser.add_argument("--json-out", type=Path, help="also write the JSON here")
     args = parser.parse_args()
 
-    scans = load_scans(args.data)
-    config = OdometryConfig()
-    warm_up_jit(scans[0])
-    report = {"data": str(args.data), "scans": len(scans), "points_per_scan_median": int(np.median([len(s) for s in scans]))}
-    odometry_report, results = bench_odometry(scans, config, args.passes)
-    local_map_report, maps = bench_local_map(results, config)
-    report |= odometry_report | local_map_report
-    report |= bench_belief(results, maps, args.map_share, np.random.default_rng(0))
-    if args.prefill:
-        prefilled = bench_belief(results, maps, args.map_share, np.random.default_rng(0), args.prefill)
-        report |= {f"prefilled_{k}": v for k, v in prefilled.items() if "voxels" in k or "ms" in k or "hz" in k}
-    report = {k: (round(float(v), 3) if isinstance(v, (float, np.floating)) else v) for k, v in report.items()}
+    drives = {args.data.name: load_scans(args.data)}
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.sim_scans:
+            drives["sim_hdl64"] = load_scans(simulated_hdl64(args.sim_scans, Path(tmp)))
+    warm_up_jit(drives[args.data.name][0])
+    reports = {name: bench_drive(scans, args) for name, scans in drives.items()}
 
-    text = json.dumps(report, indent=2)
+    text = json.dumps(reports, indent=2)
     print(text)
     if args.json_out:
         args.json_out.write_text(text + "\n")
-    width = max(map(len, report))
-    print("\n" + "\n".join(f"{k:<{width}}  {v}" for k, v in report.items()))
+    print_table(reports)
 
 
 if __name__ == "__main__":
