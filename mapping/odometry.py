@@ -109,7 +109,12 @@ def timestamps_usable(timestamps: np.ndarray | None, n_points: int) -> bool:
 
 
 class Odometry:
-    """KISS-ICP registration of a stream of scans, one `register` call a scan."""
+    """KISS-ICP registration of a stream of scans, one `register` call a scan.
+
+    With deskewing on, KISS-ICP deskews from the third scan on (it needs a motion estimate) against a map
+    that starts from skewed scans, so the trajectory carries an offset of about half a sweep's motion and
+    the per-scan steps settle after a few scans (measured on a simulated 6.5 m/s drive: 0.3 m, 8 scans).
+    """
 
     def __init__(self, config: OdometryConfig | None = None):
         self.config = config or OdometryConfig()
@@ -145,6 +150,8 @@ class Odometry:
         deskew = self.config.deskew and timestamps_usable(timestamps, points.shape[0])
         if deskew:
             frame = self._deskewer.preprocess(points, np.asarray(timestamps, np.float64), kiss.last_delta)
+            if frame.shape != points.shape:
+                raise RuntimeError(f"KISS-ICP's deskewing returned {frame.shape[0]} of {points.shape[0]} points")
         else:
             frame = points
         squared_range = np.einsum("ij,ij->i", frame, frame)

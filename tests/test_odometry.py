@@ -94,3 +94,35 @@ def test_bad_input_is_rejected_clearly():
         Odometry(OdometryConfig(deskew=True)).register(np.full((10, 3), 5.0), np.zeros(3))
     with pytest.raises(ValueError, match="min_range"):
         OdometryConfig(min_range=50.0, max_range=10.0)
+
+
+@pytest.fixture(scope="module")
+def simulated_drive(tmp_path_factory):
+    """12 scans of a simulated HDL-64E drive with ground-truth poses and per-point timestamps."""
+    from mapping.semantic_kitti import SemanticKittiSequence
+    from mapping.simulation.drive import simulate
+
+    root = tmp_path_factory.mktemp("sim_hdl64")
+    simulate(root, "hdl64", scans=12, seed=3)
+    return SemanticKittiSequence(root)
+
+
+def relative_motion(poses: np.ndarray) -> np.ndarray:
+    return np.linalg.inv(poses[:-1]) @ poses[1:]
+
+
+@pytest.mark.parametrize("deskew", [False, True])
+def test_odometry_follows_the_simulated_ground_truth(simulated_drive, deskew):
+    odometry = Odometry(OdometryConfig(deskew=deskew))
+    for index in range(len(simulated_drive)):
+        timestamps = np.load(simulated_drive.folder / "timestamps" / f"{index:06d}.npy")
+        result = odometry.register(simulated_drive[index][:, :3].astype(np.float64), timestamps)
+        assert np.isfinite(result.points).all()
+    assert result.deskewed == deskew
+    step_error = np.linalg.norm(
+        relative_motion(odometry.poses)[:, :3, 3] - relative_motion(simulated_drive.poses)[:, :3, 3], axis=1
+    )
+    # KISS-ICP deskews from its third scan on (it needs a motion estimate), against a map built from
+    # skewed scans: the steps settle after a few scans. Without deskewing they match from the start.
+    settled = step_error[8:] if deskew else step_error
+    assert settled.max() < 0.05
