@@ -2,8 +2,9 @@
 
 A binary Bayes filter with prior 0.5 (log-odds 0), unclamped: each update adds, to every voxel hit,
 the mean logit of the points that fell in it during that update (a voxel counts once per update, however
-many points hit it). Unknown voxels read 0 (static). Voxels whose centre lies farther than `max_range`
-from the pruning centre are dropped, which bounds memory by range rather than by the length of a drive.
+many points hit it). Unknown voxels read 0 (static). Voxels whose centre lies strictly farther than
+`max_range` from the pruning centre are dropped, which bounds memory by range rather than by the length
+of a drive (MapMOS measures the voxel's minimum corner and drops at `>=`: at most a voxel diagonal apart).
 """
 
 import os

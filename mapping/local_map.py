@@ -2,9 +2,10 @@
 
 A voxel hash at the odometry voxel size holding at most `max_points_per_voxel` points a voxel, each with
 the index of the scan it came from. A full voxel takes no new points, so the oldest points survive
-(KISS-ICP's and MapMOS's rule). Pruning is by distance only, no decay in time: a voxel is dropped when
-its first (oldest) point is farther than `max_range` from the given centre, the point KISS-ICP and
-MapMOS measure.
+(MapMOS's rule; KISS-ICP 1.x also skips points within voxel/sqrt(max points) of one already there, MapMOS
+does not). Pruning is by distance only, no decay in time: a voxel is dropped when its first (oldest) point
+is strictly farther than `max_range` from the given centre, as KISS-ICP measures. MapMOS measures the
+voxel's minimum corner and drops at `>=`; the two differ by at most a voxel diagonal (0.87 m at 0.5 m).
 """
 
 import numba
