@@ -165,3 +165,13 @@ def test_pruning_almost_everything_releases_memory_and_keeps_the_rest():
     np.testing.assert_allclose(belief.query(points[near]), logits[near])
     belief.update(points[:10], logits[:10])
     np.testing.assert_allclose(belief.query(points[:10]), logits[:10] + np.where(near[:10], logits[:10], 0))
+
+
+def test_empty_inputs_and_empty_belief_round_trip(tmp_path):
+    belief = VolumetricBelief()
+    belief.update(np.empty((0, 3)), np.empty(0))
+    belief.prune([0.0, 0.0, 0.0])
+    assert len(belief) == 0 and belief.query(np.zeros((2, 3))).tolist() == [0.0, 0.0]
+    belief.save(tmp_path / "empty.npz")
+    loaded = VolumetricBelief.load(tmp_path / "empty.npz")
+    assert len(loaded) == 0 and loaded.voxels()[0].shape == (0, 3)
