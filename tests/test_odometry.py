@@ -96,15 +96,18 @@ def test_bad_input_is_rejected_clearly():
         OdometryConfig(min_range=50.0, max_range=10.0)
 
 
-@pytest.fixture(scope="module")
-def simulated_drive(tmp_path_factory):
-    """12 scans of a simulated HDL-64E drive with ground-truth poses and per-point timestamps."""
+def simulate_drive(root, sensor: str, scans: int):
+    """A simulated drive with ground-truth poses and per-point timestamps."""
     from mapping.semantic_kitti import SemanticKittiSequence
     from mapping.simulation.drive import simulate
 
-    root = tmp_path_factory.mktemp("sim_hdl64")
-    simulate(root, "hdl64", scans=12, seed=3)
+    simulate(root, sensor, scans=scans, seed=3)
     return SemanticKittiSequence(root)
+
+
+@pytest.fixture(scope="module")
+def simulated_drive(tmp_path_factory):
+    return simulate_drive(tmp_path_factory.mktemp("sim_hdl64"), "hdl64", 12)
 
 
 def relative_motion(poses: np.ndarray) -> np.ndarray:
@@ -126,3 +129,13 @@ def test_odometry_follows_the_simulated_ground_truth(simulated_drive, deskew):
     # skewed scans: the steps settle after a few scans. Without deskewing they match from the start.
     settled = step_error[8:] if deskew else step_error
     assert settled.max() < 0.05
+
+
+def test_documented_livox_settings_track_a_simulated_livox_drive(tmp_path):
+    drive = simulate_drive(tmp_path, "livox-avia", 12)
+    odometry = Odometry(OdometryConfig(voxel_size=0.25, max_range=50.0, min_range=1.0, deskew=False))
+    for index in range(len(drive)):
+        odometry.register(drive[index][:, :3].astype(np.float64))
+    step_error = np.linalg.norm(relative_motion(odometry.poses)[:, :3, 3] - relative_motion(drive.poses)[:, :3, 3], axis=1)
+    # 0.65 m steps; the Livox frames are not deskewed, so a few centimetres of error a step remain
+    assert np.median(step_error) < 0.05 and step_error.max() < 0.15
