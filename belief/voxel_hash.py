@@ -24,14 +24,16 @@ _MIN_ROWS = 1024
 
 
 @numba.njit(cache=True)
-def _pack_keys(points: np.ndarray, inv_voxel: float) -> tuple[np.ndarray, int]:
-    """(N,3) metres -> (N,) int64 keys; second value is the first bad row (non-finite or too far), or -1."""
+def _pack_keys(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, int]:
+    """(N,3) metres -> (N,) int64 keys; second value is the first bad row (non-finite or too far), or -1.
+
+    Divides (rather than multiplying by the inverse) so voxels match KISS-ICP's `floor(p / voxel_size)`."""
     n = points.shape[0]
     keys = np.empty(n, np.int64)
     for i in range(n):
         packed = np.int64(0)
         for axis in range(3):
-            v = points[i, axis] * inv_voxel
+            v = points[i, axis] / voxel_size
             if not (np.abs(v) < AXIS_OFFSET - 1):
                 return keys, i
             packed = (packed << AXIS_BITS) | (np.int64(np.floor(v)) + AXIS_OFFSET)
@@ -199,7 +201,7 @@ class VoxelHash:
         points = np.ascontiguousarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {points.shape}")
-        keys, bad = _pack_keys(points, 1.0 / self.voxel_size)
+        keys, bad = _pack_keys(points, self.voxel_size)
         if bad >= 0:
             limit = (AXIS_OFFSET - 1) * self.voxel_size
             raise ValueError(f"point {bad} = {points[bad].tolist()} is not finite or beyond +-{limit:.0f} m")

@@ -93,3 +93,15 @@ def test_empty_map_and_bad_input():
         local_map.prune(np.zeros(2))
     with pytest.raises(ValueError, match="max_points_per_voxel"):
         LocalMap(max_points_per_voxel=0)
+
+
+def test_voxels_match_kiss_icp_voxel_map_on_boundary_values():
+    """Points on exact multiples of the voxel size fall in the same voxels as in KISS-ICP's own map."""
+    from kiss_icp.mapping import VoxelHashMap
+
+    points = np.round(np.random.default_rng(2).uniform(-5, 5, (5000, 3)), 1)
+    kiss = VoxelHashMap(voxel_size=0.1, max_distance=100.0, max_points_per_voxel=1)
+    kiss.add_points(points)
+    local_map = LocalMap(voxel_size=0.1, max_points_per_voxel=1, max_range=100.0)
+    local_map.add(points, 0)
+    assert set(map(tuple, kiss.point_cloud())) == set(map(tuple, local_map.points()))

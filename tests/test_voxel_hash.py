@@ -37,3 +37,9 @@ def test_keys_round_trip_to_floor_voxel_coordinates():
     table = VoxelHash(0.25, {})
     points = np.array([[-0.01, 0.0, 0.26], [1e5, -1e5, 3.0]])
     np.testing.assert_array_equal(unpack_keys(table.keys(points)), [[-1, 0, 1], [400000, -400000, 12]])
+
+
+def test_voxel_index_is_floor_of_the_division_like_kiss_icp():
+    table = VoxelHash(0.1, {})
+    points = np.array([[0.3, 0.7, -0.3]])  # 0.3 / 0.1 = 2.9999999999999996 but 0.3 * 10 = 3.0000000000000004
+    np.testing.assert_array_equal(unpack_keys(table.keys(points)), np.floor(points / 0.1).astype(np.int64))
