@@ -1,0 +1,223 @@
+"""TSDF integration of LiDAR scans with VDBFusion's rules, and mesh export.
+
+`TSDFVolume(voxel_size, sdf_trunc, space_carving=False)` mirrors `vdbfusion.VDBVolume`:
+`integrate(points, origin)` walks a 3D-DDA along each ray over [depth - trunc, depth + trunc] (from
+the sensor when space carving), sets sdf = signed distance from the point to each voxel centre (sign
+from its projection on the ray), and updates voxels with sdf > -trunc by a running weighted mean of
+min(trunc, sdf). The default backend is our numba kernel on a hash of 8^3 voxel blocks (memory grows
+with the observed surface, never with the scene's bounding box); `backend="vdbfusion"` runs the real
+vdbfusion package where it is importable (Python <= 3.10 with numpy < 2).
+"""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from mapping.atomic import atomic_path
+
+BACKENDS = ("numba", "vdbfusion")
+MESH_SUFFIXES = (".ply", ".obj")
+_MAX_LOAD = 0.5
+_INITIAL_BLOCKS = 1 << 12
+
+
+def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Validate and convert to (N,3) float64 contiguous points and a (3,) float64 origin.
+
+    A (4,4) world <- sensor pose is accepted for the origin, like vdbfusion's extrinsic: its translation.
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)
+    if origin.shape == (4, 4):
+        origin = origin[:3, 3]
+    origin = origin.reshape(-1)
+    if origin.shape != (3,):
+        raise ValueError(f"origin must have shape (3,) or be a (4, 4) pose, got {np.shape(origin)}")
+    if not (np.isfinite(points).all() and np.isfinite(origin).all()):
+        raise ValueError("points and origin must be finite (found NaN or inf)")
+    return points, np.ascontiguousarray(origin)
+
+
+class TSDFVolume:
+    """A truncated signed distance field built from LiDAR rays, meshed with marching cubes.
+
+    voxel_size and sdf_trunc in metres (stored as float32, as VDBFusion does); space_carving also
+    updates the free space between the sensor and each point. backend: "numba" (default) or
+    "vdbfusion" (the reference library, same calls).
+    """
+
+    def __init__(self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, backend: str = "numba"):
+        if not voxel_size > 0 or not sdf_trunc > 0:
+            raise ValueError(f"voxel_size and sdf_trunc must be positive, got {voxel_size} and {sdf_trunc}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        self.voxel_size = float(np.float32(voxel_size))
+        self.sdf_trunc = float(np.float32(sdf_trunc))
+        self.space_carving = bool(space_carving)
+        self.backend = backend
+        self._impl = _NumbaBackend(self) if backend == "numba" else _VDBFusionBackend(self)
+
+    def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float = 1.0) -> None:
+        """Fuse one scan: points (N,3) float64 world metres, origin (3,) sensor position in metres.
+
+        weight (> 0) is the weight every update adds (VDBFusion's constant weighting).
+        """
+        if not weight > 0:
+            raise ValueError(f"weight must be positive, got {weight}")
+        points, origin = _check_points(points, origin)
+        if len(points):
+            self._impl.integrate(points, origin, float(weight))
+
+    def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every observed voxel: ijk (V,3) int64 grid index (centre at (ijk + 0.5) * voxel_size), tsdf (V,)
+        float32 metres, weight (V,) float32; sorted by (i, j, k)."""
+        ijk, tsdf, weight = self._impl.voxels()
+        order = np.lexsort((ijk[:, 2], ijk[:, 1], ijk[:, 0]))
+        return ijk[order], tsdf[order], weight[order]
+
+    def extract_mesh(self, min_weight: float = 0.0) -> trimesh.Trimesh:
+        """Marching-cubes mesh of the zero crossing (world metres), VDBFusion's fill_holes=False rules:
+        a cube is meshed only when all 8 corner voxels are observed with weight >= min_weight."""
+        return self._impl.extract_mesh(float(min_weight))
+
+    @property
+    def n_blocks(self) -> int:
+        """Allocated 8^3 voxel blocks (numba backend): the memory footprint is n_blocks * 4 KiB."""
+        return self._impl.n_blocks
+
+    def __repr__(self) -> str:
+        return (
+            f"TSDFVolume(voxel_size={self.voxel_size:g}, sdf_trunc={self.sdf_trunc:g}, "
+            f"space_carving={self.space_carving}, backend={self.backend!r})"
+        )
+
+
+class _NumbaBackend:
+    """Open-addressing hash of block keys -> rows of (B, 512) float32 tsdf / weight pools."""
+
+    def __init__(self, volume: TSDFVolume):
+        from mapping import tsdf_kernels
+
+        self._k = tsdf_kernels
+        self._volume = volume
+        self._keys = np.full(2 * _INITIAL_BLOCKS, tsdf_kernels.EMPTY_KEY, np.int64)
+        self._index = np.zeros(2 * _INITIAL_BLOCKS, np.int64)
+        self._tsdf = np.zeros((_INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS), np.float32)
+        self._weights = np.zeros((_INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS), np.float32)
+        self.n_blocks = 0
+        self._ray_blocks = 0
+
+    def _grow(self) -> None:
+        keys = np.full(2 * len(self._keys), self._k.EMPTY_KEY, np.int64)
+        index = np.zeros(len(keys), np.int64)
+        self._k.rehash(self._keys, self._index, keys, index)
+        self._keys, self._index = keys, index
+        if self.n_blocks + self._ray_blocks >= len(self._tsdf):
+            rows = max(2 * len(self._tsdf), self.n_blocks + 2 * self._ray_blocks)
+            for name in ("_tsdf", "_weights"):
+                pool = np.zeros((rows, self._k.BLOCK_VOXELS), np.float32)
+                pool[: self.n_blocks] = getattr(self, name)[: self.n_blocks]
+                setattr(self, name, pool)
+
+    def _max_blocks(self) -> int:
+        """Block count past which the kernel must pause: one more ray could then overfill table or pools."""
+        return min(int(_MAX_LOAD * len(self._keys)), len(self._tsdf)) - self._ray_blocks
+
+    def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float) -> None:
+        v = self._volume
+        reach = np.abs(points).max() + v.sdf_trunc + np.abs(origin).max()
+        if reach / v.voxel_size / 8 >= self._k.MAX_BLOCK_COORD:
+            raise ValueError(f"points reach {reach:.0f} m from the world origin, beyond this volume's index range")
+        ray_length = 2 * v.sdf_trunc
+        if v.space_carving:
+            ray_length += np.sqrt(((points - origin) ** 2).sum(1).max())
+        # A segment of length L crosses at most 3 * (L / block size + 1) blocks.
+        self._ray_blocks = max(self._ray_blocks, 3 * (int(np.ceil(ray_length / (8 * v.voxel_size))) + 2))
+        start = 0
+        while start < len(points):
+            while self._max_blocks() <= self.n_blocks:
+                self._grow()
+            self.n_blocks, start = self._k.integrate_rays(
+                points, origin, np.float32(v.voxel_size), np.float32(v.sdf_trunc), v.space_carving, np.float32(weight),
+                self._keys, self._index, self._tsdf, self._weights, self.n_blocks, start, self._max_blocks(),
+            )
+
+    def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        used = self._keys != self._k.EMPTY_KEY
+        rows = self._index[used]
+        return self._k.unpack_block_keys(self._keys[used]), self._tsdf[rows], self._weights[rows]
+
+    def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        block_coords, tsdf, weights = self._blocks()
+        block, local = np.nonzero(weights > 0)
+        offsets = np.stack([local & 7, (local >> 3) & 7, (local >> 6) & 7], 1)
+        return block_coords[block] * 8 + offsets, tsdf[block, local], weights[block, local]
+
+    def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
+        from mapping.tsdf_mesh import mesh_from_blocks
+
+        return mesh_from_blocks(*self._blocks(), self._volume.voxel_size, min_weight)
+
+
+class _VDBFusionBackend:
+    """The real vdbfusion.VDBVolume behind the same calls (Python <= 3.10, numpy < 2)."""
+
+    def __init__(self, volume: TSDFVolume):
+        try:
+            import vdbfusion
+        except ImportError as err:
+            raise ImportError(
+                "backend='vdbfusion' needs the vdbfusion package, which installs only on Python <= 3.10 with "
+                "numpy < 2 (see tools/setup_vdbfusion_venv.sh); use backend='numba' otherwise"
+            ) from err
+        self._volume = volume
+        self._vdb = vdbfusion.VDBVolume(volume.voxel_size, volume.sdf_trunc, volume.space_carving)
+        self.n_blocks = 0
+
+    def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float) -> None:
+        if weight == 1.0:
+            self._vdb.integrate(points, origin)
+        else:
+            self._vdb.integrate(points, origin, weight=weight)
+
+    def write_grids(self, path: str | os.PathLike) -> None:
+        """Write VDBFusion's tsdf and weight grids to an OpenVDB file (read it with `read_vdb_voxels`)."""
+        with atomic_path(path) as tmp:
+            self._vdb.extract_vdb_grids(str(tmp))
+
+    def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        raise NotImplementedError(
+            "vdbfusion's wheels do not expose their grids to Python: write them with "
+            "TSDFVolume._impl.write_grids(path) and read them with a pyopenvdb interpreter"
+        )
+
+    def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
+        vertices, faces = self._vdb.extract_triangle_mesh(fill_holes=False, min_weight=min_weight)
+        return trimesh.Trimesh(np.asarray(vertices), np.asarray(faces, dtype=np.int64).reshape(-1, 3), process=False)
+
+
+def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
+    """Write a mesh atomically as PLY (binary) or OBJ, chosen by the file suffix; returns the path."""
+    path = Path(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise ValueError(f"{path}: mesh files must end in one of {MESH_SUFFIXES}")
+    with atomic_path(path) as tmp:
+        mesh.export(tmp, file_type=path.suffix.lower()[1:])
+    return path
+
+
+def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
+    """Read a PLY or OBJ mesh written by `save_mesh`, without merging or reordering vertices."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such mesh file")
+    mesh = trimesh.load(path, process=False, force="mesh")
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise ValueError(f"{path}: not a triangle mesh")
+    return mesh
+

@@ -1,0 +1,193 @@
+"""Golden fixtures from the real vdbfusion, so CI checks our TSDF kernel against it without installing it.
+
+vdbfusion 0.1.6 installs only on Python <= 3.10 with numpy < 2 and its wheels cannot hand their grids to
+Python, so this script runs under three interpreters (tools/setup_vdbfusion_venv.sh makes the other two):
+
+  python tools/vdbfusion_parity.py fixtures [--out DIR]      project venv: build inputs, drive the others,
+                                                           write DIR/<case>.npz and print parity figures
+  VDB_PY tools/vdbfusion_parity.py reference IN.npz OUT/     Python 3.10 venv: integrate with vdbfusion,
+                                                           write OUT/grids.vdb, OUT/mesh_<m>.npz, OUT/timing.json
+  SYS_PY tools/vdbfusion_parity.py read-vdb GRIDS.vdb OUT.npz  Debian python3 + python3-openvdb: grids -> arrays
+
+Inputs (a case = a list of scans with sensor origins, world metres): three real KITTI odometry 00 scans
+with KISS-ICP poses, with and without space carving, and a simulated drive when `mosmap simulate` exists.
+Every scene is shifted by an offset that is no multiple of the voxel size, keeping points off grid planes.
+Top-level imports are numpy and the standard library only: each interpreter imports what its part needs.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+VDB_PYTHON = os.environ.get("VDBFUSION_PYTHON", "/work/vdb-venv/bin/python")
+PYOPENVDB_PYTHON = os.environ.get("PYOPENVDB_PYTHON", "/usr/bin/python3")
+FIXTURES = ROOT / "tests" / "fixtures" / "vdbfusion"
+SCENE_OFFSET = np.array([0.01234, 0.04321, 0.02718])
+KITTI_00 = ROOT.parent / "shared" / "data" / "kitti_odometry_00_first6"
+
+
+def save_case(path: Path, scans: list[tuple[np.ndarray, np.ndarray]], voxel_size: float, sdf_trunc: float,
+              space_carving: bool, min_weights: tuple[float, ...], source: str) -> None:
+    """One case as npz: points (N,3) float64 of all scans in order, scan_ends (S,), origins (S,3), settings."""
+    np.savez_compressed(
+        path, points=np.concatenate([p for p, _ in scans]), scan_ends=np.cumsum([len(p) for p, _ in scans]),
+        origins=np.stack([o for _, o in scans]), voxel_size=voxel_size, sdf_trunc=sdf_trunc,
+        space_carving=space_carving, min_weights=np.asarray(min_weights, np.float64), source=source,
+    )
+
+
+def case_scans(case) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(points (n,3), origin (3,)) per scan of a loaded case npz."""
+    starts = np.concatenate([[0], case["scan_ends"][:-1]])
+    return [(case["points"][a:b], case["origins"][i]) for i, (a, b) in enumerate(zip(starts, case["scan_ends"]))]
+
+
+def run_reference(case_path: Path, out: Path) -> None:
+    """(Python 3.10 venv) Integrate a case with vdbfusion; write grids, meshes and the integration time."""
+    sys.path.insert(0, str(ROOT))
+    from mapping.tsdf import TSDFVolume
+
+    case = np.load(case_path)
+    out.mkdir(parents=True, exist_ok=True)
+    volume = TSDFVolume(float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]),
+                        backend="vdbfusion")
+    scans = case_scans(case)
+    start = time.perf_counter()
+    for points, origin in scans:
+        volume.integrate(np.ascontiguousarray(points), np.ascontiguousarray(origin))
+    seconds = time.perf_counter() - start
+    volume._impl.write_grids(out / "grids.vdb")
+    for i, m in enumerate(case["min_weights"]):
+        mesh = volume.extract_mesh(float(m))
+        np.savez(out / f"mesh_{i}.npz", vertices=mesh.vertices, faces=mesh.faces)
+    (out / "timing.json").write_text(json.dumps({"integrate_s": seconds, "points": int(case["scan_ends"][-1])}))
+
+
+def read_vdb(grids_path: Path, out: Path) -> None:
+    """(python3 with pyopenvdb) VDBFusion's D(x) and W(x) grids -> ijk (V,3) int32, tsdf, weight (V,) float32."""
+    import pyopenvdb
+
+    grids = {g.name: g for g in pyopenvdb.readAll(str(grids_path))[0]}
+
+    def active(grid):
+        cells = [(it["min"], it["value"]) for it in grid.citerOnValues() if it["count"] == 1]
+        if len(cells) != grid.activeVoxelCount():
+            raise ValueError(f"{grids_path}: {grid.name} holds active tiles, expected single voxels only")
+        ijk = np.array([c for c, _ in cells], np.int32).reshape(-1, 3)
+        return ijk, np.array([v for _, v in cells], np.float32)
+
+    ijk, tsdf = active(grids["D(x): signed distance grid"])
+    ijk_w, weight = active(grids["W(x): weights grid"])
+    order, order_w = np.lexsort(ijk.T[::-1]), np.lexsort(ijk_w.T[::-1])
+    if not np.array_equal(ijk[order], ijk_w[order_w]):
+        raise ValueError(f"{grids_path}: tsdf and weight grids cover different voxels")
+    np.savez(out, ijk=ijk[order], tsdf=tsdf[order], weight=weight[order_w])
+
+
+def vdbfusion_reference(case_path: Path, workdir: Path) -> dict:
+    """Run the 3.10 and pyopenvdb halves as subprocesses; returns voxels, meshes and vdbfusion's time."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    script = str(Path(__file__).resolve())
+    for python, args in ((VDB_PYTHON, ["reference", str(case_path), str(workdir)]),
+                         (PYOPENVDB_PYTHON, ["read-vdb", str(workdir / "grids.vdb"), str(workdir / "voxels.npz")])):
+        if not Path(python).exists():
+            raise FileNotFoundError(f"{python} not found: run tools/setup_vdbfusion_venv.sh first")
+        subprocess.run([python, script, *args], check=True, env=env, cwd=ROOT)
+    result = dict(np.load(workdir / "voxels.npz"))
+    result["meshes"] = [dict(np.load(p)) for p in sorted(workdir.glob("mesh_*.npz"))]
+    result.update(json.loads((workdir / "timing.json").read_text()))
+    return result
+
+
+def kitti_scans(n_scans: int, stride: int, max_range: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The first real KITTI odometry 00 scans, registered with KISS-ICP (MapMOS's settings), in world metres.
+
+    Every `stride`-th point within `max_range` metres is kept; the scene is shifted by SCENE_OFFSET.
+    """
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    config = load_config(None)
+    config.data.deskew, config.data.min_range, config.data.max_range = False, 3.0, 100.0
+    config.mapping.voxel_size = 0.5
+    odometry = KissICP(config)
+    scans = []
+    for i in range(n_scans):
+        path = KITTI_00 / "velodyne" / f"{i:06d}.bin"
+        points = np.fromfile(path, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        odometry.register_frame(points, np.zeros(0))
+        pose = odometry.last_pose
+        rng = np.linalg.norm(points, axis=1)
+        kept = points[(rng > 3.0) & (rng < max_range)][::stride]
+        scans.append((kept @ pose[:3, :3].T + pose[:3, 3] + SCENE_OFFSET, pose[:3, 3] + SCENE_OFFSET))
+    return scans
+
+
+def cases(workdir: Path) -> dict[str, Path]:
+    """Write every fixture case's inputs under workdir; returns case name -> inputs path."""
+    kitti = kitti_scans(n_scans=3, stride=12, max_range=40.0)
+    paths = {}
+    specs = {
+        "kitti00_3scans": (kitti, 0.1, 0.3, False, (0.0, 2.0)),
+        "kitti00_space_carving": ([(p[::8], o) for p, o in kitti[:2]], 0.2, 0.6, True, (0.0,)),
+    }
+    for name, (scans, voxel, trunc, carve, min_weights) in specs.items():
+        paths[name] = workdir / f"{name}_inputs.npz"
+        save_case(paths[name], scans, voxel, trunc, carve, min_weights,
+                  source="KITTI odometry 00 scans 0-2, KISS-ICP poses")
+    return paths
+
+
+def write_fixtures(out: Path) -> None:
+    """Build the cases, run vdbfusion on each, store inputs + its voxels + meshes, print our parity."""
+    sys.path.insert(0, str(ROOT))
+    from mapping.tsdf_parity import compare_voxels, integrate_case
+    from mapping.mesh_metrics import chamfer_distance
+    import trimesh
+
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, inputs in cases(Path(tmp)).items():
+            ref = vdbfusion_reference(inputs, Path(tmp) / name)
+            case = dict(np.load(inputs))
+            meshes = {f"mesh{i}_{k}": m[k] for i, m in enumerate(ref["meshes"]) for k in ("vertices", "faces")}
+            np.savez_compressed(out / f"{name}.npz", **case, ijk=ref["ijk"], tsdf=ref["tsdf"], weight=ref["weight"],
+                                **meshes)
+            ours = integrate_case(case)
+            stats = compare_voxels(ours.voxels(), (ref["ijk"], ref["tsdf"], ref["weight"]))
+            for i, m in enumerate(case["min_weights"]):
+                reference = trimesh.Trimesh(ref["meshes"][i]["vertices"], ref["meshes"][i]["faces"], process=False)
+                stats[f"chamfer_m_min_weight_{m:g}"] = chamfer_distance(ours.extract_mesh(float(m)), reference)
+            print(name, json.dumps(stats))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    fixtures = sub.add_parser("fixtures")
+    fixtures.add_argument("--out", type=Path, default=FIXTURES)
+    reference = sub.add_parser("reference")
+    reference.add_argument("inputs", type=Path)
+    reference.add_argument("out", type=Path)
+    grids = sub.add_parser("read-vdb")
+    grids.add_argument("grids", type=Path)
+    grids.add_argument("out", type=Path)
+    args = parser.parse_args()
+    if args.command == "fixtures":
+        write_fixtures(args.out)
+    elif args.command == "reference":
+        run_reference(args.inputs, args.out)
+    else:
+        read_vdb(args.grids, args.out)
+
+
+if __name__ == "__main__":
+    main()
