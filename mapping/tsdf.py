@@ -43,24 +43,37 @@ def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, n
     return points, np.ascontiguousarray(origin)
 
 
+def _default_threads() -> int:
+    import numba
+
+    return numba.get_num_threads()
+
+
 class TSDFVolume:
     """A truncated signed distance field built from LiDAR rays, meshed with marching cubes.
 
     voxel_size and sdf_trunc in metres (stored as float32, as VDBFusion does); space_carving also
     updates the free space between the sensor and each point. backend: "numba" (default) or
-    "vdbfusion" (the reference library, same calls).
+    "vdbfusion" (the reference library, same calls). threads (numba backend): how many threads
+    integrate, default numba's thread count; the result is identical for any count.
     """
 
-    def __init__(self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, backend: str = "numba"):
+    def __init__(self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, backend: str = "numba",
+                 threads: int | None = None):
         if not voxel_size > 0 or not sdf_trunc > 0:
             raise ValueError(f"voxel_size and sdf_trunc must be positive, got {voxel_size} and {sdf_trunc}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be at least 1, got {threads}")
         self.voxel_size = float(np.float32(voxel_size))
         self.sdf_trunc = float(np.float32(sdf_trunc))
         self.space_carving = bool(space_carving)
         self.backend = backend
-        self._impl = _NumbaBackend(self) if backend == "numba" else _VDBFusionBackend(self)
+        if backend == "numba":
+            self._impl = _NumbaBackend(self, threads or _default_threads())
+        else:
+            self._impl = _VDBFusionBackend(self)
 
     def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float = 1.0) -> None:
         """Fuse one scan: points (N,3) float64 world metres, origin (3,) sensor position in metres.
@@ -98,35 +111,43 @@ class TSDFVolume:
 
 
 class _NumbaBackend:
-    """Open-addressing hash of block keys -> rows of (B, 512) float32 tsdf / weight pools."""
+    """P partitions, each an open-addressing hash of block keys -> rows of (rows, 512) float32 tsdf /
+    weight pools, stacked as (P, slots) and (P, rows, 512) arrays; P = threads."""
 
-    def __init__(self, volume: TSDFVolume):
+    def __init__(self, volume: TSDFVolume, threads: int):
         from mapping import tsdf_kernels
 
         self._k = tsdf_kernels
         self._volume = volume
-        self._keys = np.full(2 * _INITIAL_BLOCKS, tsdf_kernels.EMPTY_KEY, np.int64)
-        self._index = np.zeros(2 * _INITIAL_BLOCKS, np.int64)
-        self._tsdf = np.zeros((_INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS), np.float32)
-        self._weights = np.zeros((_INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS), np.float32)
-        self.n_blocks = 0
+        self._keys = np.full((threads, 2 * _INITIAL_BLOCKS), tsdf_kernels.EMPTY_KEY, np.int64)
+        self._index = np.zeros_like(self._keys)
+        self._tsdf = np.zeros((threads, _INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS), np.float32)
+        self._weights = np.zeros_like(self._tsdf)
+        self._n_blocks = np.zeros(threads, np.int64)
         self._ray_blocks = 0
 
+    @property
+    def n_blocks(self) -> int:
+        return int(self._n_blocks.sum())
+
     def _grow(self) -> None:
-        keys = np.full(2 * len(self._keys), self._k.EMPTY_KEY, np.int64)
-        index = np.zeros(len(keys), np.int64)
-        self._k.rehash(self._keys, self._index, keys, index)
+        """Double the hash tables, and the pools where one more ray could overfill them."""
+        keys = np.full((len(self._keys), 2 * self._keys.shape[1]), self._k.EMPTY_KEY, np.int64)
+        index = np.zeros_like(keys)
+        for p in range(len(keys)):
+            self._k.rehash(self._keys[p], self._index[p], keys[p], index[p])
         self._keys, self._index = keys, index
-        if self.n_blocks + self._ray_blocks >= len(self._tsdf):
-            rows = max(2 * len(self._tsdf), self.n_blocks + 2 * self._ray_blocks)
+        used = int(self._n_blocks.max())
+        if used + self._ray_blocks >= self._tsdf.shape[1]:
+            rows = max(2 * self._tsdf.shape[1], used + 2 * self._ray_blocks)
             for name in ("_tsdf", "_weights"):
-                pool = np.zeros((rows, self._k.BLOCK_VOXELS), np.float32)
-                pool[: self.n_blocks] = getattr(self, name)[: self.n_blocks]
+                pool = np.zeros((len(keys), rows, self._k.BLOCK_VOXELS), np.float32)
+                pool[:, :used] = getattr(self, name)[:, :used]
                 setattr(self, name, pool)
 
     def _max_blocks(self) -> int:
-        """Block count past which the kernel must pause: one more ray could then overfill table or pools."""
-        return min(int(_MAX_LOAD * len(self._keys)), len(self._tsdf)) - self._ray_blocks
+        """Blocks a partition may hold before the kernel pauses: one more ray could then overfill it."""
+        return min(int(_MAX_LOAD * self._keys.shape[1]), self._tsdf.shape[1]) - self._ray_blocks
 
     def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float) -> None:
         v = self._volume
@@ -138,19 +159,21 @@ class _NumbaBackend:
             ray_length += np.sqrt(((points - origin) ** 2).sum(1).max())
         # A segment of length L crosses at most 3 * (L / block size + 1) blocks.
         self._ray_blocks = max(self._ray_blocks, 3 * (int(np.ceil(ray_length / (8 * v.voxel_size))) + 2))
-        start = 0
-        while start < len(points):
-            while self._max_blocks() <= self.n_blocks:
+        next_ray = np.zeros(len(self._keys), np.int64)
+        while next_ray.min() < len(points):
+            while self._max_blocks() <= self._n_blocks.max():
                 self._grow()
-            self.n_blocks, start = self._k.integrate_rays(
+            self._k.integrate_partitions(
                 points, origin, np.float32(v.voxel_size), np.float32(v.sdf_trunc), v.space_carving, np.float32(weight),
-                self._keys, self._index, self._tsdf, self._weights, self.n_blocks, start, self._max_blocks(),
+                self._keys, self._index, self._tsdf, self._weights, self._n_blocks, next_ray, self._max_blocks(),
             )
 
     def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        used = self._keys != self._k.EMPTY_KEY
-        rows = self._index[used]
-        return self._k.unpack_block_keys(self._keys[used]), self._tsdf[rows], self._weights[rows]
+        """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""
+        partition, slot = np.nonzero(self._keys != self._k.EMPTY_KEY)
+        rows = self._index[partition, slot]
+        coords = self._k.unpack_block_keys(self._keys[partition, slot])
+        return coords, self._tsdf[partition, rows], self._weights[partition, rows]
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         block_coords, tsdf, weights = self._blocks()

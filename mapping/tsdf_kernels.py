@@ -5,6 +5,11 @@ The arithmetic follows VDBFusion 0.1.6 (Vizzo et al., Sensors 2022, MIT licence)
 they use float, float64 where they use double), so that the voxels match the real library bit for bit
 except on rare rounding ties. Storage is ours: an open-addressing table of int64 block keys pointing
 into pools of (block, 512) float32 tsdf and weight values; local voxel index = x | y << 3 | z << 6.
+
+Threads split the work by block ownership: a block belongs to one of P partitions (by a hash of its
+key), each partition has its own table and pools, and partition p's thread walks every ray but only
+updates its own blocks. Each voxel thus sees its updates in ray order, one thread at a time, and the
+result is the same bit for bit for any number of threads.
 """
 
 import numba as nb
@@ -18,8 +23,6 @@ _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 _KEY_MASK = (1 << _KEY_BITS) - 1
 MAX_BLOCK_COORD = _KEY_OFFSET - 1
 _FLT_MAX = np.float32(np.finfo(np.float32).max)
-# OpenVDB's math::MinIndex: bits (v0<v1, v0<v2, v1<v2) -> axis; unreachable combinations map to 0.
-_MIN_INDEX = np.array([2, 1, 0, 1, 2, 0, 0, 0], np.int64)
 
 
 @nb.njit(cache=True, inline="always")
@@ -39,10 +42,20 @@ def unpack_block_keys(keys: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True, inline="always")
+def _key_hash(key):
+    return (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(24)
+
+
+@nb.njit(cache=True, inline="always")
+def block_owner(key, n_partitions):
+    """The partition (0 .. n_partitions-1) that stores the block with this key."""
+    return np.int64((_key_hash(key) >> np.uint64(32)) % np.uint64(n_partitions))
+
+
+@nb.njit(cache=True, inline="always")
 def _find_slot(table_keys, key):
     mask = table_keys.shape[0] - 1
-    h = (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(24)
-    s = np.int64(h & np.uint64(mask))
+    s = np.int64(_key_hash(key) & np.uint64(mask))
     while table_keys[s] != key and table_keys[s] != EMPTY_KEY:
         s = (s + 1) & mask
     return s
@@ -68,12 +81,31 @@ def _axis_setup(direction, inv_dir, voxel, pos, t0):
     return -1, t0 + (np.float32(voxel) - pos) * inv_dir, -inv_dir
 
 
-@nb.njit(cache=True, error_model="numpy")
-def integrate_rays(
+@nb.njit(cache=True, parallel=True)
+def integrate_partitions(
     points, origin, voxel_size, sdf_trunc, space_carving, weight,
-    table_keys, table_index, tsdf, weights, n_blocks, start, max_blocks,
+    table_keys, table_index, tsdf, weights, n_blocks, next_ray, max_blocks,
 ):
-    """Integrate rays origin -> points[start:] into the block hash; returns (n_blocks, next ray).
+    """Integrate rays origin -> points[next_ray[p]:] into every partition p, one thread a partition.
+
+    table_keys, table_index (P, slots) int64; tsdf, weights (P, rows, 512) float32; n_blocks,
+    next_ray (P,) int64 are updated in place. See `integrate_owned_rays` for the rest.
+    """
+    n_partitions = table_keys.shape[0]
+    for p in nb.prange(n_partitions):
+        n_blocks[p], next_ray[p] = integrate_owned_rays(
+            points, origin, voxel_size, sdf_trunc, space_carving, weight, table_keys[p], table_index[p],
+            tsdf[p], weights[p], n_blocks[p], next_ray[p], max_blocks, p, n_partitions,
+        )
+
+
+@nb.njit(cache=True, error_model="numpy")
+def integrate_owned_rays(
+    points, origin, voxel_size, sdf_trunc, space_carving, weight,
+    table_keys, table_index, tsdf, weights, n_blocks, start, max_blocks, partition, n_partitions,
+):
+    """Integrate rays origin -> points[start:] into the blocks this partition owns; returns
+    (n_blocks, next ray).
 
     points (N,3) float64 world metres; origin (3,) float64; voxel_size, sdf_trunc, weight float32.
     Stops early, before ray r, once the table or pools could overflow (`n_blocks` beyond
@@ -115,36 +147,40 @@ def integrate_rays(
         step_y, next_y, delta_y = _axis_setup(dy, one / dy, vy, pos_y, t0)
         step_z, next_z, delta_z = _axis_setup(dz, one / dz, vz, pos_z, t0)
         cached_key = EMPTY_KEY
+        owned = False
         block = 0
         while True:
+            key = pack_block_key(vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS)
+            if key != cached_key:
+                owned = n_partitions == 1 or block_owner(key, n_partitions) == partition
+                cached_key = key
+                block = -1
             cx, cy, cz = vx * vs_d + half_vs_d, vy * vs_d + half_vs_d, vz * vs_d + half_vs_d
             ax, ay, az = px - cx, py - cy, pz - cz
-            dist = np.sqrt(ax * ax + ay * ay + az * az)
             proj = (cx - ox) * ax + (cy - oy) * ay + (cz - oz) * az
-            # VDBFusion's sign = proj / |proj| is NaN at proj == 0, which fails the test below.
-            if proj != 0.0:
+            # VDBFusion's sign = proj / |proj| is NaN at proj == 0, which fails its sdf > -trunc test.
+            if owned and proj != 0.0:
+                dist = np.sqrt(ax * ax + ay * ay + az * az)
                 sdf = np.float32(dist if proj > 0.0 else -dist)
                 if sdf > neg_trunc:
-                    key = pack_block_key(vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS)
-                    if key != cached_key:
+                    if block < 0:
                         s = _find_slot(table_keys, key)
                         if table_keys[s] == EMPTY_KEY:
                             table_keys[s] = key
                             table_index[s] = n_blocks
                             n_blocks += 1
                         block = table_index[s]
-                        cached_key = key
                     local = (vx & 7) | ((vy & 7) << 3) | ((vz & 7) << 6)
                     last_w = weights[block, local]
                     new_w = weight + last_w
                     tsdf[block, local] = (tsdf[block, local] * last_w + min(sdf_trunc, sdf) * weight) / new_w
                     weights[block, local] = new_w
-            axis = _MIN_INDEX[(np.int64(next_x < next_y) << 2) | (np.int64(next_x < next_z) << 1) | np.int64(next_y < next_z)]
-            if axis == 0:
+            # OpenVDB's math::MinIndex, ties included: x only when strictly smallest, then y before z.
+            if next_x < next_y and next_x < next_z:
                 t = next_x
                 next_x += delta_x
                 vx += step_x
-            elif axis == 1:
+            elif next_y < next_z:
                 t = next_y
                 next_y += delta_y
                 vy += step_y

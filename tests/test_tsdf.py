@@ -79,6 +79,20 @@ def test_rays_match_brute_force_rules(space_carving):
     np.testing.assert_allclose(tsdf, want[:, 0], atol=1e-6)
 
 
+def test_result_is_identical_for_any_thread_count():
+    rng = np.random.default_rng(5)
+    scans = _random_scans(rng, 4, 3000, (2.0, 30.0))
+    volumes = [TSDFVolume(0.1, 0.3, threads=n) for n in (1, 2, 3)]
+    for volume in volumes:
+        for points, origin in scans:
+            volume.integrate(points, origin)
+    reference = volumes[0].voxels()
+    assert len(reference[0]) > 10_000
+    for volume in volumes[1:]:
+        for got, want in zip(volume.voxels(), reference):
+            np.testing.assert_array_equal(got, want)
+
+
 def test_tsdf_is_truncated_and_signed_along_the_ray():
     volume = TSDFVolume(0.1, 0.3)
     volume.integrate(np.array([[5.03, 0.02, 0.04]]), np.array([0.0, 0.02, 0.04]))
@@ -189,6 +203,8 @@ def test_input_errors_are_clear():
         TSDFVolume(0.1, 0.3, backend="cuda")
     with pytest.raises(ValueError, match="positive"):
         TSDFVolume(0.0, 0.3)
+    with pytest.raises(ValueError, match="threads"):
+        TSDFVolume(0.1, 0.3, threads=0)
 
 
 def test_vdbfusion_backend_explains_where_it_installs():

@@ -50,25 +50,42 @@ def case_scans(case) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(case["points"][a:b], case["origins"][i]) for i, (a, b) in enumerate(zip(starts, case["scan_ends"]))]
 
 
+def rss_kib(field: str) -> int:
+    """This process's resident memory from /proc/self/status: VmRSS (now) or VmHWM (peak), KiB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"{field} missing from /proc/self/status")
+
+
+def reset_peak_rss() -> None:
+    """Make VmHWM start again from the current RSS (Linux clear_refs), to measure one step's peak."""
+    Path("/proc/self/clear_refs").write_text("5")
+
+
 def run_reference(case_path: Path, out: Path) -> None:
-    """(Python 3.10 venv) Integrate a case with vdbfusion; write grids, meshes and the integration time."""
+    """(Python 3.10 venv) Integrate a case with vdbfusion; write grids, meshes, time and peak memory growth."""
     sys.path.insert(0, str(ROOT))
     from mapping.tsdf import TSDFVolume
 
     case = np.load(case_path)
+    scans = [(np.ascontiguousarray(p), np.ascontiguousarray(o)) for p, o in case_scans(case)]
     out.mkdir(parents=True, exist_ok=True)
     volume = TSDFVolume(float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]),
                         backend="vdbfusion")
-    scans = case_scans(case)
+    reset_peak_rss()
+    rss_before = rss_kib("VmRSS")
     start = time.perf_counter()
     for points, origin in scans:
-        volume.integrate(np.ascontiguousarray(points), np.ascontiguousarray(origin))
+        volume.integrate(points, origin)
     seconds = time.perf_counter() - start
+    peak_growth_mib = (rss_kib("VmHWM") - rss_before) / 1024
     volume._impl.write_grids(out / "grids.vdb")
     for i, m in enumerate(case["min_weights"]):
         mesh = volume.extract_mesh(float(m))
         np.savez(out / f"mesh_{i}.npz", vertices=mesh.vertices, faces=mesh.faces)
-    (out / "timing.json").write_text(json.dumps({"integrate_s": seconds, "points": int(case["scan_ends"][-1])}))
+    (out / "timing.json").write_text(json.dumps(
+        {"integrate_s": seconds, "points": int(case["scan_ends"][-1]), "peak_rss_growth_mib": peak_growth_mib}))
 
 
 def read_vdb(grids_path: Path, out: Path) -> None:
@@ -92,18 +109,25 @@ def read_vdb(grids_path: Path, out: Path) -> None:
     np.savez(out, ijk=ijk[order], tsdf=tsdf[order], weight=weight[order_w])
 
 
+def _run(python: str, *args: str) -> None:
+    if not Path(python).exists():
+        raise FileNotFoundError(f"{python} not found: run tools/setup_vdbfusion_venv.sh first")
+    subprocess.run([python, str(Path(__file__).resolve()), *args], check=True, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                   cwd=ROOT)
+
+
+def run_vdbfusion(case_path: Path, workdir: Path) -> dict:
+    """Integrate a case with vdbfusion in the 3.10 venv; returns its timing.json (integrate_s, points, memory)."""
+    _run(VDB_PYTHON, "reference", str(case_path), str(workdir))
+    return json.loads((workdir / "timing.json").read_text())
+
+
 def vdbfusion_reference(case_path: Path, workdir: Path) -> dict:
-    """Run the 3.10 and pyopenvdb halves as subprocesses; returns voxels, meshes and vdbfusion's time."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    script = str(Path(__file__).resolve())
-    for python, args in ((VDB_PYTHON, ["reference", str(case_path), str(workdir)]),
-                         (PYOPENVDB_PYTHON, ["read-vdb", str(workdir / "grids.vdb"), str(workdir / "voxels.npz")])):
-        if not Path(python).exists():
-            raise FileNotFoundError(f"{python} not found: run tools/setup_vdbfusion_venv.sh first")
-        subprocess.run([python, script, *args], check=True, env=env, cwd=ROOT)
-    result = dict(np.load(workdir / "voxels.npz"))
-    result["meshes"] = [dict(np.load(p)) for p in sorted(workdir.glob("mesh_*.npz"))]
-    result.update(json.loads((workdir / "timing.json").read_text()))
+    """vdbfusion's result for a case: ijk, tsdf, weight arrays, meshes (one per min weight) and its timing."""
+    result = run_vdbfusion(case_path, workdir)
+    _run(PYOPENVDB_PYTHON, "read-vdb", str(workdir / "grids.vdb"), str(workdir / "voxels.npz"))
+    result.update(np.load(workdir / "voxels.npz"))
+    result["meshes"] = [dict(np.load(workdir / f"mesh_{i}.npz")) for i in range(len(np.load(case_path)["min_weights"]))]
     return result
 
 

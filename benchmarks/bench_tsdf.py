@@ -1,0 +1,141 @@
+"""TSDF integration speed and memory: our numba kernel against the real vdbfusion, same inputs, same run.
+
+    flock /tmp/mosmap-heavy.lock python benchmarks/bench_tsdf.py --drive SIM_ROOT [--scans 100]
+    flock /tmp/mosmap-heavy.lock python benchmarks/bench_tsdf.py            # fallback: real KITTI city scans
+
+--drive reads a SemanticKITTI sequence (`mosmap simulate` output, poses.txt + calib.txt); without it
+the 22 real KITTI city scans are registered with KISS-ICP. Voxel 0.1 m, truncation 0.3 m, no space
+carving (VDBFusion's KITTI settings). vdbfusion runs in the Python 3.10 venv of
+tools/setup_vdbfusion_venv.sh as a subprocess on the same inputs saved to npz. Reports medians over
+--repeats runs of points per second, peak RSS growth during integration, the ratio, and whether the
+results agree: voxels shared, mean |tsdf difference| and the Chamfer distance of the meshes.
+"""
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mapping.mesh_metrics import chamfer_distance  # noqa: E402
+from mapping.tsdf import TSDFVolume  # noqa: E402
+from mapping.tsdf_parity import compare_voxels, integrate_case  # noqa: E402
+from tools import vdbfusion_parity as parity  # noqa: E402
+
+VOXEL_M, TRUNC_M, MIN_WEIGHT = 0.1, 0.3, 0.0
+THREADS = (1, 2)
+KITTI_CITY = ROOT.parent / "shared" / "data" / "kitti_city_22"
+
+
+def drive_scans(root: Path, n_scans: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The first n_scans of a SemanticKITTI sequence as (world points (N,3), sensor origin (3,))."""
+    from mapping.semantic_kitti import SemanticKittiSequence
+
+    sequence = SemanticKittiSequence(root)
+    poses = sequence.poses
+    scans = []
+    for i in range(min(n_scans, len(sequence))):
+        points = sequence.scan(i)[:, :3].astype(np.float64)
+        scans.append((points @ poses[i][:3, :3].T + poses[i][:3, 3], poses[i][:3, 3].copy()))
+    return scans
+
+
+def kitti_city_scans() -> list[tuple[np.ndarray, np.ndarray]]:
+    """The 22 real KITTI city scans with KISS-ICP poses (MapMOS's odometry settings)."""
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    config = load_config(None)
+    config.data.deskew, config.data.min_range, config.mapping.voxel_size = False, 3.0, 0.5
+    odometry = KissICP(config)
+    scans = []
+    for path in sorted((KITTI_CITY / "velodyne").glob("*.bin")):
+        points = np.fromfile(path, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        odometry.register_frame(points, np.zeros(0))
+        pose = odometry.last_pose
+        scans.append((points @ pose[:3, :3].T + pose[:3, 3], pose[:3, 3].copy()))
+    return scans
+
+
+def time_ours(case: dict, threads: int) -> tuple[float, float, TSDFVolume]:
+    """One integration of the case: seconds, peak RSS growth (MiB) and the volume."""
+    parity.reset_peak_rss()
+    rss_before = parity.rss_kib("VmRSS")
+    start = time.perf_counter()
+    volume = integrate_case(case, threads=threads)
+    seconds = time.perf_counter() - start
+    return seconds, (parity.rss_kib("VmHWM") - rss_before) / 1024, volume
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--drive", type=Path, help="SemanticKITTI root (sequences/00) of a simulated drive")
+    parser.add_argument("--scans", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    if args.drive:
+        scans, source = drive_scans(args.drive, args.scans), f"simulated drive {args.drive}"
+    else:
+        scans, source = kitti_city_scans(), "22 real KITTI city scans, KISS-ICP poses"
+    with tempfile.TemporaryDirectory() as tmp:
+        case_path = Path(tmp) / "case.npz"
+        parity.save_case(case_path, scans, VOXEL_M, TRUNC_M, False, (MIN_WEIGHT,), source)
+        case = dict(np.load(case_path))
+        n_points = int(case["scan_ends"][-1])
+        warm = TSDFVolume(VOXEL_M, TRUNC_M, threads=1)
+        warm.integrate(case["points"][:1000], case["origins"][0])
+        # Interleaved runs, so that load from other processes affects every contender alike.
+        vdb_runs, ours = [], {threads: [] for threads in THREADS}
+        for r in range(args.repeats):
+            if r == args.repeats - 1:
+                vdb_runs.append(parity.vdbfusion_reference(case_path, Path(tmp) / "vdb_last"))
+            else:
+                vdb_runs.append(parity.run_vdbfusion(case_path, Path(tmp) / f"vdb{r}"))
+            for threads in THREADS:
+                seconds, mib, volume = time_ours(case, threads)
+                ours[threads].append((seconds, mib))
+                del volume
+        volume = integrate_case(case)
+        reference = vdb_runs[-1]
+        agreement = compare_voxels(volume.voxels(), (reference["ijk"], reference["tsdf"], reference["weight"]))
+        start = time.perf_counter()
+        ours_mesh = volume.extract_mesh(MIN_WEIGHT)
+        mesh_s = time.perf_counter() - start
+        vdb_mesh = trimesh.Trimesh(reference["meshes"][0]["vertices"], reference["meshes"][0]["faces"], process=False)
+        agreement["mesh_chamfer_m"] = chamfer_distance(ours_mesh, vdb_mesh)
+        agreement["mesh_faces_ours"], agreement["mesh_faces_vdbfusion"] = len(ours_mesh.faces), len(vdb_mesh.faces)
+
+    vdb_s = statistics.median(r["integrate_s"] for r in vdb_runs)
+    contenders = {"vdbfusion": (vdb_s, statistics.median(r["peak_rss_growth_mib"] for r in vdb_runs))}
+    for threads, runs in ours.items():
+        contenders[f"ours_{threads}_thread"] = (statistics.median(r[0] for r in runs),
+                                                statistics.median(r[1] for r in runs))
+    result = {
+        "source": source, "scans": len(scans), "points": n_points, "voxel_m": VOXEL_M, "trunc_m": TRUNC_M,
+        "repeats": args.repeats, "blocks": volume.n_blocks, "mesh_s_ours": mesh_s,
+        **{name: {"integrate_s_median": s, "points_per_s": n_points / s, "peak_rss_growth_mib": mib,
+                  "speedup_vs_vdbfusion": vdb_s / s} for name, (s, mib) in contenders.items()},
+        "agreement": agreement,
+    }
+    print(json.dumps(result, indent=2))
+    print(f"\n{source}: {len(scans)} scans, {n_points / 1e6:.2f} M points, voxel {VOXEL_M} m, trunc {TRUNC_M} m, "
+          f"median of {args.repeats}")
+    print(f"{'contender':16s} {'integrate s':>11s} {'M points/s':>10s} {'peak RSS growth MiB':>20s} {'vs vdbfusion':>12s}")
+    for name in contenders:
+        r = result[name]
+        print(f"{name:16s} {r['integrate_s_median']:11.2f} {r['points_per_s'] / 1e6:10.2f} "
+              f"{r['peak_rss_growth_mib']:20.0f} {r['speedup_vs_vdbfusion']:11.2f}x")
+    print(f"voxels shared {100 * agreement['shared']:.4f} %, mean |tsdf diff| "
+          f"{agreement['tsdf_abs_diff_mean_m']:.1e} m, mesh Chamfer {agreement['mesh_chamfer_m'] * 1e3:.4f} mm")
+
+
+if __name__ == "__main__":
+    main()
