@@ -117,9 +117,9 @@ def test_matches_vdbfusion_golden_fixture(fixture):
         assert chamfer_distance(mesh, reference, n_samples=50_000) < 1e-3
 
 
-def test_fixtures_exist_for_real_and_carving_cases():
+def test_fixtures_exist_for_real_simulated_and_carving_cases():
     names = {f.stem for f in FIXTURES}
-    assert {"kitti00_3scans", "kitti00_space_carving"} <= names
+    assert {"kitti00_3scans", "kitti00_space_carving", "sim_hdl64_4scans"} <= names
 
 
 def _scan_from_inside(mesh: o3d.t.geometry.TriangleMesh, origin: np.ndarray, n_rays: int) -> np.ndarray:

@@ -155,18 +155,41 @@ def kitti_scans(n_scans: int, stride: int, max_range: float) -> list[tuple[np.nd
     return scans
 
 
+def simulated_scans(workdir: Path, n_scans: int, stride: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A drive from `mosmap simulate` (hdl64), every `stride`-th point, world metres, shifted by SCENE_OFFSET.
+
+    The simulated street has axis-aligned planes at round coordinates; the shift keeps them off grid planes.
+    """
+    from mapping.semantic_kitti import SemanticKittiSequence
+
+    root = workdir / "sim"
+    subprocess.run([sys.executable, "-m", "mapping.cli", "simulate", str(root), "--sensor", "hdl64",
+                    "--scans", str(n_scans), "--seed", str(seed)], check=True, cwd=ROOT,
+                   env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    sequence = SemanticKittiSequence(root)
+    poses = sequence.poses
+    scans = []
+    for i in range(n_scans):
+        points = sequence.scan(i)[::stride, :3].astype(np.float64)
+        scans.append((points @ poses[i][:3, :3].T + poses[i][:3, 3] + SCENE_OFFSET, poses[i][:3, 3] + SCENE_OFFSET))
+    return scans
+
+
 def cases(workdir: Path) -> dict[str, Path]:
     """Write every fixture case's inputs under workdir; returns case name -> inputs path."""
     kitti = kitti_scans(n_scans=3, stride=12, max_range=40.0)
-    paths = {}
+    kitti_source = "KITTI odometry 00 scans 0-2, KISS-ICP poses"
+    sim = simulated_scans(workdir, n_scans=4, stride=16, seed=7)
+    sim_source = "mosmap simulate --sensor hdl64 --scans 4 --seed 7, every 16th point"
     specs = {
-        "kitti00_3scans": (kitti, 0.1, 0.3, False, (0.0, 2.0)),
-        "kitti00_space_carving": ([(p[::8], o) for p, o in kitti[:2]], 0.2, 0.6, True, (0.0,)),
+        "kitti00_3scans": (kitti, 0.1, 0.3, False, (0.0, 2.0), kitti_source),
+        "kitti00_space_carving": ([(p[::8], o) for p, o in kitti[:2]], 0.2, 0.6, True, (0.0,), kitti_source),
+        "sim_hdl64_4scans": (sim, 0.1, 0.3, False, (0.0, 2.0), sim_source),
     }
-    for name, (scans, voxel, trunc, carve, min_weights) in specs.items():
+    paths = {}
+    for name, (scans, voxel, trunc, carve, min_weights, source) in specs.items():
         paths[name] = workdir / f"{name}_inputs.npz"
-        save_case(paths[name], scans, voxel, trunc, carve, min_weights,
-                  source="KITTI odometry 00 scans 0-2, KISS-ICP poses")
+        save_case(paths[name], scans, voxel, trunc, carve, min_weights, source)
     return paths
 
 
