@@ -120,6 +120,10 @@ def integrate_owned_rays(
     eye_x = np.float32(np.float64(np.float32(ox)) * inv_vs_d)
     eye_y = np.float32(np.float64(np.float32(oy)) * inv_vs_d)
     eye_z = np.float32(np.float64(np.float32(oz)) * inv_vs_d)
+    # Recently used blocks, by their coordinates mod 4: neighbouring rays mostly meet the same few
+    # blocks, and this skips most lookups in the (much larger, cache-missing) hash table.
+    cache_keys = np.full(64, EMPTY_KEY, np.int64)
+    cache_rows = np.zeros(64, np.int64)
     for r in range(start, points.shape[0]):
         if n_blocks > max_blocks:
             return n_blocks, r
@@ -150,11 +154,13 @@ def integrate_owned_rays(
         owned = False
         block = 0
         while True:
-            key = pack_block_key(vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS)
+            bx, by, bz = vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS
+            key = pack_block_key(bx, by, bz)
             if key != cached_key:
                 owned = n_partitions == 1 or block_owner(key, n_partitions) == partition
                 cached_key = key
-                block = -1
+                near = (bx & 3) | ((by & 3) << 2) | ((bz & 3) << 4)
+                block = cache_rows[near] if cache_keys[near] == key else -1
             cx, cy, cz = vx * vs_d + half_vs_d, vy * vs_d + half_vs_d, vz * vs_d + half_vs_d
             ax, ay, az = px - cx, py - cy, pz - cz
             proj = (cx - ox) * ax + (cy - oy) * ay + (cz - oz) * az
@@ -170,6 +176,8 @@ def integrate_owned_rays(
                             table_index[s] = n_blocks
                             n_blocks += 1
                         block = table_index[s]
+                        cache_keys[near] = key
+                        cache_rows[near] = block
                     local = (vx & 7) | ((vy & 7) << 3) | ((vz & 7) << 6)
                     last_w = weights[block, local]
                     new_w = weight + last_w

@@ -45,9 +45,10 @@ def save_case(path: Path, scans: list[tuple[np.ndarray, np.ndarray]], voxel_size
 
 
 def case_scans(case) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(points (n,3), origin (3,)) per scan of a loaded case npz."""
-    starts = np.concatenate([[0], case["scan_ends"][:-1]])
-    return [(case["points"][a:b], case["origins"][i]) for i, (a, b) in enumerate(zip(starts, case["scan_ends"]))]
+    """(points (n,3), origin (3,)) per scan of a loaded case npz (each array read once)."""
+    points, ends, origins = case["points"], case["scan_ends"], case["origins"]
+    starts = np.concatenate([[0], ends[:-1]])
+    return [(points[a:b], origins[i]) for i, (a, b) in enumerate(zip(starts, ends))]
 
 
 def rss_kib(field: str) -> int:
@@ -68,7 +69,7 @@ def run_reference(case_path: Path, out: Path) -> None:
     sys.path.insert(0, str(ROOT))
     from mapping.tsdf import TSDFVolume
 
-    case = np.load(case_path)
+    case = dict(np.load(case_path))
     scans = [(np.ascontiguousarray(p), np.ascontiguousarray(o)) for p, o in case_scans(case)]
     out.mkdir(parents=True, exist_ok=True)
     volume = TSDFVolume(float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]),
