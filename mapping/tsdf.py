@@ -21,10 +21,15 @@ BACKENDS = ("numba", "vdbfusion")
 MESH_SUFFIXES = (".ply", ".obj")
 _MAX_LOAD = 0.5
 _INITIAL_BLOCKS = 1 << 12
+# Pools grow 4x at a time: fresh zeroed pages cost no memory until written, copies cost time.
+_POOL_GROWTH = 4
+# Block coordinates fit 21 bits each in the hash keys (mapping.tsdf_kernels), voxel indices 24.
+MAX_BLOCK_COORD = (1 << 20) - 1
 
 
-def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Validate and convert to (N,3) float64 contiguous points and a (3,) float64 origin.
+def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Validate and convert to (N,3) float64 contiguous points, a (3,) float64 origin, and their extent:
+    the largest absolute coordinate of either, metres.
 
     A (4,4) world <- sensor pose is accepted for the origin, like vdbfusion's extrinsic: its translation.
     """
@@ -38,9 +43,11 @@ def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, n
     origin = origin.reshape(-1)
     if origin.shape != (3,):
         raise ValueError(f"origin must have shape (3,) or be a (4, 4) pose, got {np.shape(origin)}")
-    if not (np.isfinite(points).all() and np.isfinite(origin).all()):
+    # One pass over the points: NaN and inf propagate into the maximum.
+    extent = max(float(np.abs(points).max(initial=0.0)), float(np.abs(origin).max()))
+    if not np.isfinite(extent):
         raise ValueError("points and origin must be finite (found NaN or inf)")
-    return points, np.ascontiguousarray(origin)
+    return points, np.ascontiguousarray(origin), extent
 
 
 def _default_threads() -> int:
@@ -82,7 +89,9 @@ class TSDFVolume:
         """
         if not weight > 0:
             raise ValueError(f"weight must be positive, got {weight}")
-        points, origin = _check_points(points, origin)
+        points, origin, extent = _check_points(points, origin)
+        if (extent + self.sdf_trunc) / self.voxel_size / 8 >= MAX_BLOCK_COORD:
+            raise ValueError(f"points reach {extent:.0f} m from the world origin, beyond this volume's index range")
         if len(points):
             self._impl.integrate(points, origin, float(weight))
 
@@ -139,7 +148,7 @@ class _NumbaBackend:
         self._keys, self._index = keys, index
         used = int(self._n_blocks.max())
         if used + self._ray_blocks >= self._tsdf.shape[1]:
-            rows = max(2 * self._tsdf.shape[1], used + 2 * self._ray_blocks)
+            rows = max(_POOL_GROWTH * self._tsdf.shape[1], used + 2 * self._ray_blocks)
             for name in ("_tsdf", "_weights"):
                 pool = np.zeros((len(keys), rows, self._k.BLOCK_VOXELS), np.float32)
                 pool[:, :used] = getattr(self, name)[:, :used]
@@ -151,9 +160,6 @@ class _NumbaBackend:
 
     def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float) -> None:
         v = self._volume
-        reach = np.abs(points).max() + v.sdf_trunc + np.abs(origin).max()
-        if reach / v.voxel_size / 8 >= self._k.MAX_BLOCK_COORD:
-            raise ValueError(f"points reach {reach:.0f} m from the world origin, beyond this volume's index range")
         ray_length = 2 * v.sdf_trunc
         if v.space_carving:
             ray_length += np.sqrt(((points - origin) ** 2).sum(1).max())

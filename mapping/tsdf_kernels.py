@@ -21,7 +21,6 @@ EMPTY_KEY = np.int64(-1)
 _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 _KEY_MASK = (1 << _KEY_BITS) - 1
-MAX_BLOCK_COORD = _KEY_OFFSET - 1
 _FLT_MAX = np.float32(np.finfo(np.float32).max)
 
 
