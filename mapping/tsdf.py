@@ -43,17 +43,12 @@ def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, n
     origin = origin.reshape(-1)
     if origin.shape != (3,):
         raise ValueError(f"origin must have shape (3,) or be a (4, 4) pose, got {np.shape(origin)}")
-    # One pass over the points: NaN and inf propagate into the maximum.
-    extent = max(float(np.abs(points).max(initial=0.0)), float(np.abs(origin).max()))
+    # NaN and inf propagate into the extremes: no separate pass over the points.
+    extremes = [np.abs(origin).max()] + ([points.max(), -points.min()] if len(points) else [])
+    extent = float(np.max(extremes))
     if not np.isfinite(extent):
         raise ValueError("points and origin must be finite (found NaN or inf)")
     return points, np.ascontiguousarray(origin), extent
-
-
-def _default_threads() -> int:
-    import numba
-
-    return numba.get_num_threads()
 
 
 class TSDFVolume:
@@ -62,23 +57,24 @@ class TSDFVolume:
     voxel_size and sdf_trunc in metres (stored as float32, as VDBFusion does); space_carving also
     updates the free space between the sensor and each point. backend: "numba" (default) or
     "vdbfusion" (the reference library, same calls). threads (numba backend): how many threads
-    integrate, default numba's thread count; the result is identical for any count.
+    integrate; the result is identical for any count. Each thread walks every ray, so more threads
+    pay off only where cores are free (on a busy 2-core machine one thread is fastest).
     """
 
     def __init__(self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, backend: str = "numba",
-                 threads: int | None = None):
+                 threads: int = 1):
         if not voxel_size > 0 or not sdf_trunc > 0:
             raise ValueError(f"voxel_size and sdf_trunc must be positive, got {voxel_size} and {sdf_trunc}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if threads is not None and threads < 1:
+        if threads < 1:
             raise ValueError(f"threads must be at least 1, got {threads}")
         self.voxel_size = float(np.float32(voxel_size))
         self.sdf_trunc = float(np.float32(sdf_trunc))
         self.space_carving = bool(space_carving)
         self.backend = backend
         if backend == "numba":
-            self._impl = _NumbaBackend(self, threads or _default_threads())
+            self._impl = _NumbaBackend(self, int(threads))
         else:
             self._impl = _VDBFusionBackend(self)
 
@@ -165,14 +161,19 @@ class _NumbaBackend:
             ray_length += np.sqrt(((points - origin) ** 2).sum(1).max())
         # A segment of length L crosses at most 3 * (L / block size + 1) blocks.
         self._ray_blocks = max(self._ray_blocks, 3 * (int(np.ceil(ray_length / (8 * v.voxel_size))) + 2))
+        settings = (np.float32(v.voxel_size), np.float32(v.sdf_trunc), v.space_carving, np.float32(weight))
         next_ray = np.zeros(len(self._keys), np.int64)
         while next_ray.min() < len(points):
             while self._max_blocks() <= self._n_blocks.max():
                 self._grow()
-            self._k.integrate_partitions(
-                points, origin, np.float32(v.voxel_size), np.float32(v.sdf_trunc), v.space_carving, np.float32(weight),
-                self._keys, self._index, self._tsdf, self._weights, self._n_blocks, next_ray, self._max_blocks(),
-            )
+            if len(self._keys) == 1:  # no thread pool start-up for a single partition
+                self._n_blocks[0], next_ray[0] = self._k.integrate_owned_rays(
+                    points, origin, *settings, self._keys[0], self._index[0], self._tsdf[0], self._weights[0],
+                    self._n_blocks[0], next_ray[0], self._max_blocks(), 0, 1,
+                )
+            else:
+                self._k.integrate_partitions(points, origin, *settings, self._keys, self._index, self._tsdf,
+                                             self._weights, self._n_blocks, next_ray, self._max_blocks())
 
     def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""

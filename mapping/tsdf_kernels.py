@@ -149,15 +149,17 @@ def integrate_owned_rays(
         step_x, next_x, delta_x = _axis_setup(dx, one / dx, vx, pos_x, t0)
         step_y, next_y, delta_y = _axis_setup(dy, one / dy, vy, pos_y, t0)
         step_z, next_z, delta_z = _axis_setup(dz, one / dz, vz, pos_z, t0)
-        cached_key = EMPTY_KEY
+        entered = True  # into a new block: look it up (first voxel, then on crossing a multiple of 8)
         owned = False
         block = 0
+        key = EMPTY_KEY
+        near = 0
         while True:
-            bx, by, bz = vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS
-            key = pack_block_key(bx, by, bz)
-            if key != cached_key:
+            if entered:
+                entered = False
+                bx, by, bz = vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS
+                key = pack_block_key(bx, by, bz)
                 owned = n_partitions == 1 or block_owner(key, n_partitions) == partition
-                cached_key = key
                 near = (bx & 3) | ((by & 3) << 2) | ((bz & 3) << 4)
                 block = cache_rows[near] if cache_keys[near] == key else -1
             cx, cy, cz = vx * vs_d + half_vs_d, vy * vs_d + half_vs_d, vz * vs_d + half_vs_d
@@ -187,14 +189,17 @@ def integrate_owned_rays(
                 t = next_x
                 next_x += delta_x
                 vx += step_x
+                entered = (vx & 7) == (0 if step_x > 0 else 7)
             elif next_y < next_z:
                 t = next_y
                 next_y += delta_y
                 vy += step_y
+                entered = (vy & 7) == (0 if step_y > 0 else 7)
             else:
                 t = next_z
                 next_z += delta_z
                 vz += step_z
+                entered = (vz & 7) == (0 if step_z > 0 else 7)
             if not t <= t1:
                 break
     return n_blocks, points.shape[0]
