@@ -35,36 +35,6 @@ THREADS = (1, 2)
 KITTI_CITY = ROOT.parent / "shared" / "data" / "kitti_city_22"
 
 
-def drive_scans(root: Path, n_scans: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The first n_scans of a SemanticKITTI sequence as (world points (N,3), sensor origin (3,))."""
-    from mapping.semantic_kitti import SemanticKittiSequence
-
-    sequence = SemanticKittiSequence(root)
-    poses = sequence.poses
-    scans = []
-    for i in range(min(n_scans, len(sequence))):
-        points = sequence.scan(i)[:, :3].astype(np.float64)
-        scans.append((points @ poses[i][:3, :3].T + poses[i][:3, 3], poses[i][:3, 3].copy()))
-    return scans
-
-
-def kitti_city_scans() -> list[tuple[np.ndarray, np.ndarray]]:
-    """The 22 real KITTI city scans with KISS-ICP poses (MapMOS's odometry settings)."""
-    from kiss_icp.config import load_config
-    from kiss_icp.kiss_icp import KissICP
-
-    config = load_config(None)
-    config.data.deskew, config.data.min_range, config.mapping.voxel_size = False, 3.0, 0.5
-    odometry = KissICP(config)
-    scans = []
-    for path in sorted((KITTI_CITY / "velodyne").glob("*.bin")):
-        points = np.fromfile(path, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
-        odometry.register_frame(points, np.zeros(0))
-        pose = odometry.last_pose
-        scans.append((points @ pose[:3, :3].T + pose[:3, 3], pose[:3, 3].copy()))
-    return scans
-
-
 def time_ours(case: dict, threads: int) -> tuple[float, float, TSDFVolume]:
     """One integration of the case: seconds, peak RSS growth (MiB) and the volume."""
     parity.reset_peak_rss()
@@ -82,9 +52,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     if args.drive:
-        scans, source = drive_scans(args.drive, args.scans), f"simulated drive {args.drive}"
+        scans, source = parity.sequence_scans(args.drive, args.scans), f"simulated drive {args.drive}"
     else:
-        scans, source = kitti_city_scans(), "22 real KITTI city scans, KISS-ICP poses"
+        scans = parity.kiss_icp_scans(sorted((KITTI_CITY / "velodyne").glob("*.bin")))
+        source = "22 real KITTI city scans, KISS-ICP poses"
     with tempfile.TemporaryDirectory() as tmp:
         case_path = Path(tmp) / "case.npz"
         parity.save_case(case_path, scans, VOXEL_M, TRUNC_M, False, (MIN_WEIGHT,), source)

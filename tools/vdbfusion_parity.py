@@ -132,10 +132,16 @@ def vdbfusion_reference(case_path: Path, workdir: Path) -> dict:
     return result
 
 
-def kitti_scans(n_scans: int, stride: int, max_range: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The first real KITTI odometry 00 scans, registered with KISS-ICP (MapMOS's settings), in world metres.
+def _to_world(points: np.ndarray, pose: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor-frame points (N,3) and a (4,4) world <- sensor pose -> (world points + offset, origin + offset)."""
+    return points @ pose[:3, :3].T + pose[:3, 3] + offset, pose[:3, 3] + offset
 
-    Every `stride`-th point within `max_range` metres is kept; the scene is shifted by SCENE_OFFSET.
+
+def kiss_icp_scans(paths: list[Path], keep_range: tuple[float, float] = (0.0, np.inf), stride: int = 1,
+                   offset: np.ndarray = np.zeros(3)) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Real KITTI .bin scans registered with KISS-ICP (MapMOS's odometry settings), in world metres.
+
+    Registration sees every point; every `stride`-th point within `keep_range` metres is returned.
     """
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
@@ -145,15 +151,25 @@ def kitti_scans(n_scans: int, stride: int, max_range: float) -> list[tuple[np.nd
     config.mapping.voxel_size = 0.5
     odometry = KissICP(config)
     scans = []
-    for i in range(n_scans):
-        path = KITTI_00 / "velodyne" / f"{i:06d}.bin"
+    for path in paths:
         points = np.fromfile(path, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
         odometry.register_frame(points, np.zeros(0))
-        pose = odometry.last_pose
-        rng = np.linalg.norm(points, axis=1)
-        kept = points[(rng > 3.0) & (rng < max_range)][::stride]
-        scans.append((kept @ pose[:3, :3].T + pose[:3, 3] + SCENE_OFFSET, pose[:3, 3] + SCENE_OFFSET))
+        distance = np.linalg.norm(points, axis=1)
+        kept = points[(distance > keep_range[0]) & (distance < keep_range[1])][::stride]
+        scans.append(_to_world(kept, odometry.last_pose, offset))
     return scans
+
+
+def sequence_scans(root: Path, n_scans: int, stride: int = 1,
+                   offset: np.ndarray = np.zeros(3)) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The first n_scans of a SemanticKITTI sequence (e.g. `mosmap simulate` output), every `stride`-th
+    point, in world metres."""
+    from mapping.semantic_kitti import SemanticKittiSequence
+
+    sequence = SemanticKittiSequence(root)
+    poses = sequence.poses
+    return [_to_world(sequence.scan(i)[::stride, :3].astype(np.float64), poses[i], offset)
+            for i in range(min(n_scans, len(sequence)))]
 
 
 def simulated_scans(workdir: Path, n_scans: int, stride: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -161,24 +177,17 @@ def simulated_scans(workdir: Path, n_scans: int, stride: int, seed: int) -> list
 
     The simulated street has axis-aligned planes at round coordinates; the shift keeps them off grid planes.
     """
-    from mapping.semantic_kitti import SemanticKittiSequence
-
     root = workdir / "sim"
     subprocess.run([sys.executable, "-m", "mapping.cli", "simulate", str(root), "--sensor", "hdl64",
                     "--scans", str(n_scans), "--seed", str(seed)], check=True, cwd=ROOT,
                    env=dict(os.environ, PYTHONPATH=str(ROOT)))
-    sequence = SemanticKittiSequence(root)
-    poses = sequence.poses
-    scans = []
-    for i in range(n_scans):
-        points = sequence.scan(i)[::stride, :3].astype(np.float64)
-        scans.append((points @ poses[i][:3, :3].T + poses[i][:3, 3] + SCENE_OFFSET, poses[i][:3, 3] + SCENE_OFFSET))
-    return scans
+    return sequence_scans(root, n_scans, stride, SCENE_OFFSET)
 
 
 def cases(workdir: Path) -> dict[str, Path]:
     """Write every fixture case's inputs under workdir; returns case name -> inputs path."""
-    kitti = kitti_scans(n_scans=3, stride=12, max_range=40.0)
+    kitti = kiss_icp_scans([KITTI_00 / "velodyne" / f"{i:06d}.bin" for i in range(3)], keep_range=(3.0, 40.0),
+                           stride=12, offset=SCENE_OFFSET)
     kitti_source = "KITTI odometry 00 scans 0-2, KISS-ICP poses"
     sim = simulated_scans(workdir, n_scans=4, stride=16, seed=7)
     sim_source = "mosmap simulate --sensor hdl64 --scans 4 --seed 7, every 16th point"
