@@ -154,6 +154,10 @@ def integrate_owned_rays(
         block = 0
         key = EMPTY_KEY
         near = 0
+        # Voxel centre offsets, recomputed (same formula as VDBFusion) only for the axis that stepped.
+        cx, cy, cz = vx * vs_d + half_vs_d, vy * vs_d + half_vs_d, vz * vs_d + half_vs_d
+        ax, ay, az = px - cx, py - cy, pz - cz
+        ex, ey, ez = cx - ox, cy - oy, cz - oz
         while True:
             if entered:
                 entered = False
@@ -162,9 +166,7 @@ def integrate_owned_rays(
                 owned = n_partitions == 1 or block_owner(key, n_partitions) == partition
                 near = (bx & 3) | ((by & 3) << 2) | ((bz & 3) << 4)
                 block = cache_rows[near] if cache_keys[near] == key else -1
-            cx, cy, cz = vx * vs_d + half_vs_d, vy * vs_d + half_vs_d, vz * vs_d + half_vs_d
-            ax, ay, az = px - cx, py - cy, pz - cz
-            proj = (cx - ox) * ax + (cy - oy) * ay + (cz - oz) * az
+            proj = ex * ax + ey * ay + ez * az
             # VDBFusion's sign = proj / |proj| is NaN at proj == 0, which fails its sdf > -trunc test.
             if owned and proj != 0.0:
                 dist = np.sqrt(ax * ax + ay * ay + az * az)
@@ -190,16 +192,22 @@ def integrate_owned_rays(
                 next_x += delta_x
                 vx += step_x
                 entered = (vx & 7) == (0 if step_x > 0 else 7)
+                cx = vx * vs_d + half_vs_d
+                ax, ex = px - cx, cx - ox
             elif next_y < next_z:
                 t = next_y
                 next_y += delta_y
                 vy += step_y
                 entered = (vy & 7) == (0 if step_y > 0 else 7)
+                cy = vy * vs_d + half_vs_d
+                ay, ey = py - cy, cy - oy
             else:
                 t = next_z
                 next_z += delta_z
                 vz += step_z
                 entered = (vz & 7) == (0 if step_z > 0 else 7)
+                cz = vz * vs_d + half_vs_d
+                az, ez = pz - cz, cz - oz
             if not t <= t1:
                 break
     return n_blocks, points.shape[0]
