@@ -20,8 +20,10 @@ from mapping.atomic import atomic_path
 BACKENDS = ("numba", "vdbfusion")
 MESH_SUFFIXES = (".ply", ".obj")
 _MAX_LOAD = 0.5
-_INITIAL_BLOCKS = 1 << 12
-# Pools grow 4x at a time: fresh zeroed pages cost no memory until written, copies cost time.
+_INITIAL_SLOTS = 1 << 13
+# Pools start large and grow 4x: zeroed pages cost no memory until written (np.zeros maps them
+# lazily), while copying a grown pool costs time. 1 << 16 blocks is a 100-scan drive at 0.1 m.
+_INITIAL_BLOCKS = 1 << 16
 _POOL_GROWTH = 4
 # Block coordinates fit 21 bits each in the hash keys (mapping.tsdf_kernels), voxel indices 24.
 MAX_BLOCK_COORD = (1 << 20) - 1
@@ -124,10 +126,10 @@ class _NumbaBackend:
 
         self._k = tsdf_kernels
         self._volume = volume
-        self._keys = np.full((threads, 2 * _INITIAL_BLOCKS), tsdf_kernels.EMPTY_KEY, np.int64)
+        self._keys = np.full((threads, _INITIAL_SLOTS), tsdf_kernels.EMPTY_KEY, np.int64)
         self._index = np.zeros_like(self._keys)
         self._tsdf = np.zeros((threads, _INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS), np.float32)
-        self._weights = np.zeros_like(self._tsdf)
+        self._weights = np.zeros(self._tsdf.shape, np.float32)
         self._n_blocks = np.zeros(threads, np.int64)
         self._ray_blocks = 0
 
