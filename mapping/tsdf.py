@@ -105,6 +105,13 @@ class TSDFVolume:
         a cube is meshed only when all 8 corner voxels are observed with weight >= min_weight."""
         return self._impl.extract_mesh(float(min_weight))
 
+    def write_vdb_grids(self, path: str | os.PathLike) -> None:
+        """vdbfusion backend: write its tsdf and weight grids to an OpenVDB file, atomically (vdbfusion's
+        wheels give Python no other way to its voxels; read the file with pyopenvdb)."""
+        if self.backend != "vdbfusion":
+            raise NotImplementedError("write_vdb_grids needs backend='vdbfusion'; use voxels() with numba")
+        self._impl.write_grids(path)
+
     @property
     def n_blocks(self) -> int:
         """Allocated 8^3 voxel blocks (numba backend): the memory footprint is n_blocks * 4 KiB."""
@@ -218,14 +225,13 @@ class _VDBFusionBackend:
             self._vdb.integrate(points, origin, weight=weight)
 
     def write_grids(self, path: str | os.PathLike) -> None:
-        """Write VDBFusion's tsdf and weight grids to an OpenVDB file (read it with `read_vdb_voxels`)."""
         with atomic_path(path) as tmp:
             self._vdb.extract_vdb_grids(str(tmp))
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError(
             "vdbfusion's wheels do not expose their grids to Python: write them with "
-            "TSDFVolume._impl.write_grids(path) and read them with a pyopenvdb interpreter"
+            "TSDFVolume.write_vdb_grids(path) and read them with pyopenvdb (tools/vdbfusion_parity.py read-vdb)"
         )
 
     def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:

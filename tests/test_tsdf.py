@@ -205,6 +205,8 @@ def test_input_errors_are_clear():
         TSDFVolume(0.0, 0.3)
     with pytest.raises(ValueError, match="threads"):
         TSDFVolume(0.1, 0.3, threads=0)
+    with pytest.raises(NotImplementedError, match="vdbfusion"):
+        volume.write_vdb_grids("grids.vdb")
 
 
 def test_vdbfusion_backend_explains_where_it_installs():

@@ -81,7 +81,7 @@ def run_reference(case_path: Path, out: Path) -> None:
         volume.integrate(points, origin)
     seconds = time.perf_counter() - start
     peak_growth_mib = (rss_kib("VmHWM") - rss_before) / 1024
-    volume._impl.write_grids(out / "grids.vdb")
+    volume.write_vdb_grids(out / "grids.vdb")
     for i, m in enumerate(case["min_weights"]):
         mesh = volume.extract_mesh(float(m))
         np.savez(out / f"mesh_{i}.npz", vertices=mesh.vertices, faces=mesh.faces)
