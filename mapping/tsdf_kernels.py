@@ -80,6 +80,15 @@ def _axis_setup(direction, inv_dir, voxel, pos, t0):
     return -1, t0 + (np.float32(voxel) - pos) * inv_dir, -inv_dir
 
 
+@nb.njit(cache=True, inline="always")
+def _step(next_t, delta, voxel, step, point, origin, vs_d, half_vs_d):
+    """Advance the DDA one voxel along one axis: (crossing time, next crossing time, voxel index,
+    whether a new block was entered, point - voxel centre, voxel centre - origin) on that axis."""
+    voxel += step
+    centre = voxel * vs_d + half_vs_d
+    return next_t, next_t + delta, voxel, (voxel & 7) == (0 if step > 0 else 7), point - centre, centre - origin
+
+
 @nb.njit(cache=True, parallel=True)
 def integrate_partitions(
     points, origin, voxel_size, sdf_trunc, space_carving, weight,
@@ -188,26 +197,11 @@ def integrate_owned_rays(
                     weights[block, local] = new_w
             # OpenVDB's math::MinIndex, ties included: x only when strictly smallest, then y before z.
             if next_x < next_y and next_x < next_z:
-                t = next_x
-                next_x += delta_x
-                vx += step_x
-                entered = (vx & 7) == (0 if step_x > 0 else 7)
-                cx = vx * vs_d + half_vs_d
-                ax, ex = px - cx, cx - ox
+                t, next_x, vx, entered, ax, ex = _step(next_x, delta_x, vx, step_x, px, ox, vs_d, half_vs_d)
             elif next_y < next_z:
-                t = next_y
-                next_y += delta_y
-                vy += step_y
-                entered = (vy & 7) == (0 if step_y > 0 else 7)
-                cy = vy * vs_d + half_vs_d
-                ay, ey = py - cy, cy - oy
+                t, next_y, vy, entered, ay, ey = _step(next_y, delta_y, vy, step_y, py, oy, vs_d, half_vs_d)
             else:
-                t = next_z
-                next_z += delta_z
-                vz += step_z
-                entered = (vz & 7) == (0 if step_z > 0 else 7)
-                cz = vz * vs_d + half_vs_d
-                az, ez = pz - cz, cz - oz
+                t, next_z, vz, entered, az, ez = _step(next_z, delta_z, vz, step_z, pz, oz, vs_d, half_vs_d)
             if not t <= t1:
                 break
     return n_blocks, points.shape[0]
