@@ -1,0 +1,96 @@
+"""Sparse convolutions on feature matrices: submanifold (any odd kernel), stride-2 and transposed.
+
+Weights are (K, Cin, Cout) with K kernel slots in MinkowskiEngine's order (see kernel_map). All
+functions are device-agnostic and differentiable.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from mos.sparse.kernel_map import Downsampling, KernelMap
+
+# Below this many input columns (Cin * K) a submanifold conv gathers all taps into one matrix and does
+# one GEMM (the 5x5x5x1 stem on one feature); above it, it loops over slots, one GEMM each.
+IM2COL_MAX_COLUMNS = 256
+
+
+def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """out[c] = sum_k x[c + d_k] @ weight[k] on the input voxels; x (N, Cin) -> (N, Cout)."""
+    num_slots, cin, _ = weight.shape
+    if len(kernel_map.in_rows) != num_slots:
+        raise ValueError(f"kernel map has {len(kernel_map.in_rows)} slots, weight {num_slots}")
+    if cin * num_slots <= IM2COL_MAX_COLUMNS:
+        return _im2col_conv(x, weight, kernel_map)
+    return _SlotLoopConv.apply(x, weight, kernel_map)
+
+
+def _im2col_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    num_slots, cin, cout = weight.shape
+    columns = x.new_zeros(x.shape[0], num_slots, cin)
+    for slot in range(num_slots):
+        columns[kernel_map.out_rows[slot], slot] = x[kernel_map.in_rows[slot]]
+    return columns.view(x.shape[0], num_slots * cin) @ weight.reshape(num_slots * cin, cout)
+
+
+def _add_rows_mm_(out: torch.Tensor, rows: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """out[rows] += a @ b for unique `rows`: gather, GEMM in place, write back (faster than index_add_)."""
+    block = out.index_select(0, rows)
+    torch.addmm(block, a, b, out=block)
+    out.index_copy_(0, rows, block)
+
+
+class _SlotLoopConv(torch.autograd.Function):
+    """Centre slot as one GEMM, every other slot as gather -> GEMM -> write back, with a matching backward."""
+
+    @staticmethod
+    def forward(ctx, x, weight, kernel_map):
+        ctx.save_for_backward(x, weight)
+        ctx.kernel_map = kernel_map
+        c = kernel_map.center
+        out = x @ weight[c]
+        for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows)):
+            if slot != c and src.numel():
+                _add_rows_mm_(out, dst, x.index_select(0, src), weight[slot])
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        x, weight = ctx.saved_tensors
+        kernel_map = ctx.kernel_map
+        c = kernel_map.center
+        need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_x = grad_out @ weight[c].t() if need_x else None
+        grad_w = torch.zeros_like(weight) if need_w else None
+        if need_w:
+            grad_w[c] = x.t() @ grad_out
+        for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows)):
+            if slot == c or not src.numel():
+                continue
+            grad_dst = grad_out.index_select(0, dst)
+            if need_w:
+                torch.mm(x.index_select(0, src).t(), grad_dst, out=grad_w[slot])
+            if need_x:
+                _add_rows_mm_(grad_x, src, grad_dst, weight[slot].t())
+        return grad_x, grad_w, None
+
+
+def strided_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -> torch.Tensor:
+    """Kernel 2x2x2x1, stride 2x2x2x1: x (N, Cin) parents -> (Nc, Cout) children, one GEMM.
+
+    Each parent lands in its child's block of 8 slots; the blocks flatten to (Nc, 8 * Cin).
+    """
+    num_children = len(down.child)
+    slots, cin, cout = weight.shape
+    blocks = x.new_zeros(num_children * slots, cin).index_copy(0, down.child_row * slots + down.slot, x)
+    return blocks.view(num_children, slots * cin) @ weight.reshape(slots * cin, cout)
+
+
+def transposed_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -> torch.Tensor:
+    """The transpose of `strided_conv`: x (Nc, Cin) children -> (N, Cout) on the parents, one GEMM.
+
+    out[p] = x[child(p)] @ weight[slot(p)]: the output voxels are the parent set of `down`.
+    """
+    slots, cin, cout = weight.shape
+    per_slot = x @ weight.permute(1, 0, 2).reshape(cin, slots * cout)
+    return per_slot.view(-1, cout).index_select(0, down.child_row * slots + down.slot)

@@ -1,0 +1,159 @@
+"""Every sparse op against a dense torch reference in float64: forward values and gradients."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mos.sparse import (
+    CoordinateSet,
+    downsampling,
+    kernel_offsets,
+    strided_conv,
+    submanifold_conv,
+    submanifold_map,
+    transposed_conv,
+)
+
+GRID = (7, 6, 5)  # dense x, y, z extent of the random test voxels
+TIMES = 3
+
+
+def random_coords(seed: int, n: int = 120, batches: int = 2, times: int = TIMES) -> torch.Tensor:
+    """(n', 5) unique [b, x, y, z, t] inside the dense test grid, with negative coordinates too."""
+    g = torch.Generator().manual_seed(seed)
+    cols = [torch.randint(0, batches, (n,), generator=g)]
+    cols += [torch.randint(0, s, (n,), generator=g) - s // 2 for s in GRID]
+    cols.append(torch.randint(0, times, (n,), generator=g) - 1)
+    return torch.unique(torch.stack(cols, 1), dim=0)
+
+
+def to_dense(coords: torch.Tensor, feats: torch.Tensor, low: torch.Tensor, shape) -> torch.Tensor:
+    """(B, T, C, X, Y, Z) dense grid with feats at coords - low, zeros elsewhere."""
+    b, x, y, z, t = (coords - low).unbind(1)
+    dense = feats.new_zeros(shape[0], shape[4], feats.shape[1], *shape[1:4])
+    dense[b, t, :, x, y, z] = feats
+    return dense
+
+
+def dense_submanifold(coords, feats, weight, kernel_size):
+    """Reference: per output time slice, sum over time taps of conv3d, read at the active voxels."""
+    kx, ky, kz, kt = kernel_size
+    low = coords.min(0).values
+    shape = (coords - low).max(0).values + 1
+    dense = to_dense(coords, feats, low, shape.tolist())
+    cin, cout = weight.shape[1:]
+    # slot order x fastest: weight index = ((dt * kz + dz) * ky + dy) * kx + dx
+    w5 = weight.view(kt, kz, ky, kx, cin, cout).permute(0, 5, 4, 3, 2, 1)  # (kt, Cout, Cin, kx, ky, kz)
+    padding = (kx // 2, ky // 2, kz // 2)
+    out = dense.new_zeros(dense.shape[0], dense.shape[1], cout, *dense.shape[3:])
+    for t in range(dense.shape[1]):
+        for j in range(kt):
+            ts = t + j - kt // 2
+            if 0 <= ts < dense.shape[1]:
+                out[:, t] += F.conv3d(dense[:, ts], w5[j], padding=padding)
+    b, x, y, z, t = (coords - low).unbind(1)
+    return out[b, t, :, x, y, z]
+
+
+@pytest.mark.parametrize("kernel_size", [(3, 3, 3, 3), (5, 5, 5, 1), (3, 1, 5, 3), (1, 1, 1, 1)])
+def test_submanifold_conv_matches_dense_conv3d(kernel_size):
+    coords = random_coords(0)
+    cs, inverse = CoordinateSet.from_coords(coords)
+    coords = cs.coords
+    g = torch.Generator().manual_seed(1)
+    cin = 1 if kernel_size == (5, 5, 5, 1) else 3  # covers the im2col path and the slot loop
+    x = torch.randn(len(cs), cin, dtype=torch.float64, generator=g, requires_grad=True)
+    k = torch.tensor(kernel_size).prod().item()
+    w = torch.randn(k, cin, 4, dtype=torch.float64, generator=g, requires_grad=True)
+    out = submanifold_conv(x, w, submanifold_map(cs, kernel_size))
+    ref = dense_submanifold(coords, x, w, kernel_size)
+    assert torch.allclose(out, ref, atol=1e-12)
+    grad = torch.randn_like(out)
+    gx, gw = torch.autograd.grad(out, (x, w), grad)
+    rx, rw = torch.autograd.grad(ref, (x, w), grad)
+    assert torch.allclose(gx, rx, atol=1e-12) and torch.allclose(gw, rw, atol=1e-12)
+
+
+def test_kernel_offsets_are_x_fastest():
+    offsets = kernel_offsets((3, 3, 3, 3))
+    assert offsets[0].tolist() == [-1, -1, -1, -1]
+    assert offsets[1].tolist() == [0, -1, -1, -1]
+    assert offsets[3].tolist() == [-1, 0, -1, -1]
+    assert offsets[40].tolist() == [0, 0, 0, 0]
+    assert (offsets.flip(0) == -offsets).all()  # slot K-1-k mirrors slot k
+
+
+def test_kernel_map_pairs_are_true_neighbours():
+    cs, _ = CoordinateSet.from_coords(random_coords(2, n=300))
+    kmap = submanifold_map(cs, (3, 3, 3, 3))
+    offsets = kernel_offsets((3, 3, 3, 3))
+    coords = cs.coords
+    all_pairs = set()
+    for slot in range(81):
+        src, dst = kmap.in_rows[slot], kmap.out_rows[slot]
+        assert torch.equal(coords[src, 1:], coords[dst, 1:] + offsets[slot])
+        assert torch.equal(coords[src, 0], coords[dst, 0])
+        assert dst.unique().numel() == dst.numel()
+        all_pairs |= set(zip(src.tolist(), dst.tolist()))
+    diff = (coords[:, None, 1:] - coords[None, :, 1:]).abs().max(2).values
+    same_batch = coords[:, None, 0] == coords[None, :, 0]
+    assert len(all_pairs) == int(((diff <= 1) & same_batch).sum())
+
+
+def test_strided_conv_matches_dense_conv3d_stride2():
+    coords = random_coords(3)
+    cs, _ = CoordinateSet.from_coords(coords)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(len(cs), 3, dtype=torch.float64, generator=g, requires_grad=True)
+    w = torch.randn(8, 3, 5, dtype=torch.float64, generator=g, requires_grad=True)
+    down = downsampling(cs)
+    out = strided_conv(x, w, down)
+    low = cs.coords.min(0).values
+    low[1:4] = torch.div(low[1:4], 2, rounding_mode="floor") * 2  # dense grid aligned to even voxels
+    shape = ((cs.coords - low).max(0).values + 2).tolist()
+    dense = to_dense(cs.coords, x, low, shape)
+    w3 = w.view(2, 2, 2, 3, 5).permute(4, 3, 2, 1, 0)  # slot = px + 2 py + 4 pz -> (Cout, Cin, px, py, pz)
+    ref_dense = torch.stack([F.conv3d(dense[:, t], w3, stride=2) for t in range(dense.shape[1])], 1)
+    child = down.child.coords.clone()
+    child[:, 1:4] -= low[1:4] // 2
+    child[:, 4] -= low[4]
+    b, cx, cy, cz, t = child.unbind(1)
+    ref = ref_dense[b, t, :, cx, cy, cz]
+    assert torch.allclose(out, ref, atol=1e-12)
+    grad = torch.randn_like(out)
+    for a, r in zip(torch.autograd.grad(out, (x, w), grad), torch.autograd.grad(ref, (x, w), grad)):
+        assert torch.allclose(a, r, atol=1e-12)
+
+
+def test_transposed_conv_matches_dense_conv_transpose3d():
+    cs, _ = CoordinateSet.from_coords(random_coords(5))
+    down = downsampling(cs)
+    g = torch.Generator().manual_seed(6)
+    xc = torch.randn(len(down.child), 4, dtype=torch.float64, generator=g, requires_grad=True)
+    w = torch.randn(8, 4, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    out = transposed_conv(xc, w, down)
+    low = down.child.coords.min(0).values
+    shape = ((down.child.coords - low).max(0).values + 1).tolist()
+    dense = to_dense(down.child.coords, xc, low, shape)
+    w3 = w.view(2, 2, 2, 4, 3).permute(3, 4, 2, 1, 0)  # (Cin, Cout, px, py, pz)
+    ref_dense = torch.stack([F.conv_transpose3d(dense[:, t], w3, stride=2) for t in range(dense.shape[1])], 1)
+    parent = cs.coords.clone()
+    parent[:, 1:4] -= 2 * low[1:4]
+    parent[:, 4] -= low[4]
+    b, px, py, pz, t = parent.unbind(1)
+    ref = ref_dense[b, t, :, px, py, pz]
+    assert torch.allclose(out, ref, atol=1e-12)
+    grad = torch.randn_like(out)
+    for a, r in zip(torch.autograd.grad(out, (xc, w), grad), torch.autograd.grad(ref, (xc, w), grad)):
+        assert torch.allclose(a, r, atol=1e-12)
+
+
+def test_downsampling_floors_negative_coordinates():
+    cs, _ = CoordinateSet.from_coords(torch.tensor([[0, -1, -2, 3, 0], [0, -2, -1, 2, 0], [0, 1, 0, 0, -1]]))
+    down = downsampling(cs)
+    assert down.child.stride == 2
+    children = down.child.coords[down.child_row].tolist()
+    by_parent = {tuple(p): (tuple(c), s) for p, c, s in zip(cs.coords.tolist(), children, down.slot.tolist())}
+    assert by_parent[(0, -1, -2, 3, 0)] == ((0, -1, -1, 1, 0), 1 + 0 + 4)
+    assert by_parent[(0, -2, -1, 2, 0)] == ((0, -1, -1, 1, 0), 0 + 2 + 0)
+    assert by_parent[(0, 1, 0, 0, -1)] == ((0, 0, 0, 0, -1), 1)
