@@ -1,0 +1,57 @@
+"""MapMOS's MinkUNet14: exact size, trainable, batch-separable and equivariant to stride-16 shifts."""
+
+import torch
+
+from mos.network import MinkUNet14, count_parameters
+from mos.predictor import point_logits
+
+
+def random_scene(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(n, 4) float64 [x, y, z, t] points at 0.1 m voxel centres, scan/map times, (n, 1) ages in [1, 2]."""
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.randint(-30, 30, (n, 2), generator=g)
+    z = torch.randint(-5, 10, (n, 1), generator=g)
+    cells = torch.cat([xy, z], 1)
+    t = -(torch.rand(n, 1, generator=g) < 0.6).double()
+    return torch.cat([(cells + 0.5) * 0.1, t], 1), (1 + torch.rand(n, 1, generator=g) * (-t)).float()
+
+
+def test_parameter_count_is_mapmos():
+    assert count_parameters(MinkUNet14()) == 1_846_977
+
+
+def test_training_step_reaches_every_parameter():
+    torch.manual_seed(0)
+    net = MinkUNet14().train()
+    points, ages = random_scene(1500, 1)
+    logits = point_logits(net, points, ages, 0.1)
+    assert logits.shape == (1500,) and torch.isfinite(logits).all()
+    loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, (points[:, 0] > 0).float())
+    loss.backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_batched_samples_do_not_interact():
+    torch.manual_seed(0)
+    net = MinkUNet14().eval()
+    a, fa = random_scene(800, 2)
+    b, fb = random_scene(700, 3)
+    with torch.inference_mode():
+        alone = torch.cat([point_logits(net, a, fa, 0.1), point_logits(net, b, fb, 0.1)])
+        batch = torch.cat([torch.zeros(800), torch.ones(700)]).long()
+        together = point_logits(net, torch.cat([a, b]), torch.cat([fa, fb]), 0.1, batch=batch)
+    assert torch.allclose(alone, together, atol=1e-5)
+
+
+def test_shift_by_sixteen_voxels_changes_nothing():
+    """Four stride-2 levels make the network equivariant to shifts by multiples of 16 voxels."""
+    torch.manual_seed(0)
+    net = MinkUNet14().eval()
+    points, ages = random_scene(1000, 4)
+    shifted = points + torch.tensor([1.6 * 3, -1.6 * 5, 1.6, 0.0], dtype=torch.float64)
+    with torch.inference_mode():
+        before = point_logits(net, points, ages, 0.1)
+        after = point_logits(net, shifted, ages, 0.1)
+    assert torch.allclose(before, after, atol=1e-5)
