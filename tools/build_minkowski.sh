@@ -43,8 +43,8 @@ if grep -rn "from collections import.*Sequence" --include=*.py .; then
     exit 1
 fi
 
-echo "== build (CPU only, OpenBLAS, MAX_JOBS=$MAX_JOBS)"
-"$VENV/bin/python" setup.py build_ext --blas=openblas --cpu_only
+echo "== build and install (CPU only, OpenBLAS, MAX_JOBS=$MAX_JOBS)"
+# `install` runs build_ext itself; a separate `build_ext` first was measured to compile everything twice.
 "$VENV/bin/python" setup.py install --blas=openblas --cpu_only
 
 echo "== smoke test"

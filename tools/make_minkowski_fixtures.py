@@ -205,6 +205,8 @@ def main() -> None:
 
     net = MEMapMOSNet()
     randomize(net, generator)
+    # saved before the training-mode pass below updates the BatchNorm running statistics
+    state = {"mos." + k: v.clone().half() if v.is_floating_point() else v.clone() for k, v in net.state_dict().items()}
     ones = np.ones((len(scan) + len(map_points), 1), np.float32)
     times = np.concatenate([np.zeros(len(scan)), -np.ones(len(map_points))])[:, None].astype(np.float32)
     coordinates = torch.from_numpy(np.hstack([0 * ones, np.vstack([scan, map_points]), times]))
@@ -220,10 +222,6 @@ def main() -> None:
     params = dict(net.MinkUNet.named_parameters())
 
     args.out.mkdir(parents=True, exist_ok=True)
-    net.eval()
-    state = {"mos." + k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
-    randomized = {"mos." + k: v for k, v in net.state_dict().items()}
-    assert all(torch.equal(state[k].float(), randomized[k].float()) for k in state)
     torch.save({"epoch": 0, "global_step": 0, "pytorch-lightning_version": "1.6.4", "state_dict": state},
                args.out / "mapmos_random.ckpt")
     np.savez_compressed(

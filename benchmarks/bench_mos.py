@@ -1,0 +1,236 @@
+"""Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
+
+    flock /tmp/mosmap-heavy.lock python benchmarks/bench_mos.py [--me-python /work/me-venv/bin/python]
+
+Inputs are real KITTI scans (../shared/data/kitti_city_22): scan 10 as the current scan and scans 0-9,
+registered with KISS-ICP and moved into the current sensor frame, as the local map, subsampled to
+100k and 300k points in all (40 % scan). Both implementations run the same MapMOS network with the
+same random weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved
+inputs, each workload in its own subprocess with 2 torch threads: inference (points in, logits out)
+at 100k and 300k, and a training step (forward, BCE loss, backward, Adam step) at 100k. Reports
+medians over repeats, ratios ME / mosmap, peak RSS growth of the workload, and the largest logit
+difference between the two. Prints a JSON and a table; MinkowskiEngine columns need its venv
+(tools/build_minkowski.sh).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "kitti_city_22" / "velodyne"
+SIZES = {"100k": 100_000, "300k": 300_000}
+SCAN_SHARE = 0.4
+SCAN_ID = 10
+THREADS = 2
+WORKLOADS = [("inference", "100k"), ("inference", "300k"), ("training", "100k")]
+
+
+def prepare_inputs(out_dir: Path) -> dict[str, Path]:
+    """KISS-ICP the first 11 scans; write scan + local map (current frame) at each size to npz."""
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    odometry = KissICP(load_config(None))
+    frames, poses = [], []
+    for i in range(SCAN_ID + 1):
+        raw = np.fromfile(DATA / f"{i:06d}.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        frame, _ = odometry.register_frame(raw, np.zeros(0))
+        frames.append(frame)
+        poses.append(odometry.last_pose.copy())
+    to_current = np.linalg.inv(poses[-1])
+    map_points, map_ids = [], []
+    for i in range(SCAN_ID):
+        world = frames[i] @ poses[i][:3, :3].T + poses[i][:3, 3]
+        map_points.append(world @ to_current[:3, :3].T + to_current[:3, 3])
+        map_ids.append(np.full(len(frames[i]), i, dtype=np.float64))
+    map_points, map_ids = np.concatenate(map_points), np.concatenate(map_ids)
+    rng = np.random.default_rng(0)
+    paths = {}
+    for name, total in SIZES.items():
+        n_scan = int(total * SCAN_SHARE)
+        scan_rows = rng.choice(len(frames[-1]), n_scan, replace=False)
+        map_rows = rng.choice(len(map_points), total - n_scan, replace=False)
+        paths[name] = out_dir / f"input_{name}.npz"
+        np.savez(
+            paths[name],
+            scan_points=frames[-1][scan_rows].astype(np.float32),
+            map_points=map_points[map_rows].astype(np.float32),
+            map_timestamps=map_ids[map_rows],
+            scan_index=np.float64(SCAN_ID),
+        )
+    return paths
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def worker(impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logits_out: Path) -> dict:
+    """One workload in this process: returns times (s) and peak RSS; saves the inference logits."""
+    torch.set_num_threads(THREADS)
+    case = np.load(inputs)
+    if impl == "mosmap":
+        run, network = _mosmap_runner(case, weights, mode)
+    else:
+        run, network = _minkowski_runner(case, weights, mode)
+    optimizer = torch.optim.Adam(network.parameters(), lr=1e-4, weight_decay=1e-4)
+    baseline = rss_mb()
+    times = []
+    for _ in range(repeats + 1):  # the first run warms up allocators and caches
+        start = time.perf_counter()
+        logits = run()
+        if mode == "training":
+            optimizer.zero_grad()
+            labels = (torch.arange(len(logits)) % 7 == 0).float()
+            torch.nn.functional.binary_cross_entropy_with_logits(logits, labels).backward()
+            optimizer.step()
+        times.append(time.perf_counter() - start)
+    if mode == "inference":
+        np.save(logits_out, logits.detach().numpy())
+    return {"times_s": times[1:], "peak_rss_mb": rss_mb(), "setup_rss_mb": baseline}
+
+
+def _mosmap_runner(case, weights: Path, mode: str):
+    from mos import MOSConfig, ScanToMapMOS
+    from mos.checkpoint import load_checkpoint, network_from_state_dict
+    from mos.predictor import MAP_TIME, SCAN_TIME, normalized_age, point_logits
+
+    state_dict, _, _ = load_checkpoint(weights)
+    model = ScanToMapMOS(MOSConfig(max_range=None), network_from_state_dict(state_dict, str(weights)))
+    scan, map_points, stamps = case["scan_points"], case["map_points"], case["map_timestamps"]
+    if mode == "inference":
+        return lambda: torch.from_numpy(np.concatenate(model.predict(scan, map_points, stamps, float(case["scan_index"])))), model.network
+    times = np.concatenate([np.full(len(scan), SCAN_TIME), np.full(len(map_points), MAP_TIME)])
+    points = torch.from_numpy(np.hstack([np.vstack([scan, map_points]), times[:, None]]).astype(np.float32))
+    ages = normalized_age(torch.from_numpy(np.concatenate([np.full(len(scan), case["scan_index"]), stamps]))).view(-1, 1)
+    model.network.train()
+    return lambda: point_logits(model.network, points, ages, model.config.voxel_size), model.network
+
+
+def _minkowski_runner(case, weights: Path, mode: str):
+    sys.path.insert(0, str(ROOT / "tools"))
+    from make_minkowski_fixtures import MEMapMOSNet
+
+    net = MEMapMOSNet()
+    net.load_state_dict({k[len("mos."):]: v.float() for k, v in torch.load(weights)["state_dict"].items()})
+    scan, map_points = case["scan_points"], case["map_points"]
+    times = np.concatenate([np.zeros(len(scan)), -np.ones(len(map_points))])[:, None]
+    xyz = np.vstack([scan, map_points])
+    coordinates = torch.from_numpy(np.hstack([np.zeros((len(xyz), 1)), xyz, times]).astype(np.float32))
+    indices = torch.from_numpy(np.concatenate([np.full(len(scan), case["scan_index"]), case["map_timestamps"]]).astype(np.float32))
+    if mode == "inference":
+        net.eval()
+
+        def infer():
+            with torch.no_grad():
+                return net(coordinates, indices)
+
+        return infer, net
+    net.train()
+    return lambda: net(coordinates, indices), net
+
+
+def make_minkowski_weights(path: Path) -> None:
+    """Seeded random MapMOS weights in MinkowskiEngine's layout, as a Lightning-like checkpoint."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    from make_minkowski_fixtures import SEED, MEMapMOSNet, randomize
+
+    net = MEMapMOSNet()
+    randomize(net, torch.Generator().manual_seed(SEED))
+    torch.save({"state_dict": {"mos." + k: v for k, v in net.state_dict().items()}}, path)
+
+
+def run_worker(python: str, impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logits: Path) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS=str(THREADS), PYTHONPATH=str(ROOT))
+    cmd = [python, __file__, "--worker", impl, mode, str(inputs), str(weights), str(repeats), str(logits)]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"{impl} {mode} worker failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--me-python", default="/work/me-venv/bin/python")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    args = parser.parse_args()
+    with_me = Path(args.me_python).is_file()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        inputs = prepare_inputs(tmp)
+        ours_weights = tmp / "mosmap.pt"
+        if with_me:
+            me_weights = tmp / "mapmos_random.ckpt"
+            subprocess.run([args.me_python, __file__, "--make-me-weights", str(me_weights)], check=True,
+                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
+            from mos.checkpoint import convert_mapmos_checkpoint
+
+            convert_mapmos_checkpoint(me_weights, ours_weights)
+        else:
+            from mos.checkpoint import save_checkpoint
+            from mos.config import MOSConfig
+            from mos.network import MinkUNet14
+
+            torch.manual_seed(0)
+            save_checkpoint(ours_weights, MinkUNet14(), MOSConfig(), {"source": "benchmark random weights"})
+        results = []
+        for mode, size in WORKLOADS:
+            row = {"workload": mode, "points": SIZES[size]}
+            for impl, python, weights in [("mosmap", sys.executable, ours_weights)] + (
+                [("minkowski", args.me_python, me_weights)] if with_me else []
+            ):
+                out = run_worker(python, impl, mode, inputs[size], weights, args.repeats, tmp / f"{impl}_{size}.npy")
+                row[impl] = {
+                    "median_s": statistics.median(out["times_s"]),
+                    "times_s": out["times_s"],
+                    "peak_rss_mb": out["peak_rss_mb"],
+                    "workload_rss_mb": out["peak_rss_mb"] - out["setup_rss_mb"],
+                }
+            if with_me:
+                row["speedup"] = row["minkowski"]["median_s"] / row["mosmap"]["median_s"]
+                if mode == "inference":
+                    diff = np.abs(np.load(tmp / f"mosmap_{size}.npy") - np.load(tmp / f"minkowski_{size}.npy"))
+                    row["max_abs_logit_diff"] = float(diff.max())
+            results.append(row)
+    report = {"threads": THREADS, "repeats": args.repeats, "torch": torch.__version__, "cuda": "not measured (no GPU)",
+              "results": results}
+    print(json.dumps(report, indent=1))
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=1))
+    print_table(results)
+
+
+def print_table(results: list[dict]) -> None:
+    header = f"{'workload':<10} {'points':>7} | {'mosmap s':>9} {'RSS+ MB':>8} | {'ME s':>7} {'RSS+ MB':>8} | {'ME/ours':>7} {'max |dlogit|':>12}"
+    print(header)
+    print("-" * len(header))
+    for r in results:
+        ours, me = r["mosmap"], r.get("minkowski")
+        me_cols = f"{me['median_s']:>7.3f} {me['workload_rss_mb']:>8.0f}" if me else f"{'-':>7} {'-':>8}"
+        ratio = f"{r['speedup']:>6.2f}x" if me else f"{'-':>7}"
+        diff = f"{r['max_abs_logit_diff']:>12.1e}" if "max_abs_logit_diff" in r else f"{'-':>12}"
+        print(f"{r['workload']:<10} {r['points']:>7} | {ours['median_s']:>9.3f} {ours['workload_rss_mb']:>8.0f} | {me_cols} | {ratio} {diff}")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--worker":
+        impl, mode, inputs, weights, repeats, logits = sys.argv[2:8]
+        print(json.dumps(worker(impl, mode, Path(inputs), Path(weights), int(repeats), Path(logits))))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--make-me-weights":
+        make_minkowski_weights(Path(sys.argv[2]))
+    else:
+        main()
