@@ -4,7 +4,7 @@
 
 Inputs are real KITTI scans (../shared/data/kitti_city_22): scan 10 as the current scan and scans 0-9,
 registered with KISS-ICP and moved into the current sensor frame, as the local map, subsampled to
-100k and 300k points in all (40 % scan). Both implementations run the same MapMOS network with the
+100k (40k scan) and 300k (100k scan) points in all. Both implementations run the same MapMOS network with the
 same random weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved
 inputs, each workload in its own subprocess with 2 torch threads: inference (points in, logits out)
 at 100k and 300k, and a training step (forward, BCE loss, backward, Adam step) at 100k. Reports
@@ -32,7 +32,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "kitti_city_22" / "velodyne"
 SIZES = {"100k": 100_000, "300k": 300_000}
-SCAN_SHARE = 0.4
+SCAN_POINTS = {"100k": 40_000, "300k": 100_000}  # the rest is local map
 SCAN_ID = 10
 THREADS = 2
 WORKLOADS = [("inference", "100k"), ("inference", "300k"), ("training", "100k")]
@@ -60,7 +60,7 @@ def prepare_inputs(out_dir: Path) -> dict[str, Path]:
     rng = np.random.default_rng(0)
     paths = {}
     for name, total in SIZES.items():
-        n_scan = int(total * SCAN_SHARE)
+        n_scan = SCAN_POINTS[name]
         scan_rows = rng.choice(len(frames[-1]), n_scan, replace=False)
         map_rows = rng.choice(len(map_points), total - n_scan, replace=False)
         paths[name] = out_dir / f"input_{name}.npz"

@@ -26,11 +26,10 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
 
 
 def _im2col_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
-    num_slots, cin, cout = weight.shape
-    columns = x.new_zeros(x.shape[0], num_slots, cin)
-    for slot in range(num_slots):
-        columns[kernel_map.out_rows[slot], slot] = x[kernel_map.in_rows[slot]]
-    return columns.view(x.shape[0], num_slots * cin) @ weight.reshape(num_slots * cin, cout)
+    columns = x.new_zeros(weight.shape[0], x.shape[0], x.shape[1])  # slot-major: contiguous writes
+    for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows)):
+        columns[slot].index_copy_(0, dst, x.index_select(0, src))
+    return torch.einsum("knc,kco->no", columns, weight)
 
 
 def _add_rows_mm_(out: torch.Tensor, rows: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:

@@ -60,9 +60,11 @@ class Downsampling:
 def submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap:
     """The kernel map of a stride-1 conv whose output voxels are its input voxels (cached).
 
-    Rows that share (batch, x, y, z) form a run; one `searchsorted` over the run keys per spatial
-    offset finds the neighbouring run, and a dense (runs, T) table finds the time neighbour in it.
-    Only the positive half of the slots is searched: slot K-1-k has offset -d and the swapped pairs.
+    Rows that share (batch, x, y, z) form a run. z is the fastest axis of the run keys, so one
+    `searchsorted` per (dx, dy) column finds the neighbouring runs for every dz at once, and a dense
+    (runs, T) table finds the time neighbour inside a run. Only the positive half of the slots is
+    looked up (offsets after zero in (dx, dy, dz, dt) order, so few (dx, dy) columns): slot K-1-k has
+    the offset -d and the same pairs swapped.
     """
     kernel_size = tuple(int(k) for k in kernel_size)
     key = ("submanifold", kernel_size)
@@ -72,43 +74,80 @@ def submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap
 
 
 def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap:
-    offsets = kernel_offsets(kernel_size)
-    num_slots = offsets.shape[0]
+    offsets = kernel_offsets(kernel_size).tolist()
+    num_slots = len(offsets)
     center = num_slots // 2
-    n = len(coords)
-    device = coords.device
-    rows = torch.arange(n, device=device)
-
-    spatial = coords.packer.spatial_key(coords.keys)
-    run_start = torch.ones(n, dtype=torch.bool, device=device)
-    run_start[1:] = spatial[1:] != spatial[:-1]
-    run_of_row = torch.cumsum(run_start, 0) - 1
-    run_keys = spatial[run_start]
-    t = coords.coords[:, 4]
-    t_low = int(t.min()) if n else 0
-    t_index = t - t_low
-    num_t = int(t_index.max()) + 1 if n else 1
-    time_table = torch.full((run_keys.numel() + 1, num_t), -1, dtype=torch.int64, device=device)
-    time_table[run_of_row, t_index] = rows  # the extra last run stands for "no neighbour run"
-
+    rows = torch.arange(len(coords), device=coords.device)
+    runs = _Runs(coords, time_padding=kernel_size[3] // 2)
+    positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
+    needed = {tuple(offsets[slot][:3]) for slot in positive}
+    neighbour_base = {
+        offset: runs.rows_base(run) for offset, run in _neighbour_runs(runs, needed, kernel_size[2]).items()
+    }
     in_rows: list = [None] * num_slots
     out_rows: list = [None] * num_slots
     in_rows[center] = out_rows[center] = rows
-    neighbour_runs: dict[tuple[int, int, int], torch.Tensor] = {}
-    for slot in range(center + 1, num_slots):
-        dx, dy, dz, dt = offsets[slot].tolist()
-        if (dx, dy, dz) not in neighbour_runs:
-            found = lookup(run_keys, run_keys + coords.packer.spatial_delta((dx, dy, dz)))
-            neighbour_runs[(dx, dy, dz)] = torch.where(found >= 0, found, run_keys.numel())
-        t_query = t_index + dt
-        in_range = (t_query >= 0) & (t_query < num_t)
-        neighbour = torch.full_like(rows, -1)
-        neighbour[in_range] = time_table[neighbour_runs[(dx, dy, dz)][run_of_row[in_range]], t_query[in_range]]
-        found_rows = (neighbour >= 0).nonzero().squeeze(1)
-        found_neighbours = neighbour[found_rows]
-        in_rows[slot], out_rows[slot] = found_neighbours, found_rows
-        in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = found_rows, found_neighbours
+    for slot in positive:
+        dx, dy, dz, dt = offsets[slot]
+        neighbour = runs.table.index_select(0, neighbour_base[(dx, dy, dz)] + dt)
+        found = (neighbour >= 0).nonzero().squeeze(1)
+        found_neighbours = neighbour.index_select(0, found)
+        in_rows[slot], out_rows[slot] = found_neighbours, found
+        in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = found, found_neighbours
     return KernelMap(in_rows, out_rows, center)
+
+
+class _Runs:
+    """Runs of rows with equal (batch, x, y, z) and a flat (runs + 1, T + 2 pad) table of their rows.
+
+    table[run * width + pad + t] is the row at time t of the run, -1 where there is none; the extra
+    last run and the pad columns are all -1, so out-of-range neighbours need no masking.
+    """
+
+    def __init__(self, coords: CoordinateSet, time_padding: int):
+        n = len(coords)
+        spatial = coords.packer.spatial_key(coords.keys)
+        starts = torch.ones(n, dtype=torch.bool, device=coords.device)
+        starts[1:] = spatial[1:] != spatial[:-1]
+        self.run_of_row = torch.cumsum(starts, 0) - 1
+        self.keys = spatial[starts]
+        self.count = self.keys.numel()
+        t = coords.coords[:, 4]
+        t_index = t - (t.min() if n else 0)
+        self.width = (int(t_index.max()) + 1 if n else 1) + 2 * time_padding
+        self.row_column = t_index + time_padding
+        self.table = torch.full(((self.count + 1) * self.width,), -1, dtype=torch.int64, device=coords.device)
+        self.table[self.run_of_row * self.width + self.row_column] = torch.arange(n, device=coords.device)
+        self.spatial_delta = coords.packer.spatial_delta
+
+    def rows_base(self, neighbour_run: torch.Tensor) -> torch.Tensor:
+        """(N,) table index of each row's time slot in the neighbour run (`count` = none)."""
+        return neighbour_run.index_select(0, self.run_of_row) * self.width + self.row_column
+
+
+def _neighbour_runs(runs: _Runs, offsets: set, kz: int) -> dict:
+    """For each spatial offset, the (runs,) index of the neighbour run, `runs.count` where absent.
+
+    The runs of one (dx, dy) column with dz in [-rz, rz] have keys in [first, first + kz), so they
+    sit at most kz positions after `searchsorted(first)`; each is written to its dz's row of `found`.
+    """
+    rz = kz // 2
+    n = runs.count
+    own = torch.arange(n, device=runs.keys.device)
+    result = {}
+    for dx, dy in sorted({(o[0], o[1]) for o in offsets}):
+        first = runs.keys + runs.spatial_delta((dx, dy, -rz))
+        start = torch.searchsorted(runs.keys, first)
+        found = torch.full((kz * n + 1,), n, dtype=torch.int64, device=own.device)  # last entry: discard
+        for j in range(kz):
+            pos = (start + j).clamp_(max=max(n - 1, 0))
+            step = runs.keys.index_select(0, pos) - first
+            valid = (start + j < n) & (step < kz)
+            found.index_put_((torch.where(valid, step * n + own, kz * n),), pos)
+        for dz in range(-rz, rz + 1):
+            if (dx, dy, dz) in offsets:
+                result[(dx, dy, dz)] = torch.cat([found[(dz + rz) * n : (dz + rz + 1) * n], found.new_full((1,), n)])
+    return result
 
 
 def downsampling(coords: CoordinateSet) -> Downsampling:
