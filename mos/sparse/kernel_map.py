@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from mos.sparse.tensor import PACKING_MARGIN, CoordinateSet, KeyPacker, lookup
+from mos.sparse.tensor import PACKING_MARGIN, CoordinateSet, KeyPacker
 
 KernelSize = tuple[int, int, int, int]
 
@@ -82,7 +82,7 @@ def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
     needed = {tuple(offsets[slot][:3]) for slot in positive}
     neighbour_base = {
-        offset: runs.rows_base(run) for offset, run in _neighbour_runs(runs, needed, kernel_size[2]).items()
+        offset: runs.rows_base(run) for offset, run in _neighbour_runs(runs, coords.packer, needed, kernel_size[2]).items()
     }
     in_rows: list = [None] * num_slots
     out_rows: list = [None] * num_slots
@@ -118,14 +118,13 @@ class _Runs:
         self.row_column = t_index + time_padding
         self.table = torch.full(((self.count + 1) * self.width,), -1, dtype=torch.int64, device=coords.device)
         self.table[self.run_of_row * self.width + self.row_column] = torch.arange(n, device=coords.device)
-        self.spatial_delta = coords.packer.spatial_delta
 
     def rows_base(self, neighbour_run: torch.Tensor) -> torch.Tensor:
         """(N,) table index of each row's time slot in the neighbour run (`count` = none)."""
         return neighbour_run.index_select(0, self.run_of_row) * self.width + self.row_column
 
 
-def _neighbour_runs(runs: _Runs, offsets: set, kz: int) -> dict:
+def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set, kz: int) -> dict:
     """For each spatial offset, the (runs,) index of the neighbour run, `runs.count` where absent.
 
     The runs of one (dx, dy) column with dz in [-rz, rz] have keys in [first, first + kz), so they
@@ -136,7 +135,7 @@ def _neighbour_runs(runs: _Runs, offsets: set, kz: int) -> dict:
     own = torch.arange(n, device=runs.keys.device)
     result = {}
     for dx, dy in sorted({(o[0], o[1]) for o in offsets}):
-        first = runs.keys + runs.spatial_delta((dx, dy, -rz))
+        first = runs.keys + packer.spatial_delta((dx, dy, -rz))
         start = torch.searchsorted(runs.keys, first)
         found = torch.full((kz * n + 1,), n, dtype=torch.int64, device=own.device)  # last entry: discard
         for j in range(kz):
@@ -158,8 +157,6 @@ def downsampling(coords: CoordinateSet) -> Downsampling:
         child_coords[:, 1:4] = torch.div(parent[:, 1:4], 2, rounding_mode="floor")
         parity = parent[:, 1:4] - 2 * child_coords[:, 1:4]
         slot = parity[:, 0] + 2 * parity[:, 1] + 4 * parity[:, 2]
-        packer = KeyPacker(child_coords)
-        keys, child_row = torch.unique(packer.pack(child_coords), sorted=True, return_inverse=True)
-        child = CoordinateSet(keys, packer, coords.stride * 2)
+        child, child_row = CoordinateSet.from_coords(child_coords, coords.stride * 2)
         coords.cache["downsampling"] = Downsampling(child, child_row, slot)
     return coords.cache["downsampling"]

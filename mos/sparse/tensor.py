@@ -85,23 +85,6 @@ class CoordinateSet:
     def device(self) -> torch.device:
         return self.keys.device
 
-    def rows_of(self, coords: torch.Tensor) -> torch.Tensor:
-        """(M, 5) coordinates -> (M,) row in this set, -1 where absent."""
-        return lookup(self.keys, self.packer.pack(coords.long()))
-
-    def me_coordinates(self) -> torch.Tensor:
-        """(N, 5) coordinates as MinkowskiEngine reports them: x, y, z multiplied by the stride."""
-        scale = torch.tensor([1, self.stride, self.stride, self.stride, 1], device=self.device)
-        return self.coords * scale
-
-
-def lookup(sorted_keys: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
-    """Position of each query in `sorted_keys`, -1 where absent."""
-    if sorted_keys.numel() == 0:
-        return torch.full_like(queries, -1)
-    pos = torch.searchsorted(sorted_keys, queries).clamp_(max=sorted_keys.numel() - 1)
-    return torch.where(sorted_keys[pos] == queries, pos, -1)
-
 
 @dataclass
 class SparseTensor:
