@@ -103,19 +103,26 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logi
     return {"times_s": times[1:], "peak_rss_mb": rss_mb(), "setup_rss_mb": baseline}
 
 
+def _network_inputs(case) -> tuple[torch.Tensor, torch.Tensor]:
+    """MapMOS's encoding: (N, 4) float32 [x, y, z, t] (t = 0 scan, -1 map) and (N,) scan indices."""
+    scan, map_points = case["scan_points"], case["map_points"]
+    times = np.concatenate([np.zeros(len(scan)), -np.ones(len(map_points))])[:, None]
+    points = np.hstack([np.vstack([scan, map_points]), times]).astype(np.float32)
+    indices = np.concatenate([np.full(len(scan), case["scan_index"]), case["map_timestamps"]]).astype(np.float32)
+    return torch.from_numpy(points), torch.from_numpy(indices)
+
+
 def _mosmap_runner(case, weights: Path, mode: str):
     from mos import MOSConfig, ScanToMapMOS
-    from mos.checkpoint import load_checkpoint, network_from_state_dict
-    from mos.predictor import MAP_TIME, SCAN_TIME, normalized_age, point_logits
+    from mos.predictor import normalized_age, point_logits
 
-    state_dict, _, _ = load_checkpoint(weights)
-    model = ScanToMapMOS(MOSConfig(max_range=None), network_from_state_dict(state_dict, str(weights)))
-    scan, map_points, stamps = case["scan_points"], case["map_points"], case["map_timestamps"]
+    model = ScanToMapMOS.from_checkpoint(weights)
+    model.config = MOSConfig(max_range=None)
     if mode == "inference":
-        return lambda: torch.from_numpy(np.concatenate(model.predict(scan, map_points, stamps, float(case["scan_index"])))), model.network
-    times = np.concatenate([np.full(len(scan), SCAN_TIME), np.full(len(map_points), MAP_TIME)])
-    points = torch.from_numpy(np.hstack([np.vstack([scan, map_points]), times[:, None]]).astype(np.float32))
-    ages = normalized_age(torch.from_numpy(np.concatenate([np.full(len(scan), case["scan_index"]), stamps]))).view(-1, 1)
+        inputs = (case["scan_points"], case["map_points"], case["map_timestamps"], float(case["scan_index"]))
+        return lambda: torch.from_numpy(np.concatenate(model.predict(*inputs))), model.network
+    points, indices = _network_inputs(case)
+    ages = normalized_age(indices).view(-1, 1)
     model.network.train()
     return lambda: point_logits(model.network, points, ages, model.config.voxel_size), model.network
 
@@ -126,11 +133,8 @@ def _minkowski_runner(case, weights: Path, mode: str):
 
     net = MEMapMOSNet()
     net.load_state_dict({k[len("mos."):]: v.float() for k, v in torch.load(weights)["state_dict"].items()})
-    scan, map_points = case["scan_points"], case["map_points"]
-    times = np.concatenate([np.zeros(len(scan)), -np.ones(len(map_points))])[:, None]
-    xyz = np.vstack([scan, map_points])
-    coordinates = torch.from_numpy(np.hstack([np.zeros((len(xyz), 1)), xyz, times]).astype(np.float32))
-    indices = torch.from_numpy(np.concatenate([np.full(len(scan), case["scan_index"]), case["map_timestamps"]]).astype(np.float32))
+    points, indices = _network_inputs(case)
+    coordinates = torch.cat([torch.zeros(len(points), 1), points], 1)
     if mode == "inference":
         net.eval()
 
@@ -215,15 +219,15 @@ def main() -> None:
 
 
 def print_table(results: list[dict]) -> None:
-    header = f"{'workload':<10} {'points':>7} | {'mosmap s':>9} {'RSS+ MB':>8} | {'ME s':>7} {'RSS+ MB':>8} | {'ME/ours':>7} {'max |dlogit|':>12}"
-    print(header)
-    print("-" * len(header))
+    columns = ["workload", "points", "mosmap s", "RSS+ MB", "ME s", "RSS+ MB", "ME/ours", "max |dlogit|"]
+    widths = [10, 7, 9, 8, 7, 8, 7, 12]
+    print(" ".join(f"{c:>{w}}" for c, w in zip(columns, widths)))
     for r in results:
         ours, me = r["mosmap"], r.get("minkowski")
-        me_cols = f"{me['median_s']:>7.3f} {me['workload_rss_mb']:>8.0f}" if me else f"{'-':>7} {'-':>8}"
-        ratio = f"{r['speedup']:>6.2f}x" if me else f"{'-':>7}"
-        diff = f"{r['max_abs_logit_diff']:>12.1e}" if "max_abs_logit_diff" in r else f"{'-':>12}"
-        print(f"{r['workload']:<10} {r['points']:>7} | {ours['median_s']:>9.3f} {ours['workload_rss_mb']:>8.0f} | {me_cols} | {ratio} {diff}")
+        cells = [r["workload"], r["points"], f"{ours['median_s']:.3f}", f"{ours['workload_rss_mb']:.0f}"]
+        cells += [f"{me['median_s']:.3f}", f"{me['workload_rss_mb']:.0f}", f"{r['speedup']:.2f}x"] if me else ["-"] * 3
+        cells.append(f"{r['max_abs_logit_diff']:.1e}" if "max_abs_logit_diff" in r else "-")
+        print(" ".join(f"{c:>{w}}" for c, w in zip(cells, widths)))
 
 
 if __name__ == "__main__":

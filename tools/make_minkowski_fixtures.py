@@ -30,7 +30,13 @@ CROP_M = 14.0
 SCAN_POINTS = 3000
 MAP_POINTS_PER_SCAN = 1300
 VOXEL = 0.1
-GRADIENT_PARAMS = ("conv0p1s1.kernel", "block1.0.conv1.kernel", "convtr7p2s2.kernel", "block8.0.downsample.0.kernel", "final.kernel")
+GRADIENT_PARAMS = (
+    "conv0p1s1.kernel",
+    "block1.0.conv1.kernel",
+    "convtr7p2s2.kernel",
+    "block8.0.downsample.0.kernel",
+    "final.kernel",
+)
 
 
 def space_time(m: int, n: int) -> list[int]:
@@ -73,10 +79,14 @@ class MEMinkUNet14(nn.Module):
 
         self.conv0p1s1 = ME.MinkowskiConvolution(1, i, kernel_size=space_time(5, 1), dimension=4)
         self.bn0 = ME.MinkowskiBatchNorm(i)
-        self.conv1p1s2, self.bn1, self.block1 = down(i), ME.MinkowskiBatchNorm(i), nn.Sequential(MEBasicBlock(i, p[0]))
-        self.conv2p2s2, self.bn2, self.block2 = down(p[0]), ME.MinkowskiBatchNorm(p[0]), nn.Sequential(MEBasicBlock(p[0], p[1]))
-        self.conv3p4s2, self.bn3, self.block3 = down(p[1]), ME.MinkowskiBatchNorm(p[1]), nn.Sequential(MEBasicBlock(p[1], p[2]))
-        self.conv4p8s2, self.bn4, self.block4 = down(p[2]), ME.MinkowskiBatchNorm(p[2]), nn.Sequential(MEBasicBlock(p[2], p[3]))
+        self.conv1p1s2, self.bn1 = down(i), ME.MinkowskiBatchNorm(i)
+        self.block1 = nn.Sequential(MEBasicBlock(i, p[0]))
+        self.conv2p2s2, self.bn2 = down(p[0]), ME.MinkowskiBatchNorm(p[0])
+        self.block2 = nn.Sequential(MEBasicBlock(p[0], p[1]))
+        self.conv3p4s2, self.bn3 = down(p[1]), ME.MinkowskiBatchNorm(p[1])
+        self.block3 = nn.Sequential(MEBasicBlock(p[1], p[2]))
+        self.conv4p8s2, self.bn4 = down(p[2]), ME.MinkowskiBatchNorm(p[2])
+        self.block4 = nn.Sequential(MEBasicBlock(p[2], p[3]))
         self.convtr4p16s2, self.bntr4 = up(p[3], p[4]), ME.MinkowskiBatchNorm(p[4])
         self.block5 = nn.Sequential(MEBasicBlock(p[4] + p[2], p[4]))
         self.convtr5p8s2, self.bntr5 = up(p[4], p[5]), ME.MinkowskiBatchNorm(p[5])

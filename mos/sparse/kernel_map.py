@@ -81,9 +81,8 @@ def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     runs = _Runs(coords, time_padding=kernel_size[3] // 2)
     positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
     needed = {tuple(offsets[slot][:3]) for slot in positive}
-    neighbour_base = {
-        offset: runs.rows_base(run) for offset, run in _neighbour_runs(runs, coords.packer, needed, kernel_size[2]).items()
-    }
+    neighbour_runs = _neighbour_runs(runs, coords.packer, needed, kernel_size[2])
+    neighbour_base = {offset: runs.rows_base(run) for offset, run in neighbour_runs.items()}
     in_rows: list = [None] * num_slots
     out_rows: list = [None] * num_slots
     in_rows[center] = out_rows[center] = rows
