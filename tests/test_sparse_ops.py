@@ -35,6 +35,19 @@ def to_dense(coords: torch.Tensor, feats: torch.Tensor, low: torch.Tensor, shape
     return dense
 
 
+def at_voxels(dense: torch.Tensor, coords: torch.Tensor, low: torch.Tensor) -> torch.Tensor:
+    """(N, C) rows of a (B, T, C, X, Y, Z) dense tensor at coords - low."""
+    b, x, y, z, t = (coords - low).unbind(1)
+    return dense[b, t, :, x, y, z]
+
+
+def assert_same_values_and_gradients(out, ref, inputs):
+    assert torch.allclose(out, ref, atol=1e-12)
+    grad = torch.randn_like(out)
+    for a, r in zip(torch.autograd.grad(out, inputs, grad), torch.autograd.grad(ref, inputs, grad)):
+        assert torch.allclose(a, r, atol=1e-12)
+
+
 def dense_submanifold(coords, feats, weight, kernel_size):
     """Reference: per output time slice, sum over time taps of conv3d, read at the active voxels."""
     kx, ky, kz, kt = kernel_size
@@ -51,8 +64,7 @@ def dense_submanifold(coords, feats, weight, kernel_size):
             ts = t + j - kt // 2
             if 0 <= ts < dense.shape[1]:
                 out[:, t] += F.conv3d(dense[:, ts], w5[j], padding=padding)
-    b, x, y, z, t = (coords - low).unbind(1)
-    return out[b, t, :, x, y, z]
+    return at_voxels(out, coords, low)
 
 
 @pytest.mark.parametrize("kernel_size", [(3, 3, 3, 3), (5, 5, 5, 1), (3, 1, 5, 3), (1, 1, 1, 1)])
@@ -66,12 +78,7 @@ def test_submanifold_conv_matches_dense_conv3d(kernel_size):
     k = torch.tensor(kernel_size).prod().item()
     w = torch.randn(k, cin, 4, dtype=torch.float64, generator=g, requires_grad=True)
     out = submanifold_conv(x, w, submanifold_map(cs, kernel_size))
-    ref = dense_submanifold(coords, x, w, kernel_size)
-    assert torch.allclose(out, ref, atol=1e-12)
-    grad = torch.randn_like(out)
-    gx, gw = torch.autograd.grad(out, (x, w), grad)
-    rx, rw = torch.autograd.grad(ref, (x, w), grad)
-    assert torch.allclose(gx, rx, atol=1e-12) and torch.allclose(gw, rw, atol=1e-12)
+    assert_same_values_and_gradients(out, dense_submanifold(coords, x, w, kernel_size), (x, w))
 
 
 def test_kernel_offsets_are_x_fastest():
@@ -114,15 +121,9 @@ def test_strided_conv_matches_dense_conv3d_stride2():
     dense = to_dense(cs.coords, x, low, shape)
     w3 = w.view(2, 2, 2, 3, 5).permute(4, 3, 2, 1, 0)  # slot = px + 2 py + 4 pz -> (Cout, Cin, px, py, pz)
     ref_dense = torch.stack([F.conv3d(dense[:, t], w3, stride=2) for t in range(dense.shape[1])], 1)
-    child = down.child.coords.clone()
-    child[:, 1:4] -= low[1:4] // 2
-    child[:, 4] -= low[4]
-    b, cx, cy, cz, t = child.unbind(1)
-    ref = ref_dense[b, t, :, cx, cy, cz]
-    assert torch.allclose(out, ref, atol=1e-12)
-    grad = torch.randn_like(out)
-    for a, r in zip(torch.autograd.grad(out, (x, w), grad), torch.autograd.grad(ref, (x, w), grad)):
-        assert torch.allclose(a, r, atol=1e-12)
+    child_low = low.clone()
+    child_low[1:4] //= 2
+    assert_same_values_and_gradients(out, at_voxels(ref_dense, down.child.coords, child_low), (x, w))
 
 
 def test_transposed_conv_matches_dense_conv_transpose3d():
@@ -137,15 +138,9 @@ def test_transposed_conv_matches_dense_conv_transpose3d():
     dense = to_dense(down.child.coords, xc, low, shape)
     w3 = w.view(2, 2, 2, 4, 3).permute(3, 4, 2, 1, 0)  # (Cin, Cout, px, py, pz)
     ref_dense = torch.stack([F.conv_transpose3d(dense[:, t], w3, stride=2) for t in range(dense.shape[1])], 1)
-    parent = cs.coords.clone()
-    parent[:, 1:4] -= 2 * low[1:4]
-    parent[:, 4] -= low[4]
-    b, px, py, pz, t = parent.unbind(1)
-    ref = ref_dense[b, t, :, px, py, pz]
-    assert torch.allclose(out, ref, atol=1e-12)
-    grad = torch.randn_like(out)
-    for a, r in zip(torch.autograd.grad(out, (xc, w), grad), torch.autograd.grad(ref, (xc, w), grad)):
-        assert torch.allclose(a, r, atol=1e-12)
+    parent_low = low.clone()
+    parent_low[1:4] *= 2
+    assert_same_values_and_gradients(out, at_voxels(ref_dense, cs.coords, parent_low), (xc, w))
 
 
 def test_downsampling_floors_negative_coordinates():
