@@ -2,9 +2,10 @@
 
     flock /tmp/mosmap-heavy.lock python benchmarks/bench_mos.py [--me-python /work/me-venv/bin/python]
 
-Inputs are real KITTI scans (../shared/data/kitti_city_22): scan 10 as the current scan and scans 0-9,
-registered with KISS-ICP and moved into the current sensor frame, as the local map, subsampled to
-100k (40k scan) and 300k (100k scan) points in all. Both implementations run the same MapMOS network with the
+Inputs: real KITTI scans (../shared/data/kitti_city_22), scan 10 as the current scan and scans 0-9,
+registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from
+an 11-scan `mosmap simulate` drive (HDL-64, true poses). Subsampled to 100k (40k scan) and 300k (100k
+scan) points in all. Both implementations run the same MapMOS network with the
 same random weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved
 inputs, each workload in its own subprocess with 2 torch threads: inference (points in, logits out)
 at 100k and 300k, and a training step (forward, BCE loss, backward, Adam step) at 100k. Reports
@@ -35,11 +36,17 @@ SIZES = {"100k": 100_000, "300k": 300_000}
 SCAN_POINTS = {"100k": 40_000, "300k": 100_000}  # the rest is local map
 SCAN_ID = 10
 THREADS = 2
-WORKLOADS = [("inference", "100k"), ("inference", "300k"), ("training", "100k")]
+WORKLOADS = [  # (data, mode, size)
+    ("kitti", "inference", "100k"),
+    ("kitti", "inference", "300k"),
+    ("kitti", "training", "100k"),
+    ("sim", "inference", "100k"),
+    ("sim", "inference", "300k"),
+]
 
 
-def prepare_inputs(out_dir: Path) -> dict[str, Path]:
-    """KISS-ICP the first 11 scans; write scan + local map (current frame) at each size to npz."""
+def kitti_drive() -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The first SCAN_ID + 1 real KITTI scans (N, 3) and their KISS-ICP poses world <- sensor (4, 4)."""
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
 
@@ -47,29 +54,43 @@ def prepare_inputs(out_dir: Path) -> dict[str, Path]:
     frames, poses = [], []
     for i in range(SCAN_ID + 1):
         raw = np.fromfile(DATA / f"{i:06d}.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
-        frame, _ = odometry.register_frame(raw, np.zeros(0))
-        frames.append(frame)
+        frames.append(odometry.register_frame(raw, np.zeros(0))[0])
         poses.append(odometry.last_pose.copy())
+    return frames, poses
+
+
+def simulated_drive(out_dir: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """SCAN_ID + 1 scans of `mosmap simulate` (HDL-64 street with traffic) and their true poses."""
+    from mapping.semantic_kitti import SemanticKittiSequence
+    from mapping.simulation import simulate
+
+    sequence = SemanticKittiSequence(simulate(out_dir / "sim", "hdl64", SCAN_ID + 1, seed=0).parents[1])
+    poses = sequence.poses
+    return [sequence[i][:, :3].astype(np.float64) for i in range(SCAN_ID + 1)], list(poses)
+
+
+def write_inputs(frames: list[np.ndarray], poses: list[np.ndarray], out_dir: Path, name: str) -> dict[str, Path]:
+    """Last frame as the scan, the earlier ones moved into its frame as the map; one npz per size."""
     to_current = np.linalg.inv(poses[-1])
     map_points, map_ids = [], []
-    for i in range(SCAN_ID):
-        world = frames[i] @ poses[i][:3, :3].T + poses[i][:3, 3]
-        map_points.append(world @ to_current[:3, :3].T + to_current[:3, 3])
-        map_ids.append(np.full(len(frames[i]), i, dtype=np.float64))
+    for i, (frame, pose) in enumerate(zip(frames[:-1], poses[:-1])):
+        relative = to_current @ pose
+        map_points.append(frame @ relative[:3, :3].T + relative[:3, 3])
+        map_ids.append(np.full(len(frame), i, dtype=np.float64))
     map_points, map_ids = np.concatenate(map_points), np.concatenate(map_ids)
     rng = np.random.default_rng(0)
     paths = {}
-    for name, total in SIZES.items():
-        n_scan = SCAN_POINTS[name]
+    for size, total in SIZES.items():
+        n_scan = min(SCAN_POINTS[size], len(frames[-1]))
         scan_rows = rng.choice(len(frames[-1]), n_scan, replace=False)
         map_rows = rng.choice(len(map_points), total - n_scan, replace=False)
-        paths[name] = out_dir / f"input_{name}.npz"
+        paths[size] = out_dir / f"{name}_{size}.npz"
         np.savez(
-            paths[name],
+            paths[size],
             scan_points=frames[-1][scan_rows].astype(np.float32),
             map_points=map_points[map_rows].astype(np.float32),
             map_timestamps=map_ids[map_rows],
-            scan_index=np.float64(SCAN_ID),
+            scan_index=np.float64(len(frames) - 1),
         )
     return paths
 
@@ -175,7 +196,10 @@ def main() -> None:
     with_me = Path(args.me_python).is_file()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        inputs = prepare_inputs(tmp)
+        inputs = {
+            "kitti": write_inputs(*kitti_drive(), tmp, "kitti"),
+            "sim": write_inputs(*simulated_drive(tmp), tmp, "sim"),
+        }
         ours_weights = tmp / "mosmap.pt"
         if with_me:
             me_weights = tmp / "mapmos_random.ckpt"
@@ -192,12 +216,13 @@ def main() -> None:
             torch.manual_seed(0)
             save_checkpoint(ours_weights, MinkUNet14(), MOSConfig(), {"source": "benchmark random weights"})
         results = []
-        for mode, size in WORKLOADS:
-            row = {"workload": mode, "points": SIZES[size]}
+        for data, mode, size in WORKLOADS:
+            row = {"data": data, "workload": mode, "points": SIZES[size]}
             for impl, python, weights in [("mosmap", sys.executable, ours_weights)] + (
                 [("minkowski", args.me_python, me_weights)] if with_me else []
             ):
-                out = run_worker(python, impl, mode, inputs[size], weights, args.repeats, tmp / f"{impl}_{size}.npy")
+                logits = tmp / f"{impl}_{data}_{size}.npy"
+                out = run_worker(python, impl, mode, inputs[data][size], weights, args.repeats, logits)
                 row[impl] = {
                     "median_s": statistics.median(out["times_s"]),
                     "times_s": out["times_s"],
@@ -207,7 +232,8 @@ def main() -> None:
             if with_me:
                 row["speedup"] = row["minkowski"]["median_s"] / row["mosmap"]["median_s"]
                 if mode == "inference":
-                    diff = np.abs(np.load(tmp / f"mosmap_{size}.npy") - np.load(tmp / f"minkowski_{size}.npy"))
+                    ours_logits, me_logits = (np.load(tmp / f"{i}_{data}_{size}.npy") for i in ("mosmap", "minkowski"))
+                    diff = np.abs(ours_logits - me_logits)
                     row["max_abs_logit_diff"] = float(diff.max())
             results.append(row)
     report = {"threads": THREADS, "repeats": args.repeats, "torch": torch.__version__, "cuda": "not measured (no GPU)",
@@ -219,12 +245,12 @@ def main() -> None:
 
 
 def print_table(results: list[dict]) -> None:
-    columns = ["workload", "points", "mosmap s", "RSS+ MB", "ME s", "RSS+ MB", "ME/ours", "max |dlogit|"]
-    widths = [10, 7, 9, 8, 7, 8, 7, 12]
+    columns = ["data", "workload", "points", "mosmap s", "RSS+ MB", "ME s", "RSS+ MB", "ME/ours", "max |dlogit|"]
+    widths = [5, 10, 7, 9, 8, 7, 8, 7, 12]
     print(" ".join(f"{c:>{w}}" for c, w in zip(columns, widths)))
     for r in results:
         ours, me = r["mosmap"], r.get("minkowski")
-        cells = [r["workload"], r["points"], f"{ours['median_s']:.3f}", f"{ours['workload_rss_mb']:.0f}"]
+        cells = [r["data"], r["workload"], r["points"], f"{ours['median_s']:.3f}", f"{ours['workload_rss_mb']:.0f}"]
         cells += [f"{me['median_s']:.3f}", f"{me['workload_rss_mb']:.0f}", f"{r['speedup']:.2f}x"] if me else ["-"] * 3
         cells.append(f"{r['max_abs_logit_diff']:.1e}" if "max_abs_logit_diff" in r else "-")
         print(" ".join(f"{c:>{w}}" for c, w in zip(cells, widths)))
