@@ -9,7 +9,7 @@ scan) points in all. Both implementations run the same MapMOS network with the
 same random weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved
 inputs, each workload in its own subprocess with 2 torch threads: inference (points in, logits out)
 at 100k and 300k, and a training step (forward, BCE loss, backward, Adam step) at 100k. Reports
-medians over repeats, ratios ME / mosmap, peak RSS growth of the workload, and the largest logit
+medians over repeats, ratios ME / mosmap, peak RSS growth over the set-up (VmHWM), and the largest logit
 difference between the two. Prints a JSON and a table; MinkowskiEngine columns need its venv
 (tools/build_minkowski.sh).
 """
@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -95,8 +94,17 @@ def write_inputs(frames: list[np.ndarray], poses: list[np.ndarray], out_dir: Pat
     return paths
 
 
-def rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+def memory_mb(field: str) -> float:
+    """VmRSS (resident now) or VmHWM (peak resident since the last reset) of this process, MB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def reset_peak_memory() -> None:
+    """Start a new VmHWM peak here (Linux: writing 5 to clear_refs resets it to the current RSS)."""
+    Path("/proc/self/clear_refs").write_text("5")
 
 
 def worker(impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logits_out: Path) -> dict:
@@ -108,7 +116,8 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logi
     else:
         run, network = _minkowski_runner(case, weights, mode)
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-4, weight_decay=1e-4)
-    baseline = rss_mb()
+    reset_peak_memory()
+    baseline = memory_mb("VmRSS")
     times = []
     for _ in range(repeats + 1):  # the first run warms up allocators and caches
         start = time.perf_counter()
@@ -121,7 +130,7 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logi
         times.append(time.perf_counter() - start)
     if mode == "inference":
         np.save(logits_out, logits.detach().numpy())
-    return {"times_s": times[1:], "peak_rss_mb": rss_mb(), "setup_rss_mb": baseline}
+    return {"times_s": times[1:], "peak_rss_mb": memory_mb("VmHWM"), "setup_rss_mb": baseline}
 
 
 def _network_inputs(case) -> tuple[torch.Tensor, torch.Tensor]:
