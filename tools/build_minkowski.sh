@@ -2,7 +2,7 @@
 # Build MinkowskiEngine 0.5.4 (CPU only) from its PyPI sdist into a venv OUTSIDE the repository.
 # MinkowskiEngine is only an oracle for parity fixtures and benchmarks; mosmap never imports it.
 # `pip install MinkowskiEngine` fails with current Python/torch, so this script applies the patches
-# the build needs, one step each. Takes ~5+ minutes on 2 cores; run it under the heavy lock:
+# the build needs, one step each. Takes ~12 minutes on 2 cores; run it under the heavy lock:
 #   flock /tmp/mosmap-heavy.lock bash tools/build_minkowski.sh [VENV_DIR]
 set -euo pipefail
 
@@ -43,8 +43,9 @@ if grep -rn "from collections import.*Sequence" --include=*.py .; then
     exit 1
 fi
 
-echo "== build and install (CPU only, OpenBLAS, MAX_JOBS=$MAX_JOBS)"
-# `install` runs build_ext itself; a separate `build_ext` first was measured to compile everything twice.
+echo "== build (CPU only, OpenBLAS, MAX_JOBS=$MAX_JOBS) and install"
+# Verified as written; note that `install` compiles the 13 sources once more (about 5 minutes on 2 cores).
+"$VENV/bin/python" setup.py build_ext --blas=openblas --cpu_only
 "$VENV/bin/python" setup.py install --blas=openblas --cpu_only
 
 echo "== smoke test"
