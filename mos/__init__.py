@@ -1,4 +1,13 @@
-"""Scan2Map moving object segmentation (MapMOS) in pure PyTorch."""
+"""Scan2Map moving object segmentation (MapMOS) in pure PyTorch, on CPU or GPU.
+
+    >>> from mos import ScanToMapMOS
+    >>> model = ScanToMapMOS.from_checkpoint("mapmos.pt")        # or ScanToMapMOS() for shipped weights
+    >>> scan_logits, map_logits = model.predict(scan, local_map, map_scan_indices)
+    >>> moving = scan_logits > 0
+
+mos.sparse is the sparse 4D convolution library, mos.network the MinkUNet14, mos.checkpoint the
+weights format and the MapMOS converter (`mosmap convert-mapmos`).
+"""
 
 from mos.config import MOSConfig
 from mos.network import MinkUNet14
