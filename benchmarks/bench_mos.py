@@ -4,14 +4,15 @@
 
 Inputs: real KITTI scans (../shared/data/kitti_city_22), scan 10 as the current scan and scans 0-9,
 registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from
-an 11-scan `mosmap simulate` drive (HDL-64, true poses). Subsampled to 100k (40k scan) and 300k (100k
-scan) points in all. Both implementations run the same MapMOS network with the
-same random weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved
-inputs, each workload in its own subprocess with 2 torch threads: inference (points in, logits out)
-at 100k and 300k, and a training step (forward, BCE loss, backward, Adam step) at 100k. Reports
-medians over repeats, ratios ME / mosmap, peak RSS growth over the set-up (VmHWM), and the largest logit
-difference between the two. Prints a JSON and a table; MinkowskiEngine columns need its venv
-(tools/build_minkowski.sh).
+an 11-scan `mosmap simulate` drive (HDL-64, true poses). Subsampled to 100k (40k scan) and 300k
+(100k scan) points in all. Both implementations run the same MapMOS network with the same random
+weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved inputs, each in
+its own subprocess with 2 torch threads, taking turns step by step so that both see the same machine
+load: inference (points in, logits out) at 100k and 300k, and a training step (forward, BCE loss,
+backward, Adam step) at 100k. Reports medians over repeats, ME / mosmap ratios (of the medians, and
+the median of the per-round ratios), peak RSS growth over the set-up (VmHWM), and the largest logit
+difference between the two. Prints a JSON and a table; the MinkowskiEngine columns need its venv
+(tools/build_minkowski.sh); without it only mosmap is measured.
 """
 
 from __future__ import annotations
@@ -107,19 +108,22 @@ def reset_peak_memory() -> None:
     Path("/proc/self/clear_refs").write_text("5")
 
 
-def worker(impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logits_out: Path) -> dict:
-    """One workload in this process: returns times (s) and peak RSS; saves the inference logits."""
+def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) -> None:
+    """One workload in this process, driven over stdin: `run` times one step, `finish` reports memory.
+
+    The parent alternates `run` between the mosmap and MinkowskiEngine workers, so that both see the
+    same load on a shared machine.
+    """
     torch.set_num_threads(THREADS)
     case = np.load(inputs)
-    if impl == "mosmap":
-        run, network = _mosmap_runner(case, weights, mode)
-    else:
-        run, network = _minkowski_runner(case, weights, mode)
+    run, network = (_mosmap_runner if impl == "mosmap" else _minkowski_runner)(case, weights, mode)
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-4, weight_decay=1e-4)
     reset_peak_memory()
     baseline = memory_mb("VmRSS")
-    times = []
-    for _ in range(repeats + 1):  # the first run warms up allocators and caches
+    print(json.dumps({"ready": True}), flush=True)
+    for command in sys.stdin:
+        if command.strip() == "finish":
+            break
         start = time.perf_counter()
         logits = run()
         if mode == "training":
@@ -127,10 +131,10 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logi
             labels = (torch.arange(len(logits)) % 7 == 0).float()
             torch.nn.functional.binary_cross_entropy_with_logits(logits, labels).backward()
             optimizer.step()
-        times.append(time.perf_counter() - start)
+        print(json.dumps({"time_s": time.perf_counter() - start}), flush=True)
     if mode == "inference":
         np.save(logits_out, logits.detach().numpy())
-    return {"times_s": times[1:], "peak_rss_mb": memory_mb("VmHWM"), "setup_rss_mb": baseline}
+    print(json.dumps({"peak_rss_mb": memory_mb("VmHWM"), "setup_rss_mb": baseline}), flush=True)
 
 
 def _network_inputs(case) -> tuple[torch.Tensor, torch.Tensor]:
@@ -187,13 +191,46 @@ def make_minkowski_weights(path: Path) -> None:
     torch.save({"state_dict": {"mos." + k: v for k, v in net.state_dict().items()}}, path)
 
 
-def run_worker(python: str, impl: str, mode: str, inputs: Path, weights: Path, repeats: int, logits: Path) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS=str(THREADS), PYTHONPATH=str(ROOT))
-    cmd = [python, __file__, "--worker", impl, mode, str(inputs), str(weights), str(repeats), str(logits)]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        raise RuntimeError(f"{impl} {mode} worker failed:\n{done.stderr[-3000:]}")
-    return json.loads(done.stdout.strip().splitlines()[-1])
+class Worker:
+    """A `worker` subprocess (mosmap in this venv, MinkowskiEngine in its own) answering one JSON line a command."""
+
+    def __init__(self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path):
+        env = dict(os.environ, OMP_NUM_THREADS=str(THREADS), PYTHONPATH=str(ROOT))
+        cmd = [python, __file__, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
+        self.name, self.log = impl, log
+        self.process = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        stderr=log.open("w"), text=True)
+        self.ask(None)
+
+    def ask(self, command: str | None) -> dict:
+        if command is not None:
+            self.process.stdin.write(command + "\n")
+            self.process.stdin.flush()
+        line = self.process.stdout.readline()
+        if not line:
+            raise RuntimeError(f"{self.name} worker failed:\n{self.log.read_text()[-3000:]}")
+        return json.loads(line)
+
+
+def measure(workers: list[Worker], repeats: int) -> dict[str, dict]:
+    """Alternate one step per worker (order flipped each round); first round is warm-up."""
+    times: dict[str, list[float]] = {w.name: [] for w in workers}
+    for round_index in range(repeats + 1):
+        for w in workers if round_index % 2 == 0 else workers[::-1]:
+            t = w.ask("run")["time_s"]
+            if round_index:
+                times[w.name].append(t)
+    out = {}
+    for w in workers:
+        memory = w.ask("finish")
+        w.process.wait()
+        out[w.name] = {
+            "median_s": statistics.median(times[w.name]),
+            "times_s": times[w.name],
+            "peak_rss_mb": memory["peak_rss_mb"],
+            "workload_rss_mb": memory["peak_rss_mb"] - memory["setup_rss_mb"],
+        }
+    return out
 
 
 def main() -> None:
@@ -227,19 +264,18 @@ def main() -> None:
         results = []
         for data, mode, size in WORKLOADS:
             row = {"data": data, "workload": mode, "points": SIZES[size]}
-            for impl, python, weights in [("mosmap", sys.executable, ours_weights)] + (
-                [("minkowski", args.me_python, me_weights)] if with_me else []
-            ):
-                logits = tmp / f"{impl}_{data}_{size}.npy"
-                out = run_worker(python, impl, mode, inputs[data][size], weights, args.repeats, logits)
-                row[impl] = {
-                    "median_s": statistics.median(out["times_s"]),
-                    "times_s": out["times_s"],
-                    "peak_rss_mb": out["peak_rss_mb"],
-                    "workload_rss_mb": out["peak_rss_mb"] - out["setup_rss_mb"],
-                }
+            impls = [("mosmap", sys.executable, ours_weights)]
+            impls += [("minkowski", args.me_python, me_weights)] if with_me else []
+            workers = [
+                Worker(python, impl, mode, inputs[data][size], weights, tmp / f"{impl}_{data}_{size}.npy",
+                       tmp / f"{impl}.log")
+                for impl, python, weights in impls
+            ]
+            row.update(measure(workers, args.repeats))
             if with_me:
                 row["speedup"] = row["minkowski"]["median_s"] / row["mosmap"]["median_s"]
+                paired = [m / o for m, o in zip(row["minkowski"]["times_s"], row["mosmap"]["times_s"])]
+                row["speedup_paired_median"] = statistics.median(paired)
                 if mode == "inference":
                     ours_logits, me_logits = (np.load(tmp / f"{i}_{data}_{size}.npy") for i in ("mosmap", "minkowski"))
                     diff = np.abs(ours_logits - me_logits)
@@ -267,8 +303,8 @@ def print_table(results: list[dict]) -> None:
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
-        impl, mode, inputs, weights, repeats, logits = sys.argv[2:8]
-        print(json.dumps(worker(impl, mode, Path(inputs), Path(weights), int(repeats), Path(logits))))
+        impl, mode, inputs, weights, logits = sys.argv[2:7]
+        worker(impl, mode, Path(inputs), Path(weights), Path(logits))
     elif len(sys.argv) > 1 and sys.argv[1] == "--make-me-weights":
         make_minkowski_weights(Path(sys.argv[2]))
     else:
