@@ -1,5 +1,7 @@
 """Every sparse op against a dense torch reference in float64: forward values and gradients."""
 
+import math
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -13,6 +15,7 @@ from mos.sparse import (
     submanifold_map,
     transposed_conv,
 )
+from mos.sparse.conv import IM2COL_MAX_COLUMNS
 
 GRID = (7, 6, 5)  # dense x, y, z extent of the random test voxels
 TIMES = 3
@@ -67,15 +70,19 @@ def dense_submanifold(coords, feats, weight, kernel_size):
     return at_voxels(out, coords, low)
 
 
-@pytest.mark.parametrize("kernel_size", [(3, 3, 3, 3), (5, 5, 5, 1), (3, 1, 5, 3), (1, 1, 1, 1)])
-def test_submanifold_conv_matches_dense_conv3d(kernel_size):
+@pytest.mark.parametrize(
+    "kernel_size, cin",
+    [((3, 3, 3, 3), 4), ((3, 3, 3, 3), 2), ((5, 5, 5, 1), 1), ((3, 1, 5, 3), 6), ((1, 1, 1, 1), 3)],
+)
+def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin):
+    """Both paths: Cin * K above IM2COL_MAX_COLUMNS loops over the slots, below it gathers columns."""
     coords = random_coords(0)
     cs, inverse = CoordinateSet.from_coords(coords)
     coords = cs.coords
     g = torch.Generator().manual_seed(1)
-    cin = 1 if kernel_size == (5, 5, 5, 1) else 3  # covers the im2col path and the slot loop
     x = torch.randn(len(cs), cin, dtype=torch.float64, generator=g, requires_grad=True)
-    k = torch.tensor(kernel_size).prod().item()
+    k = math.prod(kernel_size)
+    assert (cin * k > IM2COL_MAX_COLUMNS) == (cin in (4, 6))
     w = torch.randn(k, cin, 4, dtype=torch.float64, generator=g, requires_grad=True)
     out = submanifold_conv(x, w, submanifold_map(cs, kernel_size))
     assert_same_values_and_gradients(out, dense_submanifold(coords, x, w, kernel_size), (x, w))
