@@ -7,7 +7,7 @@ registered with KISS-ICP and moved into the current sensor frame, as the local m
 an 11-scan `mosmap simulate` drive (HDL-64, true poses). Subsampled to 100k (40k scan) and 300k
 (100k scan) points in all. Both implementations run the same MapMOS network with the same random
 weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved inputs, each in
-its own subprocess with 2 torch threads, taking turns step by step so that both see the same machine
+its own subprocess with --threads (2) torch threads, taking turns step by step so that both see the same machine
 load: inference (points in, logits out) at 100k and 300k, and a training step (forward, BCE loss,
 backward, Adam step) at 100k. Reports medians over repeats, ME / mosmap ratios (of the medians, and
 the median of the per-round ratios), peak RSS growth over the set-up (VmHWM), and the largest logit
@@ -35,7 +35,7 @@ DATA = ROOT.parent / "shared" / "data" / "kitti_city_22" / "velodyne"
 SIZES = {"100k": 100_000, "300k": 300_000}
 SCAN_POINTS = {"100k": 40_000, "300k": 100_000}  # the rest is local map
 SCAN_ID = 10
-THREADS = 2
+DEFAULT_THREADS = 2
 WORKLOADS = [  # (data, mode, size)
     ("kitti", "inference", "100k"),
     ("kitti", "inference", "300k"),
@@ -114,7 +114,7 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) 
     The parent alternates `run` between the mosmap and MinkowskiEngine workers, so that both see the
     same load on a shared machine.
     """
-    torch.set_num_threads(THREADS)
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
     case = np.load(inputs)
     run, network = (_mosmap_runner if impl == "mosmap" else _minkowski_runner)(case, weights, mode)
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-4, weight_decay=1e-4)
@@ -194,8 +194,9 @@ def make_minkowski_weights(path: Path) -> None:
 class Worker:
     """A `worker` subprocess (mosmap in this venv, MinkowskiEngine in its own) answering one JSON line a command."""
 
-    def __init__(self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path):
-        env = dict(os.environ, OMP_NUM_THREADS=str(THREADS), PYTHONPATH=str(ROOT))
+    def __init__(self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path,
+                 threads: int):
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(ROOT))
         cmd = [python, __file__, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
         self.name, self.log = impl, log
         self.process = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -237,6 +238,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--me-python", default="/work/me-venv/bin/python")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch / OpenMP threads per worker")
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
     with_me = Path(args.me_python).is_file()
@@ -268,7 +270,7 @@ def main() -> None:
             impls += [("minkowski", args.me_python, me_weights)] if with_me else []
             workers = [
                 Worker(python, impl, mode, inputs[data][size], weights, tmp / f"{impl}_{data}_{size}.npy",
-                       tmp / f"{impl}.log")
+                       tmp / f"{impl}.log", args.threads)
                 for impl, python, weights in impls
             ]
             row.update(measure(workers, args.repeats))
@@ -281,8 +283,13 @@ def main() -> None:
                     diff = np.abs(ours_logits - me_logits)
                     row["max_abs_logit_diff"] = float(diff.max())
             results.append(row)
-    report = {"threads": THREADS, "repeats": args.repeats, "torch": torch.__version__, "cuda": "not measured (no GPU)",
-              "results": results}
+    report = {
+        "threads": args.threads,
+        "repeats": args.repeats,
+        "torch": torch.__version__,
+        "cuda": "not measured (no GPU)",
+        "results": results,
+    }
     print(json.dumps(report, indent=1))
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
