@@ -49,5 +49,21 @@ def simulate(
     typer.echo(f"wrote {scans} scans to {folder}")
 
 
+@app.command("convert-mapmos")
+def convert_mapmos(
+    mapmos_checkpoint: Path = typer.Argument(..., help="MapMOS Lightning checkpoint (.ckpt)"),
+    output: Path = typer.Argument(..., help="mosmap MOS checkpoint to write (.pt)"),
+) -> None:
+    """Convert MapMOS (MinkowskiEngine) weights into a mosmap checkpoint that runs on CPU or GPU."""
+    from mos.checkpoint import CheckpointError, convert_mapmos_checkpoint
+
+    try:
+        written = convert_mapmos_checkpoint(mapmos_checkpoint, output)
+    except CheckpointError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(f"wrote {written}")
+
+
 if __name__ == "__main__":
     app()

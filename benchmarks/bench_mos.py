@@ -1,0 +1,318 @@
+"""Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
+
+    flock /tmp/mosmap-heavy.lock python benchmarks/bench_mos.py [--me-python /work/me-venv/bin/python]
+
+Inputs: real KITTI scans (../shared/data/kitti_city_22), scan 10 as the current scan and scans 0-9,
+registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from
+an 11-scan `mosmap simulate` drive (HDL-64, true poses). Subsampled to 100k (40k scan) and 300k
+(100k scan) points in all. Both implementations run the same MapMOS network with the same random
+weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved inputs, each in
+its own subprocess with --threads (2) torch threads, taking turns step by step so that both see the same machine
+load: inference (points in, logits out) at 100k and 300k, and a training step (forward, BCE loss,
+backward, Adam step) at 100k. Reports medians over repeats, ME / mosmap ratios (of the medians, and
+the median of the per-round ratios), peak RSS growth over the set-up (VmHWM), and the largest logit
+difference between the two. Prints a JSON and a table; the MinkowskiEngine columns need its venv
+(tools/build_minkowski.sh); without it only mosmap is measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data" / "kitti_city_22" / "velodyne"
+SIZES = {"100k": 100_000, "300k": 300_000}
+SCAN_POINTS = {"100k": 40_000, "300k": 100_000}  # the rest is local map
+SCAN_ID = 10
+DEFAULT_THREADS = 2
+WORKLOADS = [  # (data, mode, size)
+    ("kitti", "inference", "100k"),
+    ("kitti", "inference", "300k"),
+    ("kitti", "training", "100k"),
+    ("sim", "inference", "100k"),
+    ("sim", "inference", "300k"),
+]
+
+
+def kitti_drive() -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The first SCAN_ID + 1 real KITTI scans (N, 3) and their KISS-ICP poses world <- sensor (4, 4)."""
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    odometry = KissICP(load_config(None))
+    frames, poses = [], []
+    for i in range(SCAN_ID + 1):
+        raw = np.fromfile(DATA / f"{i:06d}.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        frames.append(odometry.register_frame(raw, np.zeros(0))[0])
+        poses.append(odometry.last_pose.copy())
+    return frames, poses
+
+
+def simulated_drive(out_dir: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """SCAN_ID + 1 scans of `mosmap simulate` (HDL-64 street with traffic) and their true poses."""
+    from mapping.semantic_kitti import SemanticKittiSequence
+    from mapping.simulation import simulate
+
+    sequence = SemanticKittiSequence(simulate(out_dir / "sim", "hdl64", SCAN_ID + 1, seed=0).parents[1])
+    poses = sequence.poses
+    return [sequence[i][:, :3].astype(np.float64) for i in range(SCAN_ID + 1)], list(poses)
+
+
+def write_inputs(frames: list[np.ndarray], poses: list[np.ndarray], out_dir: Path, name: str) -> dict[str, Path]:
+    """Last frame as the scan, the earlier ones moved into its frame as the map; one npz per size."""
+    to_current = np.linalg.inv(poses[-1])
+    map_points, map_ids = [], []
+    for i, (frame, pose) in enumerate(zip(frames[:-1], poses[:-1])):
+        relative = to_current @ pose
+        map_points.append(frame @ relative[:3, :3].T + relative[:3, 3])
+        map_ids.append(np.full(len(frame), i, dtype=np.float64))
+    map_points, map_ids = np.concatenate(map_points), np.concatenate(map_ids)
+    rng = np.random.default_rng(0)
+    paths = {}
+    for size, total in SIZES.items():
+        n_scan = min(SCAN_POINTS[size], len(frames[-1]))
+        scan_rows = rng.choice(len(frames[-1]), n_scan, replace=False)
+        map_rows = rng.choice(len(map_points), total - n_scan, replace=False)
+        paths[size] = out_dir / f"{name}_{size}.npz"
+        np.savez(
+            paths[size],
+            scan_points=frames[-1][scan_rows].astype(np.float32),
+            map_points=map_points[map_rows].astype(np.float32),
+            map_timestamps=map_ids[map_rows],
+            scan_index=np.float64(len(frames) - 1),
+        )
+    return paths
+
+
+def memory_mb(field: str) -> float:
+    """VmRSS (resident now) or VmHWM (peak resident since the last reset) of this process, MB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def reset_peak_memory() -> None:
+    """Start a new VmHWM peak here (Linux: writing 5 to clear_refs resets it to the current RSS)."""
+    Path("/proc/self/clear_refs").write_text("5")
+
+
+def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) -> None:
+    """One workload in this process, driven over stdin: `run` times one step, `finish` reports memory.
+
+    The parent alternates `run` between the mosmap and MinkowskiEngine workers, so that both see the
+    same load on a shared machine.
+    """
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    case = np.load(inputs)
+    run, network = (_mosmap_runner if impl == "mosmap" else _minkowski_runner)(case, weights, mode)
+    optimizer = torch.optim.Adam(network.parameters(), lr=1e-4, weight_decay=1e-4)
+    reset_peak_memory()
+    baseline = memory_mb("VmRSS")
+    print(json.dumps({"ready": True}), flush=True)
+    for command in sys.stdin:
+        if command.strip() == "finish":
+            break
+        start = time.perf_counter()
+        logits = run()
+        if mode == "training":
+            optimizer.zero_grad()
+            labels = (torch.arange(len(logits)) % 7 == 0).float()
+            torch.nn.functional.binary_cross_entropy_with_logits(logits, labels).backward()
+            optimizer.step()
+        print(json.dumps({"time_s": time.perf_counter() - start}), flush=True)
+    if mode == "inference":
+        np.save(logits_out, logits.detach().numpy())
+    print(json.dumps({"peak_rss_mb": memory_mb("VmHWM"), "setup_rss_mb": baseline}), flush=True)
+
+
+def _network_inputs(case) -> tuple[torch.Tensor, torch.Tensor]:
+    """MapMOS's encoding: (N, 4) float32 [x, y, z, t] (t = 0 scan, -1 map) and (N,) scan indices."""
+    scan, map_points = case["scan_points"], case["map_points"]
+    times = np.concatenate([np.zeros(len(scan)), -np.ones(len(map_points))])[:, None]
+    points = np.hstack([np.vstack([scan, map_points]), times]).astype(np.float32)
+    indices = np.concatenate([np.full(len(scan), case["scan_index"]), case["map_timestamps"]]).astype(np.float32)
+    return torch.from_numpy(points), torch.from_numpy(indices)
+
+
+def _mosmap_runner(case, weights: Path, mode: str):
+    from mos import MOSConfig, ScanToMapMOS
+    from mos.predictor import normalized_age, point_logits
+
+    model = ScanToMapMOS.from_checkpoint(weights)
+    model.config = MOSConfig(max_range=None)
+    if mode == "inference":
+        inputs = (case["scan_points"], case["map_points"], case["map_timestamps"], float(case["scan_index"]))
+        return lambda: torch.from_numpy(np.concatenate(model.predict(*inputs))), model.network
+    points, indices = _network_inputs(case)
+    ages = normalized_age(indices).view(-1, 1)
+    model.network.train()
+    return lambda: point_logits(model.network, points, ages, model.config.voxel_size), model.network
+
+
+def _minkowski_runner(case, weights: Path, mode: str):
+    sys.path.insert(0, str(ROOT / "tools"))
+    from make_minkowski_fixtures import MEMapMOSNet
+
+    net = MEMapMOSNet()
+    net.load_state_dict({k[len("mos."):]: v.float() for k, v in torch.load(weights)["state_dict"].items()})
+    points, indices = _network_inputs(case)
+    coordinates = torch.cat([torch.zeros(len(points), 1), points], 1)
+    if mode == "inference":
+        net.eval()
+
+        def infer():
+            with torch.no_grad():
+                return net(coordinates, indices)
+
+        return infer, net
+    net.train()
+    return lambda: net(coordinates, indices), net
+
+
+def make_minkowski_weights(path: Path) -> None:
+    """Seeded random MapMOS weights in MinkowskiEngine's layout, as a Lightning-like checkpoint."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    from make_minkowski_fixtures import SEED, MEMapMOSNet, randomize
+
+    net = MEMapMOSNet()
+    randomize(net, torch.Generator().manual_seed(SEED))
+    torch.save({"state_dict": {"mos." + k: v for k, v in net.state_dict().items()}}, path)
+
+
+class Worker:
+    """A `worker` subprocess (mosmap in this venv, MinkowskiEngine in its own) answering one JSON line a command."""
+
+    def __init__(self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path,
+                 threads: int):
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(ROOT))
+        cmd = [python, __file__, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
+        self.name, self.log = impl, log
+        self.process = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        stderr=log.open("w"), text=True)
+        self.ask(None)
+
+    def ask(self, command: str | None) -> dict:
+        if command is not None:
+            self.process.stdin.write(command + "\n")
+            self.process.stdin.flush()
+        line = self.process.stdout.readline()
+        if not line:
+            raise RuntimeError(f"{self.name} worker failed:\n{self.log.read_text()[-3000:]}")
+        return json.loads(line)
+
+
+def measure(workers: list[Worker], repeats: int) -> dict[str, dict]:
+    """Alternate one step per worker (order flipped each round); first round is warm-up."""
+    times: dict[str, list[float]] = {w.name: [] for w in workers}
+    for round_index in range(repeats + 1):
+        for w in workers if round_index % 2 == 0 else workers[::-1]:
+            t = w.ask("run")["time_s"]
+            if round_index:
+                times[w.name].append(t)
+    out = {}
+    for w in workers:
+        memory = w.ask("finish")
+        w.process.wait()
+        out[w.name] = {
+            "median_s": statistics.median(times[w.name]),
+            "times_s": times[w.name],
+            "peak_rss_mb": memory["peak_rss_mb"],
+            "workload_rss_mb": memory["peak_rss_mb"] - memory["setup_rss_mb"],
+        }
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--me-python", default="/work/me-venv/bin/python")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch / OpenMP threads per worker")
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    args = parser.parse_args()
+    with_me = Path(args.me_python).is_file()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        inputs = {
+            "kitti": write_inputs(*kitti_drive(), tmp, "kitti"),
+            "sim": write_inputs(*simulated_drive(tmp), tmp, "sim"),
+        }
+        ours_weights = tmp / "mosmap.pt"
+        if with_me:
+            me_weights = tmp / "mapmos_random.ckpt"
+            subprocess.run([args.me_python, __file__, "--make-me-weights", str(me_weights)], check=True,
+                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
+            from mos.checkpoint import convert_mapmos_checkpoint
+
+            convert_mapmos_checkpoint(me_weights, ours_weights)
+        else:
+            from mos.checkpoint import save_checkpoint
+            from mos.config import MOSConfig
+            from mos.network import MinkUNet14
+
+            torch.manual_seed(0)
+            save_checkpoint(ours_weights, MinkUNet14(), MOSConfig(), {"source": "benchmark random weights"})
+        results = []
+        for data, mode, size in WORKLOADS:
+            row = {"data": data, "workload": mode, "points": SIZES[size]}
+            impls = [("mosmap", sys.executable, ours_weights)]
+            impls += [("minkowski", args.me_python, me_weights)] if with_me else []
+            workers = [
+                Worker(python, impl, mode, inputs[data][size], weights, tmp / f"{impl}_{data}_{size}.npy",
+                       tmp / f"{impl}.log", args.threads)
+                for impl, python, weights in impls
+            ]
+            row.update(measure(workers, args.repeats))
+            if with_me:
+                row["speedup"] = row["minkowski"]["median_s"] / row["mosmap"]["median_s"]
+                paired = [m / o for m, o in zip(row["minkowski"]["times_s"], row["mosmap"]["times_s"])]
+                row["speedup_paired_median"] = statistics.median(paired)
+                if mode == "inference":
+                    ours_logits, me_logits = (np.load(tmp / f"{i}_{data}_{size}.npy") for i in ("mosmap", "minkowski"))
+                    diff = np.abs(ours_logits - me_logits)
+                    row["max_abs_logit_diff"] = float(diff.max())
+            results.append(row)
+    report = {
+        "threads": args.threads,
+        "repeats": args.repeats,
+        "torch": torch.__version__,
+        "cuda": "not measured (no GPU)",
+        "results": results,
+    }
+    print(json.dumps(report, indent=1))
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=1))
+    print_table(results)
+
+
+def print_table(results: list[dict]) -> None:
+    columns = ["data", "workload", "points", "mosmap s", "RSS+ MB", "ME s", "RSS+ MB", "ME/ours", "max |dlogit|"]
+    widths = [5, 10, 7, 9, 8, 7, 8, 7, 12]
+    print(" ".join(f"{c:>{w}}" for c, w in zip(columns, widths)))
+    for r in results:
+        ours, me = r["mosmap"], r.get("minkowski")
+        cells = [r["data"], r["workload"], r["points"], f"{ours['median_s']:.3f}", f"{ours['workload_rss_mb']:.0f}"]
+        cells += [f"{me['median_s']:.3f}", f"{me['workload_rss_mb']:.0f}", f"{r['speedup']:.2f}x"] if me else ["-"] * 3
+        cells.append(f"{r['max_abs_logit_diff']:.1e}" if "max_abs_logit_diff" in r else "-")
+        print(" ".join(f"{c:>{w}}" for c, w in zip(cells, widths)))
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--worker":
+        impl, mode, inputs, weights, logits = sys.argv[2:7]
+        worker(impl, mode, Path(inputs), Path(weights), Path(logits))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--make-me-weights":
+        make_minkowski_weights(Path(sys.argv[2]))
+    else:
+        main()

@@ -1,0 +1,161 @@
+"""Kernel maps: which input row feeds which output row through which kernel slot.
+
+Kernel slots follow MinkowskiEngine's order, x fastest: for kernel sizes (kx, ky, kz, kt) the offset
+(dx, dy, dz, dt) is slot (dx + rx) + kx * ((dy + ry) + ky * ((dz + rz) + kz * (dt + rt))), r = k // 2.
+A submanifold conv computes out[c] = sum_slots x[c + d_slot] @ W[slot] on the input's own voxels.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import torch
+
+from mos.sparse.tensor import PACKING_MARGIN, CoordinateSet, KeyPacker
+
+KernelSize = tuple[int, int, int, int]
+
+
+def kernel_offsets(kernel_size: KernelSize) -> torch.Tensor:
+    """(K, 4) int64 offsets (dx, dy, dz, dt) of an odd kernel, in slot order (x fastest)."""
+    if any(k % 2 == 0 or k < 1 for k in kernel_size):
+        raise ValueError(f"submanifold kernels need odd sizes, got {kernel_size}")
+    if max(kernel_size) // 2 > PACKING_MARGIN:
+        raise ValueError(f"kernel {kernel_size} is wider than the packing margin {PACKING_MARGIN}")
+    ranges = [range(-(k // 2), k // 2 + 1) for k in reversed(kernel_size)]
+    return torch.tensor([tuple(reversed(o)) for o in itertools.product(*ranges)], dtype=torch.int64)
+
+
+@dataclass
+class KernelMap:
+    """Per kernel slot k, the pairs (in_rows[k][p] -> out_rows[k][p]); the centre slot is the identity.
+
+    Within one slot every output row appears at most once, which lets the conv accumulate a slot's
+    products with `index_copy_` instead of a scatter-add.
+    """
+
+    in_rows: list[torch.Tensor]
+    out_rows: list[torch.Tensor]
+    center: int
+
+    @property
+    def num_pairs(self) -> int:
+        return sum(int(r.numel()) for r in self.in_rows)
+
+
+@dataclass
+class Downsampling:
+    """A stride-2 step in x, y, z (kernel 2, time untouched): parent row -> child row and kernel slot.
+
+    `slot` is the parity px + 2 py + 4 pz of the parent voxel inside its child (x fastest, as
+    MinkowskiEngine orders the 2x2x2x1 kernel), so (child_row, slot) is unique per parent row.
+    """
+
+    child: CoordinateSet
+    child_row: torch.Tensor
+    slot: torch.Tensor
+
+
+def submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap:
+    """The kernel map of a stride-1 conv whose output voxels are its input voxels (cached).
+
+    Rows that share (batch, x, y, z) form a run. z is the fastest axis of the run keys, so one
+    `searchsorted` per (dx, dy) column finds the neighbouring runs for every dz at once, and a dense
+    (runs, T) table finds the time neighbour inside a run. Only the positive half of the slots is
+    looked up (offsets after zero in (dx, dy, dz, dt) order, so few (dx, dy) columns): slot K-1-k has
+    the offset -d and the same pairs swapped.
+    """
+    kernel_size = tuple(int(k) for k in kernel_size)
+    key = ("submanifold", kernel_size)
+    if key not in coords.cache:
+        coords.cache[key] = _build_submanifold_map(coords, kernel_size)
+    return coords.cache[key]
+
+
+def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap:
+    offsets = kernel_offsets(kernel_size).tolist()
+    num_slots = len(offsets)
+    center = num_slots // 2
+    rows = torch.arange(len(coords), device=coords.device)
+    runs = _Runs(coords, time_padding=kernel_size[3] // 2)
+    positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
+    needed = {tuple(offsets[slot][:3]) for slot in positive}
+    neighbour_runs = _neighbour_runs(runs, coords.packer, needed, kernel_size[2])
+    neighbour_base = {offset: runs.rows_base(run) for offset, run in neighbour_runs.items()}
+    in_rows: list = [None] * num_slots
+    out_rows: list = [None] * num_slots
+    in_rows[center] = out_rows[center] = rows
+    for slot in positive:
+        dx, dy, dz, dt = offsets[slot]
+        neighbour = runs.table.index_select(0, neighbour_base[(dx, dy, dz)] + dt)
+        found = (neighbour >= 0).nonzero().squeeze(1)
+        found_neighbours = neighbour.index_select(0, found)
+        in_rows[slot], out_rows[slot] = found_neighbours, found
+        in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = found, found_neighbours
+    return KernelMap(in_rows, out_rows, center)
+
+
+class _Runs:
+    """Runs of rows with equal (batch, x, y, z) and a flat (runs + 1, T + 2 pad) table of their rows.
+
+    table[run * width + pad + t] is the row at time t of the run, -1 where there is none; the extra
+    last run and the pad columns are all -1, so out-of-range neighbours need no masking.
+    """
+
+    def __init__(self, coords: CoordinateSet, time_padding: int):
+        n = len(coords)
+        spatial = coords.packer.spatial_key(coords.keys)
+        starts = torch.ones(n, dtype=torch.bool, device=coords.device)
+        starts[1:] = spatial[1:] != spatial[:-1]
+        self.run_of_row = torch.cumsum(starts, 0) - 1
+        self.keys = spatial[starts]
+        self.count = self.keys.numel()
+        t = coords.coords[:, 4]
+        t_index = t - (t.min() if n else 0)
+        self.width = (int(t_index.max()) + 1 if n else 1) + 2 * time_padding
+        self.row_column = t_index + time_padding
+        self.table = torch.full(((self.count + 1) * self.width,), -1, dtype=torch.int64, device=coords.device)
+        self.table[self.run_of_row * self.width + self.row_column] = torch.arange(n, device=coords.device)
+
+    def rows_base(self, neighbour_run: torch.Tensor) -> torch.Tensor:
+        """(N,) table index of each row's time slot in the neighbour run (`count` = none)."""
+        return neighbour_run.index_select(0, self.run_of_row) * self.width + self.row_column
+
+
+def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set, kz: int) -> dict:
+    """For each spatial offset, the (runs,) index of the neighbour run, `runs.count` where absent.
+
+    The runs of one (dx, dy) column with dz in [-rz, rz] have keys in [first, first + kz), so they
+    sit at most kz positions after `searchsorted(first)`; each is written to its dz's row of `found`.
+    """
+    rz = kz // 2
+    n = runs.count
+    own = torch.arange(n, device=runs.keys.device)
+    result = {}
+    for dx, dy in sorted({(o[0], o[1]) for o in offsets}):
+        first = runs.keys + packer.spatial_delta((dx, dy, -rz))
+        start = torch.searchsorted(runs.keys, first)
+        found = torch.full((kz * n + 1,), n, dtype=torch.int64, device=own.device)  # last entry: discard
+        for j in range(kz):
+            pos = (start + j).clamp_(max=max(n - 1, 0))
+            step = runs.keys.index_select(0, pos) - first
+            valid = (start + j < n) & (step < kz)
+            found.index_put_((torch.where(valid, step * n + own, kz * n),), pos)
+        for dz in range(-rz, rz + 1):
+            if (dx, dy, dz) in offsets:
+                result[(dx, dy, dz)] = torch.cat([found[(dz + rz) * n : (dz + rz + 1) * n], found.new_full((1,), n)])
+    return result
+
+
+def downsampling(coords: CoordinateSet) -> Downsampling:
+    """The stride-2 (x, y, z) coarsening of `coords`, floor division as MinkowskiEngine does (cached)."""
+    if "downsampling" not in coords.cache:
+        parent = coords.coords
+        child_coords = parent.clone()
+        child_coords[:, 1:4] = torch.div(parent[:, 1:4], 2, rounding_mode="floor")
+        parity = parent[:, 1:4] - 2 * child_coords[:, 1:4]
+        slot = parity[:, 0] + 2 * parity[:, 1] + 4 * parity[:, 2]
+        child, child_row = CoordinateSet.from_coords(child_coords, coords.stride * 2)
+        coords.cache["downsampling"] = Downsampling(child, child_row, slot)
+    return coords.cache["downsampling"]
