@@ -116,8 +116,12 @@ class VolumetricBelief(VoxelHashBacked):
     def save(self, path: str | os.PathLike) -> None:
         """Write the belief to an .npz file atomically (temp file beside it, then rename)."""
         target = Path(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
         rows = self._hash.live_rows()
         fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.tmp-", suffix=".npz", dir=target.parent)
+        umask = os.umask(0o022)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # mkstemp's 0600 would outlive the rename
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(

@@ -217,6 +217,7 @@ class SemanticKittiSequence:
         return self.scan(index)
 
     def label_file(self, index: int) -> Path:
+        """Path of scan `index`'s labels/NNNNNN.label (which may not exist)."""
         return self.labels_dir / (self.scan_files[index].stem + ".label")
 
     def scan(self, index: int) -> np.ndarray:
@@ -231,8 +232,28 @@ class SemanticKittiSequence:
             warnings.simplefilter("ignore")
             return labels[_finite_rows(raw, self.scan_files[index], self.nonfinite)]
 
+    def point_times(self, index: int) -> np.ndarray | None:
+        """Per-point times of scan `index`, (N,) float seconds since its sweep began, rows matching `scan(index)`.
+
+        Read from timestamps/NNNNNN.npy (written by `mosmap simulate`); None where the sequence has none.
+        """
+        path = self.folder / "timestamps" / (self.scan_files[index].stem + ".npy")
+        if not path.is_file():
+            return None
+        try:
+            times = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise DataError(f"{path}: not a readable .npy array ({error})") from None
+        raw = _raw_scan(self.scan_files[index])
+        if times.ndim != 1 or len(times) != len(raw):
+            raise DataError(f"{path}: {times.size} timestamps but {self.scan_files[index]} has {len(raw)} points")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return times[_finite_rows(raw, self.scan_files[index], self.nonfinite)]
+
     @property
     def calibration(self) -> dict[str, np.ndarray]:
+        """calib.txt's matrices by name, each (4,4) (e.g. "Tr": LiDAR -> camera)."""
         return read_calib(self.folder / "calib.txt")
 
     @property

@@ -1,6 +1,8 @@
 """VolumetricBelief against a brute-force reference: a Python dict of log-odds per voxel."""
 
 import math
+import os
+import stat
 from collections import defaultdict
 
 import numpy as np
@@ -126,6 +128,16 @@ def test_save_load_round_trip(tmp_path):
     assert (loaded.voxel_size, loaded.max_range, len(loaded)) == (0.3, 40.0, len(belief))
     np.testing.assert_array_equal(loaded.query(points), belief.query(points))
     assert [p.name for p in tmp_path.iterdir()] == ["belief.npz"]
+
+
+def test_save_creates_its_folder_and_a_readable_file(tmp_path):
+    belief = VolumetricBelief()
+    belief.update(np.zeros((1, 3)), np.ones(1))
+    path = tmp_path / "run" / "belief.npz"
+    belief.save(path)
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
 
 
 def test_load_rejects_other_files(tmp_path):

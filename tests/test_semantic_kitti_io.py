@@ -20,15 +20,7 @@ from mapping.semantic_kitti import (
     write_sequence_scan,
     write_times,
 )
-
-KITTI_TR = np.array(
-    [
-        [4.276802385584e-04, -9.999672484946e-01, -8.084491683471e-03, -1.198459927713e-02],
-        [-7.210626507497e-03, 8.081198471645e-03, -9.999413164504e-01, -5.403984729748e-02],
-        [9.999738645903e-01, 4.859485810390e-04, -7.206933692422e-03, -2.921968648686e-01],
-        [0.0, 0.0, 0.0, 1.0],
-    ]
-)
+from mapping.simulation.drive import KITTI_TR
 
 
 def random_poses(rng: np.random.Generator, count: int) -> np.ndarray:
@@ -169,6 +161,21 @@ def test_sequence_labels_follow_dropped_nonfinite_rows(tmp_path):
         points = sequence.scan(0)
     assert len(points) == len(sequence.labels(0)) == len(labels[0]) - 1
     np.testing.assert_array_equal(sequence.labels(0), np.delete(labels[0], 4))
+
+
+def test_sequence_point_times_follow_dropped_rows_and_are_checked(tmp_path):
+    folder, scans, _, _ = make_sequence(tmp_path, np.random.default_rng(5), count=2)
+    assert SemanticKittiSequence(tmp_path).point_times(0) is None
+    (folder / "timestamps").mkdir()
+    times = np.linspace(0.0, 0.1, len(scans[0]), dtype=np.float32)
+    np.save(folder / "timestamps" / "000000.npy", times)
+    np.save(folder / "timestamps" / "000001.npy", times[:5])
+    scans[0][7, 2] = np.inf
+    write_scan(folder / "velodyne" / "000000.bin", scans[0])
+    sequence = SemanticKittiSequence(tmp_path)
+    np.testing.assert_array_equal(sequence.point_times(0), np.delete(times, 7))
+    with pytest.raises(DataError, match=r"000001\.npy: 5 timestamps but .*000001\.bin has"):
+        sequence.point_times(1)
 
 
 def test_sequence_label_count_mismatch_names_the_files(tmp_path):

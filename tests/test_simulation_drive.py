@@ -41,7 +41,7 @@ def world_points(sequence):
     out = []
     for k in range(len(sequence)):
         points = sequence.scan(k)[:, :3].astype(np.float64)
-        times = pose_times[k] - PERIOD + np.load(sequence.folder / "timestamps" / f"{k:06d}.npy")
+        times = pose_times[k] - PERIOD + sequence.point_times(k)
         at = interpolate_poses(pose_times, poses, times)
         world = np.einsum("nij,nj->ni", at[:, :3, :3], points) + at[:, :3, 3]
         out.append((points, world, sequence.labels(k), times))
@@ -67,7 +67,7 @@ def test_output_layout(drive, sequence):
     assert len(sequence) == SCANS
     np.testing.assert_allclose(sequence.timestamps, (np.arange(SCANS) + 1) * PERIOD)
     for k in range(SCANS):
-        times = np.load(folder / "timestamps" / f"{k:06d}.npy")
+        times = sequence.point_times(k)
         assert len(times) == len(sequence.scan(k)) == len(sequence.labels(k))
         assert times.min() >= 0 and times.max() < PERIOD
 

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping.semantic_kitti import STATIC
 from mapping.simulation.agents import MOVING_SPEED, PEDESTRIAN_HEIGHTS, Agent
 from mapping.simulation.geometry import rotation_matrices
 from mapping.simulation.meshes import MATERIAL_ID, REFLECTIVITY, Mesh
@@ -21,7 +22,6 @@ from mapping.simulation.shapes import GAIT_POSES, MAX_SWING, STRIDE, VEHICLES, c
 from mapping.simulation.streets import StreetGrid
 from mapping.simulation.trajectory import Trajectory
 
-STATIC_LABEL = 9
 MARKING_REFLECTIVITY = 0.7  # road paint
 ATLAS_SPACING = 700.0
 
@@ -113,7 +113,7 @@ class SweepCaster:
             road = np.isfinite(t_hit) & self.asphalt[static_hit]
             where = ray_origins[road] + flat_dirs[road] * t_hit[road, None]
             reflectivity[np.nonzero(road)[0][self.grid.on_marking(where[:, 0], where[:, 1])]] = MARKING_REFLECTIVITY
-        labels = np.full(len(t_hit), STATIC_LABEL, dtype=np.uint32)
+        labels = np.full(len(t_hit), STATIC, dtype=np.uint32)
         centre = local_dirs.mean(axis=1)
         centre /= np.linalg.norm(centre, axis=1, keepdims=True)
         spread = np.arccos(np.clip(np.einsum("gbi,gi->gb", local_dirs, centre).min(axis=1), -1, 1))

@@ -71,13 +71,6 @@ class StreetGrid:
     def streets(self, axis: int) -> list[Street]:
         return self.x_streets if axis == 0 else self.y_streets
 
-    def junction_distance(self, axis: int, position: np.ndarray) -> np.ndarray:
-        """Distance (metres) from positions along a street of `axis` to the nearest cross street's curb zone."""
-        cross = self.streets(1 - axis)
-        centres = np.array([s.offset for s in cross])
-        widths = np.array([s.half_width for s in cross])
-        return np.min(np.abs(np.asarray(position)[..., None] - centres) - widths, axis=-1)
-
     def on_marking(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Boolean mask of road points on painted lines: the dashed centre line (3 m on, 3 m off, 12 cm wide)
         and the solid lines at the parking lanes' edge, outside junctions."""
