@@ -212,3 +212,20 @@ def test_simulate_replaces_its_own_drive_but_not_other_data(tmp_path):
     assert (tmp_path / "real/sequences/00/velodyne/000000.bin").stat().st_size == 160
     forced = runner.invoke(app, ["simulate", str(tmp_path / "real"), "--sensor", "livox-mid40", "--scans", "1", "--overwrite"])
     assert forced.exit_code == 0, forced.output
+
+
+def test_interrupted_simulation_keeps_the_earlier_drive(tmp_path):
+    from mapping.simulation import simulate
+
+    folder = simulate(tmp_path, "livox-mid40", 2, seed=0)
+    before = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+    def crash(done: int, _total: int) -> None:
+        if done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate(tmp_path, "livox-mid40", 4, seed=1, progress=crash)
+    after = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+    assert after == before
+    assert [p.name for p in (tmp_path / "sequences").iterdir()] == ["00"], "no half-written drive left behind"

@@ -21,6 +21,8 @@ The world frame is the LiDAR frame of pose 0. Same seed, same bytes.
 
 import json
 import os
+import shutil
+import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -149,14 +151,28 @@ def _is_simulated(folder: Path) -> bool:
         return False
 
 
-def _prepare(folder: Path, overwrite: bool) -> None:
+def _check_target(folder: Path, overwrite: bool) -> None:
     """Never mix two drives in one folder: an earlier simulated drive is replaced, any other sequence
-    (real data, say) is kept and refused unless `overwrite`."""
-    old = [p for sub, suffix in SCAN_FOLDERS.items() if (folder / sub).is_dir() for p in (folder / sub).glob(f"*{suffix}")]
+    (real data, say) is refused unless `overwrite`."""
+    old = _scan_files(folder)
     if old and not (overwrite or _is_simulated(folder)):
         raise FileExistsError(f"{folder} already holds a sequence that simulate did not write ({len(old)} scan files); choose another folder or overwrite it")
-    for path in old:
+
+
+def _scan_files(folder: Path) -> list[Path]:
+    return [p for sub, suffix in SCAN_FOLDERS.items() if (folder / sub).is_dir() for p in (folder / sub).glob(f"*{suffix}")]
+
+
+def _move_into(staging: Path, folder: Path) -> None:
+    """Replace the drive in `folder` with the finished one in `staging`: the old scans go only now, so a
+    crash while simulating leaves the earlier drive whole."""
+    for path in _scan_files(folder):
         path.unlink()
+    for path in sorted(staging.rglob("*")):
+        if path.is_file():
+            target = folder / path.relative_to(staging)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(path, target)
 
 
 def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, seed: int = 0, progress: Callable[[int, int], None] | None = None, overwrite: bool = False) -> Path:
@@ -167,7 +183,20 @@ def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, se
         raise ValueError(f"scans must be at least 1, got {scans}")
     model = SENSORS[sensor]
     folder = Path(out) / "sequences" / "00"
-    _prepare(folder, overwrite)
+    _check_target(folder, overwrite)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".00.partial-", dir=folder.parent))
+    try:
+        _write_drive(staging, model, scans, seed, progress)
+        _move_into(staging, folder)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    write_text_atomic(Path(out) / "poses" / "00.txt", (folder / "poses.txt").read_text())
+    return folder
+
+
+def _write_drive(folder: Path, model: Sensor, scans: int, seed: int, progress: Callable[[int, int], None] | None) -> None:
+    """Simulate and write every file of the sequence folder."""
     world = build_world(model, scans, seed)
     caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid)
     noise_seeds = np.random.SeedSequence([seed, 1]).spawn(scans)
@@ -183,8 +212,6 @@ def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, se
     lidar_poses = poses_from(state["position"], state["yaw"], state["pitch"], state["roll"])
     write_calib(folder / "calib.txt", {"P0": KITTI_P0, "P1": KITTI_P0, "P2": KITTI_P0, "P3": KITTI_P0, "Tr": KITTI_TR})
     write_sequence_poses(folder, lidar_poses, KITTI_TR)
-    write_text_atomic(Path(out) / "poses" / "00.txt", (folder / "poses.txt").read_text())
     write_times(folder / "times.txt", pose_times)
     write_ply_mesh(folder / "static_mesh.ply", world.static_mesh.vertices, world.static_mesh.triangles)
     write_text_atomic(folder / "agents.json", json.dumps(_agents_document(world, seed)))
-    return folder
