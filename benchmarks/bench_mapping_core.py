@@ -28,6 +28,7 @@ from kiss_icp.kiss_icp import KissICP
 from belief import VolumetricBelief
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig
+from mapping.semantic_kitti import read_scan
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_city_22"
 
@@ -36,7 +37,7 @@ def load_scans(folder: Path) -> list[np.ndarray]:
     paths = sorted((folder / "velodyne").glob("*.bin"))
     if not paths:
         raise SystemExit(f"{folder}: no velodyne/*.bin scans found")
-    return [np.fromfile(p, np.float32).reshape(-1, 4)[:, :3].astype(np.float64) for p in paths]
+    return [read_scan(p)[:, :3].astype(np.float64) for p in paths]
 
 
 def timed(fn, *args):

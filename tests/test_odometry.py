@@ -7,6 +7,7 @@ from scipy.spatial import cKDTree
 
 from mapping.odometry import Odometry, OdometryConfig
 from mapping.poses import read_kitti_poses, read_tum_poses
+from mapping.semantic_kitti import read_scan
 
 N_SCANS = 8
 
@@ -14,7 +15,7 @@ N_SCANS = 8
 @pytest.fixture(scope="module")
 def kitti_scans(shared_data):
     paths = sorted((shared_data / "kitti_city_22" / "velodyne").glob("*.bin"))[:N_SCANS]
-    return [np.fromfile(p, np.float32).reshape(-1, 4)[:, :3].astype(np.float64) for p in paths]
+    return [read_scan(p)[:, :3].astype(np.float64) for p in paths]
 
 
 def test_poses_match_kiss_icp_and_motion_is_sensible(kitti_scans):
