@@ -87,6 +87,7 @@ class LocalMap(VoxelHashBacked):
 
     @property
     def n_voxels(self) -> int:
+        """Number of occupied voxels."""
         return len(self._hash)
 
     def add(self, points: np.ndarray, scan_index: int) -> None:
