@@ -125,8 +125,8 @@ class TSDFVolume:
 
 
 class _NumbaBackend:
-    """P partitions, each an open-addressing hash of block keys -> rows of (rows, 512) float32 tsdf /
-    weight pools, stacked as (P, slots) and (P, rows, 512) arrays; P = threads."""
+    """P partitions, each an open-addressing hash of block keys -> rows of a (rows, 512, 2) float32 pool
+    of (tsdf, weight) pairs, stacked as (P, slots) and (P, rows, 512, 2) arrays; P = threads."""
 
     def __init__(self, volume: TSDFVolume, threads: int):
         from mapping import tsdf_kernels
@@ -135,8 +135,7 @@ class _NumbaBackend:
         self._volume = volume
         self._keys = np.full((threads, _INITIAL_SLOTS), tsdf_kernels.EMPTY_KEY, np.int64)
         self._index = np.zeros_like(self._keys)
-        self._tsdf = np.zeros((threads, _INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS), np.float32)
-        self._weights = np.zeros(self._tsdf.shape, np.float32)
+        self._pool = np.zeros((threads, _INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS, 2), np.float32)
         self._n_blocks = np.zeros(threads, np.int64)
         self._ray_blocks = 0
 
@@ -152,16 +151,15 @@ class _NumbaBackend:
             self._k.rehash(self._keys[p], self._index[p], keys[p], index[p])
         self._keys, self._index = keys, index
         used = int(self._n_blocks.max())
-        if used + self._ray_blocks >= self._tsdf.shape[1]:
-            rows = max(_POOL_GROWTH * self._tsdf.shape[1], used + 2 * self._ray_blocks)
-            for name in ("_tsdf", "_weights"):
-                pool = np.zeros((len(keys), rows, self._k.BLOCK_VOXELS), np.float32)
-                pool[:, :used] = getattr(self, name)[:, :used]
-                setattr(self, name, pool)
+        if used + self._ray_blocks >= self._pool.shape[1]:
+            rows = max(_POOL_GROWTH * self._pool.shape[1], used + 2 * self._ray_blocks)
+            pool = np.zeros((len(keys), rows, *self._pool.shape[2:]), np.float32)
+            pool[:, :used] = self._pool[:, :used]
+            self._pool = pool
 
     def _max_blocks(self) -> int:
         """Blocks a partition may hold before the kernel pauses: one more ray could then overfill it."""
-        return min(int(_MAX_LOAD * self._keys.shape[1]), self._tsdf.shape[1]) - self._ray_blocks
+        return min(int(_MAX_LOAD * self._keys.shape[1]), self._pool.shape[1]) - self._ray_blocks
 
     def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float) -> None:
         v = self._volume
@@ -177,19 +175,20 @@ class _NumbaBackend:
                 self._grow()
             if len(self._keys) == 1:  # no thread pool start-up for a single partition
                 self._n_blocks[0], next_ray[0] = self._k.integrate_owned_rays(
-                    points, origin, *settings, self._keys[0], self._index[0], self._tsdf[0], self._weights[0],
+                    points, origin, *settings, self._keys[0], self._index[0], self._pool[0],
                     self._n_blocks[0], next_ray[0], self._max_blocks(), 0, 1,
                 )
             else:
-                self._k.integrate_partitions(points, origin, *settings, self._keys, self._index, self._tsdf,
-                                             self._weights, self._n_blocks, next_ray, self._max_blocks())
+                self._k.integrate_partitions(points, origin, *settings, self._keys, self._index, self._pool,
+                                             self._n_blocks, next_ray, self._max_blocks())
 
     def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""
         partition, slot = np.nonzero(self._keys != self._k.EMPTY_KEY)
         rows = self._index[partition, slot]
         coords = self._k.unpack_block_keys(self._keys[partition, slot])
-        return coords, self._tsdf[partition, rows], self._weights[partition, rows]
+        pool = self._pool[partition, rows]
+        return coords, pool[..., 0], pool[..., 1]
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         block_coords, tsdf, weights = self._blocks()
