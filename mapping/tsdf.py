@@ -25,6 +25,8 @@ _INITIAL_SLOTS = 1 << 13
 # lazily), while copying a grown pool costs time. 1 << 16 blocks is a 100-scan drive at 0.1 m.
 _INITIAL_BLOCKS = 1 << 16
 _POOL_GROWTH = 4
+# Multi-threaded integration records at most this many voxel updates (16 bytes each) between fusing.
+_MAX_RECORDS = 1 << 22
 # Block coordinates fit 21 bits each in the hash keys (mapping.tsdf_kernels), voxel indices 24.
 MAX_BLOCK_COORD = (1 << 20) - 1
 
@@ -138,6 +140,9 @@ class _NumbaBackend:
         self._pool = np.zeros((threads, _INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS, 2), np.float32)
         self._n_blocks = np.zeros(threads, np.int64)
         self._ray_blocks = 0
+        self._cache = tsdf_kernels.new_block_cache()
+        self._no_records = (np.empty(0, np.int64), np.empty(0, np.int32), np.empty(0, np.float32))
+        self._records = None
 
     @property
     def n_blocks(self) -> int:
@@ -166,21 +171,48 @@ class _NumbaBackend:
         ray_length = 2 * v.sdf_trunc
         if v.space_carving:
             ray_length += np.sqrt(((points - origin) ** 2).sum(1).max())
-        # A segment of length L crosses at most 3 * (L / block size + 1) blocks.
+        # A segment of length L crosses at most 3 * (L / cell size + 1) cells (voxels or blocks).
         self._ray_blocks = max(self._ray_blocks, 3 * (int(np.ceil(ray_length / (8 * v.voxel_size))) + 2))
-        settings = (np.float32(v.voxel_size), np.float32(v.sdf_trunc), v.space_carving, np.float32(weight))
-        next_ray = np.zeros(len(self._keys), np.int64)
-        while next_ray.min() < len(points):
-            while self._max_blocks() <= self._n_blocks.max():
-                self._grow()
-            if len(self._keys) == 1:  # no thread pool start-up for a single partition
-                self._n_blocks[0], next_ray[0] = self._k.integrate_owned_rays(
-                    points, origin, *settings, self._keys[0], self._index[0], self._pool[0],
-                    self._n_blocks[0], next_ray[0], self._max_blocks(), 0, 1,
-                )
-            else:
-                self._k.integrate_partitions(points, origin, *settings, self._keys, self._index, self._pool,
-                                             self._n_blocks, next_ray, self._max_blocks())
+        ray_voxels = 3 * (int(np.ceil(ray_length / v.voxel_size)) + 2)
+        settings = (np.float32(v.voxel_size), np.float32(v.sdf_trunc), v.space_carving)
+        if len(self._keys) == 1:
+            self._integrate_one_thread(points, origin, settings, np.float32(weight))
+        else:
+            batch = max(1, _MAX_RECORDS // ray_voxels)
+            for start in range(0, len(points), batch):
+                self._integrate_recorded(points[start:start + batch], origin, settings, np.float32(weight), ray_voxels)
+
+    def _make_room(self) -> None:
+        while self._max_blocks() <= self._n_blocks.max():
+            self._grow()
+
+    def _integrate_one_thread(self, points, origin, settings, weight) -> None:
+        """Walk and fuse every ray in one pass (no records, no thread pool)."""
+        next_ray = 0
+        while next_ray < len(points):
+            self._make_room()
+            self._n_blocks[0], next_ray, _ = self._k.walk_rays(
+                points, origin, *settings, weight, self._keys[0], self._index[0], self._pool[0],
+                self._n_blocks[0], next_ray, self._max_blocks(), *self._cache, 0, *self._no_records,
+            )
+
+    def _integrate_recorded(self, points, origin, settings, weight, ray_voxels) -> None:
+        """Two phases, one thread each a share: thread c walks a contiguous share of the rays and records
+        their updates; then the thread of partition p fuses p's records in ray order."""
+        shares = len(self._keys)
+        bounds = np.linspace(0, len(points), shares + 1).astype(np.int64)
+        capacity = int(np.diff(bounds).max()) * ray_voxels
+        if self._records is None or self._records[0].shape[1] < capacity:
+            self._records = (np.empty((shares, capacity), np.int64), np.empty((shares, capacity), np.int32),
+                             np.empty((shares, capacity), np.float32))
+        n_records = np.zeros(shares, np.int64)
+        self._k.record_chunks(points, origin, *settings, bounds, len(self._keys), *self._records, n_records)
+        progress = np.zeros(len(self._keys), np.int64)
+        done = shares * self._records[0].shape[1]
+        while progress.min() < done:
+            self._make_room()
+            self._k.apply_records(*self._records, n_records, settings[1], weight, self._keys, self._index,
+                                  self._pool, self._n_blocks, progress, self._max_blocks())
 
     def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""

@@ -7,10 +7,11 @@ except on rare rounding ties. Storage is ours: an open-addressing table of int64
 into a pool of (block, 512, 2) float32 (tsdf, weight) pairs, side by side so that an update touches
 one cache line; local voxel index = x | y << 3 | z << 6.
 
-Threads split the work by block ownership: a block belongs to one of P partitions (by a hash of its
-key), each partition has its own table and pools, and partition p's thread walks every ray but only
-updates its own blocks. Each voxel thus sees its updates in ray order, one thread at a time, and the
-result is the same bit for bit for any number of threads.
+Threads split the work in two phases. Phase 1: thread c walks a contiguous share of the rays and
+records its voxel updates (block key, voxel, sdf). Phase 2: a block belongs to one of P partitions (by
+a hash of its key), each with its own table and pool, and partition p's thread fuses p's records share
+after share. Each voxel thus sees its updates in ray order, one thread at a time, and the result is the
+same bit for bit for any number of threads. One thread fuses while it walks, with no records.
 """
 
 import numba as nb
@@ -90,37 +91,60 @@ def _step(next_t, delta, voxel, step, point, origin, vs_d, half_vs_d):
     return next_t, next_t + delta, voxel, (voxel & 7) == (0 if step > 0 else 7), point - centre, centre - origin
 
 
-@nb.njit(cache=True, parallel=True)
-def integrate_partitions(
-    points, origin, voxel_size, sdf_trunc, space_carving, weight,
-    table_keys, table_index, pool, n_blocks, next_ray, max_blocks,
-):
-    """Integrate rays origin -> points[next_ray[p]:] into every partition p, one thread a partition.
+@nb.njit(cache=True, inline="always")
+def _cache_slot(key):
+    """Slot of a block in the recent-block cache: its coordinates mod 8. Neighbouring rays mostly meet
+    the same few blocks, and the cache skips 9 in 10 lookups in the (much larger, cache-missing) table."""
+    return (key & 7) | (((key >> _KEY_BITS) & 7) << 3) | (((key >> (2 * _KEY_BITS)) & 7) << 6)
 
-    table_keys, table_index (P, slots) int64; pool (P, rows, 512, 2) float32; n_blocks,
-    next_ray (P,) int64 are updated in place. See `integrate_owned_rays` for the rest.
-    """
-    n_partitions = table_keys.shape[0]
-    for p in nb.prange(n_partitions):
-        n_blocks[p], next_ray[p] = integrate_owned_rays(
-            points, origin, voxel_size, sdf_trunc, space_carving, weight, table_keys[p], table_index[p],
-            pool[p], n_blocks[p], next_ray[p], max_blocks, p, n_partitions,
-        )
+
+@nb.njit(cache=True, inline="always")
+def _table_row(key, near, cache_keys, cache_rows, table_keys, table_index, n_blocks):
+    """Pool row of the block with this key from the hash table, allocated if new, and cached in slot
+    near: (row, n_blocks)."""
+    s = _find_slot(table_keys, key)
+    if table_keys[s] == EMPTY_KEY:
+        table_keys[s] = key
+        table_index[s] = n_blocks
+        n_blocks += 1
+    cache_keys[near] = key
+    cache_rows[near] = table_index[s]
+    return table_index[s], n_blocks
+
+
+@nb.njit(cache=True, inline="always")
+def _fuse(pool, block, local, sdf, sdf_trunc, weight):
+    """VDBFusion's update of one voxel: running weighted mean of min(trunc, sdf), float32."""
+    last_w = pool[block, local, 1]
+    new_w = weight + last_w
+    pool[block, local, 0] = (pool[block, local, 0] * last_w + min(sdf_trunc, sdf) * weight) / new_w
+    pool[block, local, 1] = new_w
+
+
+def new_block_cache() -> tuple[np.ndarray, np.ndarray]:
+    """An empty recent-block cache for `walk_rays`: keys and rows, (512,) int64 each (see `_cache_slot`)."""
+    return np.full(512, EMPTY_KEY, np.int64), np.zeros(512, np.int64)
 
 
 @nb.njit(cache=True, error_model="numpy")
-def integrate_owned_rays(
+def walk_rays(
     points, origin, voxel_size, sdf_trunc, space_carving, weight,
-    table_keys, table_index, pool, n_blocks, start, max_blocks, partition, n_partitions,
+    table_keys, table_index, pool, n_blocks, start, max_blocks, cache_keys, cache_rows,
+    n_partitions, record_key, record_voxel, record_sdf,
 ):
-    """Integrate rays origin -> points[start:] into the blocks this partition owns; returns
-    (n_blocks, next ray).
+    """Walk the rays origin -> points[start:] and either fuse their updates (n_partitions == 0) or
+    record them (n_partitions = P > 0) in ray order; returns (n_blocks, next ray, records written).
 
     points (N,3) float64 world metres; origin (3,) float64; voxel_size, sdf_trunc, weight float32.
-    Stops early, before ray r, once the table or pools could overflow (`n_blocks` beyond
-    `max_blocks`, which leaves room for one ray's worth of new blocks): the caller grows them and
-    resumes at r. Points at the origin are skipped (their ray has no direction).
+    Fusing: table_keys, table_index (slots,) int64 and pool (rows, 512, 2) float32 are updated in
+    place; stops early, before ray r, once they could overflow (`n_blocks` beyond `max_blocks`,
+    which leaves room for one ray's worth of new blocks): the caller grows them and resumes at r.
+    Recording: update k goes to record_key[k] (block key), record_voxel[k] (local voxel index |
+    owner partition << 9), record_sdf[k] (float32 metres), which must have room for every update;
+    the table and pool are not touched. Points at the origin are skipped (their ray has no direction).
     """
+    record = n_partitions > 0
+    n_records = 0
     vs_d = np.float64(voxel_size)
     inv_vs_d = 1.0 / vs_d
     half_vs_d = vs_d / 2.0
@@ -129,13 +153,9 @@ def integrate_owned_rays(
     eye_x = np.float32(np.float64(np.float32(ox)) * inv_vs_d)
     eye_y = np.float32(np.float64(np.float32(oy)) * inv_vs_d)
     eye_z = np.float32(np.float64(np.float32(oz)) * inv_vs_d)
-    # Recently used blocks, by their coordinates mod 8: neighbouring rays mostly meet the same few
-    # blocks, and this skips 9 in 10 lookups in the (much larger, cache-missing) hash table.
-    cache_keys = np.full(512, EMPTY_KEY, np.int64)
-    cache_rows = np.zeros(512, np.int64)
     for r in range(start, points.shape[0]):
         if n_blocks > max_blocks:
-            return n_blocks, r
+            return n_blocks, r, n_records
         px, py, pz = points[r, 0], points[r, 1], points[r, 2]
         ddx, ddy, ddz = px - ox, py - oy, pz - oz
         norm = np.sqrt(ddx * ddx + ddy * ddy + ddz * ddz)
@@ -160,10 +180,10 @@ def integrate_owned_rays(
         step_y, next_y, delta_y = _axis_setup(dy, one / dy, vy, pos_y, t0)
         step_z, next_z, delta_z = _axis_setup(dz, one / dz, vz, pos_z, t0)
         entered = True  # into a new block: look it up (first voxel, then on crossing a multiple of 8)
-        owned = False
-        block = 0
+        block = -1
         key = EMPTY_KEY
         near = 0
+        owner = 0
         # Voxel centre offsets, recomputed (same formula as VDBFusion) only for the axis that stepped.
         cx, cy, cz = vx * vs_d + half_vs_d, vy * vs_d + half_vs_d, vz * vs_d + half_vs_d
         ax, ay, az = px - cx, py - cy, pz - cz
@@ -171,31 +191,28 @@ def integrate_owned_rays(
         while True:
             if entered:
                 entered = False
-                bx, by, bz = vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS
-                key = pack_block_key(bx, by, bz)
-                owned = n_partitions == 1 or block_owner(key, n_partitions) == partition
-                near = (bx & 7) | ((by & 7) << 3) | ((bz & 7) << 6)
+                key = pack_block_key(vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS)
+                near = _cache_slot(key)
                 block = cache_rows[near] if cache_keys[near] == key else -1
+                if record:
+                    owner = block_owner(key, n_partitions) << 9
             proj = ex * ax + ey * ay + ez * az
             # VDBFusion's sign = proj / |proj| is NaN at proj == 0, which fails its sdf > -trunc test.
-            if owned and proj != 0.0:
+            if proj != 0.0:
                 dist = np.sqrt(ax * ax + ay * ay + az * az)
                 sdf = np.float32(dist if proj > 0.0 else -dist)
                 if sdf > neg_trunc:
-                    if block < 0:
-                        s = _find_slot(table_keys, key)
-                        if table_keys[s] == EMPTY_KEY:
-                            table_keys[s] = key
-                            table_index[s] = n_blocks
-                            n_blocks += 1
-                        block = table_index[s]
-                        cache_keys[near] = key
-                        cache_rows[near] = block
                     local = (vx & 7) | ((vy & 7) << 3) | ((vz & 7) << 6)
-                    last_w = pool[block, local, 1]
-                    new_w = weight + last_w
-                    pool[block, local, 0] = (pool[block, local, 0] * last_w + min(sdf_trunc, sdf) * weight) / new_w
-                    pool[block, local, 1] = new_w
+                    if record:
+                        record_key[n_records] = key
+                        record_voxel[n_records] = local | owner
+                        record_sdf[n_records] = sdf
+                        n_records += 1
+                    else:
+                        if block < 0:
+                            block, n_blocks = _table_row(key, near, cache_keys, cache_rows, table_keys,
+                                                         table_index, n_blocks)
+                        _fuse(pool, block, local, sdf, sdf_trunc, weight)
             # OpenVDB's math::MinIndex, ties included: x only when strictly smallest, then y before z.
             if next_x < next_y and next_x < next_z:
                 t, next_x, vx, entered, ax, ex = _step(next_x, delta_x, vx, step_x, px, ox, vs_d, half_vs_d)
@@ -205,4 +222,54 @@ def integrate_owned_rays(
                 t, next_z, vz, entered, az, ez = _step(next_z, delta_z, vz, step_z, pz, oz, vs_d, half_vs_d)
             if not t <= t1:
                 break
-    return n_blocks, points.shape[0]
+    return n_blocks, points.shape[0], n_records
+
+
+@nb.njit(cache=True, parallel=True)
+def record_chunks(points, origin, voxel_size, sdf_trunc, space_carving, bounds, n_partitions,
+                  record_key, record_voxel, record_sdf, n_records):
+    """Phase 1 of multi-threaded integration: thread c records the updates of rays
+    points[bounds[c]:bounds[c+1]] into row c of record_key, record_voxel, record_sdf (C, capacity),
+    and their count into n_records[c] (see `walk_rays`)."""
+    no_table = np.empty(0, np.int64)
+    no_pool = np.empty((0, BLOCK_VOXELS, 2), np.float32)
+    for c in nb.prange(len(bounds) - 1):
+        _, _, n_records[c] = walk_rays(
+            points[bounds[c]:bounds[c + 1]], origin, voxel_size, sdf_trunc, space_carving, np.float32(0.0),
+            no_table, no_table, no_pool, 0, 0, 1, no_table, no_table, n_partitions,
+            record_key[c], record_voxel[c], record_sdf[c],
+        )
+
+
+@nb.njit(cache=True, parallel=True)
+def apply_records(record_key, record_voxel, record_sdf, n_records, sdf_trunc, weight,
+                  table_keys, table_index, pool, n_blocks, progress, max_blocks):
+    """Phase 2: the thread of partition p fuses the records it owns, chunk after chunk, so every voxel
+    sees its updates in ray order. table_keys, table_index (P, slots) int64; pool (P, rows, 512, 2)
+    float32; n_blocks (P,). progress (P,) int64: the flat record position (chunk * capacity + index)
+    each partition resumes at, updated in place; it pauses before a new block once n_blocks passes
+    max_blocks, and reaches chunks * capacity when done."""
+    n_chunks, capacity = record_key.shape
+    for p in nb.prange(table_keys.shape[0]):
+        cache_keys, cache_rows = np.full(512, EMPTY_KEY, np.int64), np.zeros(512, np.int64)
+        n, c, i = n_blocks[p], progress[p] // capacity, progress[p] % capacity
+        last_key, block = EMPTY_KEY, 0
+        while c < n_chunks:
+            if i >= n_records[c]:
+                c, i = c + 1, 0
+                continue
+            voxel = record_voxel[c, i]
+            if voxel >> 9 == p:
+                key = record_key[c, i]
+                if key != last_key:
+                    if n > max_blocks:
+                        break
+                    near = _cache_slot(key)
+                    if cache_keys[near] == key:
+                        block = cache_rows[near]
+                    else:
+                        block, n = _table_row(key, near, cache_keys, cache_rows, table_keys[p], table_index[p], n)
+                    last_key = key
+                _fuse(pool[p], block, voxel & 511, record_sdf[c, i], sdf_trunc, weight)
+            i += 1
+        n_blocks[p], progress[p] = n, c * capacity + i

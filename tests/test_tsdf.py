@@ -93,6 +93,25 @@ def test_result_is_identical_for_any_thread_count():
             np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_growing_tables_and_pools_mid_scan_changes_nothing(monkeypatch, threads):
+    """Tiny initial tables and pools make the kernels pause and resume many times within a scan."""
+    rng = np.random.default_rng(8)
+    scans = _random_scans(rng, 2, 2000, (2.0, 30.0))
+    reference = TSDFVolume(0.1, 0.3)
+    for points, origin in scans:
+        reference.integrate(points, origin)
+    monkeypatch.setattr("mapping.tsdf._INITIAL_SLOTS", 16)
+    monkeypatch.setattr("mapping.tsdf._INITIAL_BLOCKS", 4)
+    monkeypatch.setattr("mapping.tsdf._MAX_RECORDS", 5000)
+    grown = TSDFVolume(0.1, 0.3, threads=threads)
+    for points, origin in scans:
+        grown.integrate(points, origin)
+    assert grown.n_blocks == reference.n_blocks > 1000
+    for got, want in zip(grown.voxels(), reference.voxels()):
+        np.testing.assert_array_equal(got, want)
+
+
 def test_tsdf_is_truncated_and_signed_along_the_ray():
     volume = TSDFVolume(0.1, 0.3)
     volume.integrate(np.array([[5.03, 0.02, 0.04]]), np.array([0.0, 0.02, 0.04]))
