@@ -61,24 +61,25 @@ class TSDFVolume:
     voxel_size and sdf_trunc in metres (stored as float32, as VDBFusion does); space_carving also
     updates the free space between the sensor and each point. backend: "numba" (default) or
     "vdbfusion" (the reference library, same calls). threads (numba backend): how many threads
-    integrate; the result is identical for any count. Each thread walks every ray, so more threads
-    pay off only where cores are free (on a busy 2-core machine one thread is fastest).
+    integrate, None for numba's thread count (all cores unless NUMBA_NUM_THREADS says otherwise); the
+    result is identical bit for bit for any count. On 2 free cores 2 threads integrate a 100-scan
+    hdl64 drive about 1.3x faster than 1; where another process keeps a core busy, threads=1 is faster.
     """
 
     def __init__(self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, backend: str = "numba",
-                 threads: int = 1):
+                 threads: int | None = None):
         if not voxel_size > 0 or not sdf_trunc > 0:
             raise ValueError(f"voxel_size and sdf_trunc must be positive, got {voxel_size} and {sdf_trunc}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if threads < 1:
-            raise ValueError(f"threads must be at least 1, got {threads}")
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be at least 1 (or None: all of numba's), got {threads}")
         self.voxel_size = float(np.float32(voxel_size))
         self.sdf_trunc = float(np.float32(sdf_trunc))
         self.space_carving = bool(space_carving)
         self.backend = backend
         if backend == "numba":
-            self._impl = _NumbaBackend(self, int(threads))
+            self._impl = _NumbaBackend(self, threads)
         else:
             self._impl = _VDBFusionBackend(self)
 
@@ -130,8 +131,12 @@ class _NumbaBackend:
     """P partitions, each an open-addressing hash of block keys -> rows of a (rows, 512, 2) float32 pool
     of (tsdf, weight) pairs, stacked as (P, slots) and (P, rows, 512, 2) arrays; P = threads."""
 
-    def __init__(self, volume: TSDFVolume, threads: int):
+    def __init__(self, volume: TSDFVolume, threads: int | None):
+        import numba
+
         from mapping import tsdf_kernels
+
+        threads = numba.get_num_threads() if threads is None else int(threads)
 
         self._k = tsdf_kernels
         self._volume = volume

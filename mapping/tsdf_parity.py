@@ -9,9 +9,10 @@ from mapping.tsdf import TSDFVolume
 Voxels = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
-def integrate_case(case: Mapping, threads: int = 1) -> TSDFVolume:
+def integrate_case(case: Mapping, threads: int | None = None) -> TSDFVolume:
     """Integrate a parity case (points (N,3), scan_ends (S,), origins (S,3), voxel_size, sdf_trunc,
-    space_carving: see tools/vdbfusion_parity.py) scan by scan, in order, with the numba backend."""
+    space_carving: see tools/vdbfusion_parity.py) scan by scan, in order, with the numba backend
+    (threads: see TSDFVolume)."""
     volume = TSDFVolume(float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]),
                         threads=threads)
     start = 0
