@@ -188,6 +188,7 @@ class _NumbaBackend:
                 self._integrate_recorded(points[start:start + batch], origin, settings, np.float32(weight), ray_voxels)
 
     def _make_room(self) -> None:
+        """Grow until every partition has room for one more ray's new blocks."""
         while self._max_blocks() <= self._n_blocks.max():
             self._grow()
 
