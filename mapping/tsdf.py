@@ -25,6 +25,8 @@ _INITIAL_SLOTS = 1 << 13
 # lazily), while copying a grown pool costs time. 1 << 16 blocks is a 100-scan drive at 0.1 m.
 _INITIAL_BLOCKS = 1 << 16
 _POOL_GROWTH = 4
+# Multi-threaded integration records at most this many voxel updates (16 bytes each) between fusing.
+_MAX_RECORDS = 1 << 22
 # Block coordinates fit 21 bits each in the hash keys (mapping.tsdf_kernels), voxel indices 24.
 MAX_BLOCK_COORD = (1 << 20) - 1
 
@@ -59,24 +61,25 @@ class TSDFVolume:
     voxel_size and sdf_trunc in metres (stored as float32, as VDBFusion does); space_carving also
     updates the free space between the sensor and each point. backend: "numba" (default) or
     "vdbfusion" (the reference library, same calls). threads (numba backend): how many threads
-    integrate; the result is identical for any count. Each thread walks every ray, so more threads
-    pay off only where cores are free (on a busy 2-core machine one thread is fastest).
+    integrate, None for numba's thread count (all cores unless NUMBA_NUM_THREADS says otherwise); the
+    result is identical bit for bit for any count. On 2 free cores 2 threads integrate a 100-scan
+    hdl64 drive about 1.3x faster than 1; where another process keeps a core busy, threads=1 is faster.
     """
 
     def __init__(self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, backend: str = "numba",
-                 threads: int = 1):
+                 threads: int | None = None):
         if not voxel_size > 0 or not sdf_trunc > 0:
             raise ValueError(f"voxel_size and sdf_trunc must be positive, got {voxel_size} and {sdf_trunc}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if threads < 1:
-            raise ValueError(f"threads must be at least 1, got {threads}")
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads must be at least 1 (or None: all of numba's), got {threads}")
         self.voxel_size = float(np.float32(voxel_size))
         self.sdf_trunc = float(np.float32(sdf_trunc))
         self.space_carving = bool(space_carving)
         self.backend = backend
         if backend == "numba":
-            self._impl = _NumbaBackend(self, int(threads))
+            self._impl = _NumbaBackend(self, threads)
         else:
             self._impl = _VDBFusionBackend(self)
 
@@ -125,20 +128,26 @@ class TSDFVolume:
 
 
 class _NumbaBackend:
-    """P partitions, each an open-addressing hash of block keys -> rows of (rows, 512) float32 tsdf /
-    weight pools, stacked as (P, slots) and (P, rows, 512) arrays; P = threads."""
+    """P partitions, each an open-addressing hash of block keys -> rows of a (rows, 512, 2) float32 pool
+    of (tsdf, weight) pairs, stacked as (P, slots) and (P, rows, 512, 2) arrays; P = threads."""
 
-    def __init__(self, volume: TSDFVolume, threads: int):
+    def __init__(self, volume: TSDFVolume, threads: int | None):
+        import numba
+
         from mapping import tsdf_kernels
+
+        threads = numba.get_num_threads() if threads is None else int(threads)
 
         self._k = tsdf_kernels
         self._volume = volume
         self._keys = np.full((threads, _INITIAL_SLOTS), tsdf_kernels.EMPTY_KEY, np.int64)
         self._index = np.zeros_like(self._keys)
-        self._tsdf = np.zeros((threads, _INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS), np.float32)
-        self._weights = np.zeros(self._tsdf.shape, np.float32)
+        self._pool = np.zeros((threads, _INITIAL_BLOCKS, tsdf_kernels.BLOCK_VOXELS, 2), np.float32)
         self._n_blocks = np.zeros(threads, np.int64)
         self._ray_blocks = 0
+        self._cache = tsdf_kernels.new_block_cache()
+        self._no_records = (np.empty(0, np.int64), np.empty(0, np.int32), np.empty(0, np.float32))
+        self._records = None
 
     @property
     def n_blocks(self) -> int:
@@ -152,44 +161,72 @@ class _NumbaBackend:
             self._k.rehash(self._keys[p], self._index[p], keys[p], index[p])
         self._keys, self._index = keys, index
         used = int(self._n_blocks.max())
-        if used + self._ray_blocks >= self._tsdf.shape[1]:
-            rows = max(_POOL_GROWTH * self._tsdf.shape[1], used + 2 * self._ray_blocks)
-            for name in ("_tsdf", "_weights"):
-                pool = np.zeros((len(keys), rows, self._k.BLOCK_VOXELS), np.float32)
-                pool[:, :used] = getattr(self, name)[:, :used]
-                setattr(self, name, pool)
+        if used + self._ray_blocks >= self._pool.shape[1]:
+            rows = max(_POOL_GROWTH * self._pool.shape[1], used + 2 * self._ray_blocks)
+            pool = np.zeros((len(keys), rows, *self._pool.shape[2:]), np.float32)
+            pool[:, :used] = self._pool[:, :used]
+            self._pool = pool
 
     def _max_blocks(self) -> int:
         """Blocks a partition may hold before the kernel pauses: one more ray could then overfill it."""
-        return min(int(_MAX_LOAD * self._keys.shape[1]), self._tsdf.shape[1]) - self._ray_blocks
+        return min(int(_MAX_LOAD * self._keys.shape[1]), self._pool.shape[1]) - self._ray_blocks
 
     def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float) -> None:
         v = self._volume
         ray_length = 2 * v.sdf_trunc
         if v.space_carving:
             ray_length += np.sqrt(((points - origin) ** 2).sum(1).max())
-        # A segment of length L crosses at most 3 * (L / block size + 1) blocks.
+        # A segment of length L crosses at most 3 * (L / cell size + 1) cells (voxels or blocks).
         self._ray_blocks = max(self._ray_blocks, 3 * (int(np.ceil(ray_length / (8 * v.voxel_size))) + 2))
-        settings = (np.float32(v.voxel_size), np.float32(v.sdf_trunc), v.space_carving, np.float32(weight))
-        next_ray = np.zeros(len(self._keys), np.int64)
-        while next_ray.min() < len(points):
-            while self._max_blocks() <= self._n_blocks.max():
-                self._grow()
-            if len(self._keys) == 1:  # no thread pool start-up for a single partition
-                self._n_blocks[0], next_ray[0] = self._k.integrate_owned_rays(
-                    points, origin, *settings, self._keys[0], self._index[0], self._tsdf[0], self._weights[0],
-                    self._n_blocks[0], next_ray[0], self._max_blocks(), 0, 1,
-                )
-            else:
-                self._k.integrate_partitions(points, origin, *settings, self._keys, self._index, self._tsdf,
-                                             self._weights, self._n_blocks, next_ray, self._max_blocks())
+        ray_voxels = 3 * (int(np.ceil(ray_length / v.voxel_size)) + 2)
+        settings = (np.float32(v.voxel_size), np.float32(v.sdf_trunc), v.space_carving)
+        if len(self._keys) == 1:
+            self._integrate_one_thread(points, origin, settings, np.float32(weight))
+        else:
+            batch = max(1, _MAX_RECORDS // ray_voxels)
+            for start in range(0, len(points), batch):
+                self._integrate_recorded(points[start:start + batch], origin, settings, np.float32(weight), ray_voxels)
+
+    def _make_room(self) -> None:
+        """Grow until every partition has room for one more ray's new blocks."""
+        while self._max_blocks() <= self._n_blocks.max():
+            self._grow()
+
+    def _integrate_one_thread(self, points, origin, settings, weight) -> None:
+        """Walk and fuse every ray in one pass (no records, no thread pool)."""
+        next_ray = 0
+        while next_ray < len(points):
+            self._make_room()
+            self._n_blocks[0], next_ray, _ = self._k.walk_rays(
+                points, origin, *settings, weight, self._keys[0], self._index[0], self._pool[0],
+                self._n_blocks[0], next_ray, self._max_blocks(), *self._cache, 0, *self._no_records,
+            )
+
+    def _integrate_recorded(self, points, origin, settings, weight, ray_voxels) -> None:
+        """Two phases, one thread each a share: thread c walks a contiguous share of the rays and records
+        their updates; then the thread of partition p fuses p's records in ray order."""
+        shares = len(self._keys)
+        bounds = np.linspace(0, len(points), shares + 1).astype(np.int64)
+        capacity = int(np.diff(bounds).max()) * ray_voxels
+        if self._records is None or self._records[0].shape[1] < capacity:
+            self._records = (np.empty((shares, capacity), np.int64), np.empty((shares, capacity), np.int32),
+                             np.empty((shares, capacity), np.float32))
+        n_records = np.zeros(shares, np.int64)
+        self._k.record_chunks(points, origin, *settings, bounds, len(self._keys), *self._records, n_records)
+        progress = np.zeros(len(self._keys), np.int64)
+        done = shares * self._records[0].shape[1]
+        while progress.min() < done:
+            self._make_room()
+            self._k.apply_records(*self._records, n_records, settings[1], weight, self._keys, self._index,
+                                  self._pool, self._n_blocks, progress, self._max_blocks())
 
     def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""
         partition, slot = np.nonzero(self._keys != self._k.EMPTY_KEY)
         rows = self._index[partition, slot]
         coords = self._k.unpack_block_keys(self._keys[partition, slot])
-        return coords, self._tsdf[partition, rows], self._weights[partition, rows]
+        pool = self._pool[partition, rows]
+        return coords, pool[..., 0], pool[..., 1]
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         block_coords, tsdf, weights = self._blocks()
