@@ -40,22 +40,3 @@ def write_ply_points(path: str | os.PathLike, points: np.ndarray, colors: np.nda
     with atomic_path(path) as tmp:
         if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
             raise OSError(f"{path}: Open3D could not write the PLY file")
-
-
-def write_ply_mesh(path: str | os.PathLike, vertices: np.ndarray, triangles: np.ndarray) -> None:
-    """Write a triangle mesh ((V,3) metres, (T,3) vertex indices) as a binary PLY, atomically."""
-    import open3d as o3d
-
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)), o3d.utility.Vector3iVector(np.asarray(triangles, dtype=np.int32)))
-    with atomic_path(path) as tmp:
-        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False, write_vertex_normals=False, write_vertex_colors=False):
-            raise OSError(f"{path}: Open3D could not write the PLY mesh")
-
-
-def read_ply_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """Read a PLY triangle mesh as (vertices (V,3) float64, triangles (T,3) int64)."""
-    import open3d as o3d
-
-    read_ply_points(path)
-    mesh = o3d.io.read_triangle_mesh(str(path))
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64)

@@ -18,7 +18,6 @@ import trimesh
 from mapping.atomic import atomic_path
 
 BACKENDS = ("numba", "vdbfusion")
-MESH_SUFFIXES = (".ply", ".obj")
 _MAX_LOAD = 0.5
 _INITIAL_SLOTS = 1 << 13
 # Pools start large and grow 4x: zeroed pages cost no memory until written (np.zeros maps them
@@ -274,25 +273,4 @@ class _VDBFusionBackend:
     def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
         vertices, faces = self._vdb.extract_triangle_mesh(fill_holes=False, min_weight=min_weight)
         return trimesh.Trimesh(np.asarray(vertices), np.asarray(faces, dtype=np.int64).reshape(-1, 3), process=False)
-
-
-def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
-    """Write a mesh atomically as PLY (binary) or OBJ, chosen by the file suffix; returns the path."""
-    path = Path(path)
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise ValueError(f"{path}: mesh files must end in one of {MESH_SUFFIXES}")
-    with atomic_path(path) as tmp:
-        mesh.export(tmp, file_type=path.suffix.lower()[1:])
-    return path
-
-
-def load_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
-    """Read a PLY or OBJ mesh written by `save_mesh`, without merging or reordering vertices."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such mesh file")
-    mesh = trimesh.load(path, process=False, force="mesh")
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise ValueError(f"{path}: not a triangle mesh")
-    return mesh
 

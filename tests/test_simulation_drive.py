@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from mapping.cli import app
-from mapping.ply import read_ply_mesh
+from mapping.mesh_io import load_mesh
 from mapping.poses import interpolate_poses, read_kitti_poses
 from mapping.semantic_kitti import SemanticKittiSequence, is_moving, read_calib, semantic_class
 from mapping.simulation.drive import build_world
@@ -52,7 +52,8 @@ def world_points(sequence):
 def mesh_scene(sequence):
     import open3d as o3d
 
-    vertices, triangles = read_ply_mesh(sequence.folder / "static_mesh.ply")
+    static_mesh = load_mesh(sequence.folder / "static_mesh.ply")
+    vertices, triangles = static_mesh.vertices, static_mesh.faces
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(vertices.astype(np.float32), triangles.astype(np.uint32))
     return scene
@@ -169,9 +170,11 @@ def test_agents_file_reads_back_the_simulated_agents(sequence):
 
 
 def test_static_mesh_holds_parked_cars(sequence):
-    vertices, triangles = read_ply_mesh(sequence.folder / "static_mesh.ply")
+    static_mesh = load_mesh(sequence.folder / "static_mesh.ply")
+    vertices, triangles = static_mesh.vertices, static_mesh.faces
     world = build_world(SENSORS["hdl64"], SCANS, 0)
-    assert len(triangles) == len(world.static_mesh.triangles)
+    np.testing.assert_array_equal(triangles, world.static_mesh.triangles)
+    np.testing.assert_allclose(vertices, world.static_mesh.vertices, atol=1e-6)
     from mapping.simulation.meshes import MATERIAL_ID
 
     assert (world.static_mesh.materials == MATERIAL_ID["tyre"]).sum() >= 4 * 24, "several parked cars"

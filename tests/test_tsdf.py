@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from mapping.mesh_metrics import accuracy, chamfer_distance
-from mapping.tsdf import TSDFVolume, load_mesh, save_mesh
+from mapping.tsdf import TSDFVolume
 from mapping.tsdf_parity import compare_voxels, integrate_case
 
 FIXTURES = sorted((Path(__file__).parent / "fixtures" / "vdbfusion").glob("*.npz"))
@@ -173,21 +173,6 @@ def test_closed_surface_seen_from_inside_gives_closed_mesh(shape):
     # Normals point back to the sensor, out of the observed free space (VDBFusion's winding).
     to_sensor = (centre + 0.1) - mesh.triangles_center
     assert np.mean(np.sum(mesh.face_normals * to_sensor, 1) > 0) > 0.99
-
-
-@pytest.mark.parametrize("suffix", [".ply", ".obj"])
-def test_mesh_round_trip(tmp_path, suffix):
-    mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.5)
-    path = save_mesh(mesh, tmp_path / f"map{suffix}")
-    loaded = load_mesh(path)
-    np.testing.assert_allclose(loaded.vertices, mesh.vertices, atol=1e-6)
-    np.testing.assert_array_equal(loaded.faces, mesh.faces)
-    assert [p.name for p in tmp_path.iterdir()] == [f"map{suffix}"]
-
-
-def test_save_mesh_rejects_unknown_format(tmp_path):
-    with pytest.raises(ValueError, match="map.stl"):
-        save_mesh(trimesh.creation.box(), tmp_path / "map.stl")
 
 
 def test_memory_grows_with_surface_not_bounding_box():

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.atomic import atomic_path, write_text_atomic
-from mapping.ply import write_ply_mesh
+from mapping.mesh_io import mesh_from_arrays, save_mesh
 from mapping.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
 from mapping.simulation.agents import MOVING_SPEED, SAMPLE_DT, Agent, AgentFactory, EgoMotion
 from mapping.simulation.geometry import poses_from
@@ -213,5 +213,5 @@ def _write_drive(folder: Path, model: Sensor, scans: int, seed: int, progress: C
     write_calib(folder / "calib.txt", {"P0": KITTI_P0, "P1": KITTI_P0, "P2": KITTI_P0, "P3": KITTI_P0, "Tr": KITTI_TR})
     write_sequence_poses(folder, lidar_poses, KITTI_TR)
     write_times(folder / "times.txt", pose_times)
-    write_ply_mesh(folder / "static_mesh.ply", world.static_mesh.vertices, world.static_mesh.triangles)
+    save_mesh(mesh_from_arrays(world.static_mesh.vertices, world.static_mesh.triangles), folder / "static_mesh.ply")
     write_text_atomic(folder / "agents.json", json.dumps(_agents_document(world, seed)))
