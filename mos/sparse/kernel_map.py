@@ -82,17 +82,19 @@ def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
     needed = {tuple(offsets[slot][:3]) for slot in positive}
     neighbour_runs = _neighbour_runs(runs, coords.packer, needed, kernel_size[2])
-    neighbour_base = {offset: runs.rows_base(run) for offset, run in neighbour_runs.items()}
     in_rows: list = [None] * num_slots
     out_rows: list = [None] * num_slots
     in_rows[center] = out_rows[center] = rows
-    for slot in positive:
-        dx, dy, dz, dt = offsets[slot]
-        neighbour = runs.table.index_select(0, neighbour_base[(dx, dy, dz)] + dt)
-        found = (neighbour >= 0).nonzero().squeeze(1)
-        found_neighbours = neighbour.index_select(0, found)
-        in_rows[slot], out_rows[slot] = found_neighbours, found
-        in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = found, found_neighbours
+    for offset in sorted(needed):
+        candidates, base = runs.rows_base(neighbour_runs[offset])
+        for slot in positive:
+            if tuple(offsets[slot][:3]) != offset:
+                continue
+            neighbour = runs.table.index_select(0, base + offsets[slot][3])
+            found = (neighbour >= 0).nonzero().squeeze(1)
+            found_rows, found_neighbours = candidates.index_select(0, found), neighbour.index_select(0, found)
+            in_rows[slot], out_rows[slot] = found_neighbours, found_rows
+            in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = found_rows, found_neighbours
     return KernelMap(in_rows, out_rows, center)
 
 
@@ -118,9 +120,16 @@ class _Runs:
         self.table = torch.full(((self.count + 1) * self.width,), -1, dtype=torch.int64, device=coords.device)
         self.table[self.run_of_row * self.width + self.row_column] = torch.arange(n, device=coords.device)
 
-    def rows_base(self, neighbour_run: torch.Tensor) -> torch.Tensor:
-        """(N,) table index of each row's time slot in the neighbour run (`count` = none)."""
-        return neighbour_run.index_select(0, self.run_of_row) * self.width + self.row_column
+    def rows_base(self, neighbour_run: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows whose run has a neighbour run (M,) and the table index of their time slot in it (M,).
+
+        Only those rows can have a neighbour at any time offset, so the per-slot lookups that follow
+        touch M rows instead of N.
+        """
+        run = neighbour_run.index_select(0, self.run_of_row)
+        candidates = (run < self.count).nonzero().squeeze(1)
+        base = run.index_select(0, candidates) * self.width + self.row_column.index_select(0, candidates)
+        return candidates, base
 
 
 def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set, kz: int) -> dict:
@@ -128,23 +137,27 @@ def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set, kz: int) -> di
 
     The runs of one (dx, dy) column with dz in [-rz, rz] have keys in [first, first + kz), so they
     sit at most kz positions after `searchsorted(first)`; each is written to its dz's row of `found`.
+    Probes past the last run read padding keys that are too far to match, and a too-far step is
+    clamped to kz, whose row of `found` is discarded: no masks.
     """
     rz = kz // 2
     n = runs.count
     own = torch.arange(n, device=runs.keys.device)
+    columns = sorted({(o[0], o[1]) for o in offsets})
+    deltas = [packer.spatial_delta((dx, dy, -rz)) for dx, dy in columns]
+    padded = torch.cat([runs.keys, runs.keys.new_full((kz,), (int(runs.keys[-1]) if n else 0) + max(deltas, default=0) + kz)])
     result = {}
-    for dx, dy in sorted({(o[0], o[1]) for o in offsets}):
-        first = runs.keys + packer.spatial_delta((dx, dy, -rz))
+    for (dx, dy), delta in zip(columns, deltas):
+        first = runs.keys + delta
         start = torch.searchsorted(runs.keys, first)
-        found = torch.full((kz * n + 1,), n, dtype=torch.int64, device=own.device)  # last entry: discard
+        found = torch.full(((kz + 1) * n,), n, dtype=torch.int64, device=own.device)  # row kz: discard
         for j in range(kz):
-            pos = (start + j).clamp_(max=max(n - 1, 0))
-            step = runs.keys.index_select(0, pos) - first
-            valid = (start + j < n) & (step < kz)
-            found.index_put_((torch.where(valid, step * n + own, kz * n),), pos)
+            pos = start + j
+            step = (padded.index_select(0, pos) - first).clamp_(max=kz)
+            found.index_put_((torch.add(own, step, alpha=n),), pos)
         for dz in range(-rz, rz + 1):
             if (dx, dy, dz) in offsets:
-                result[(dx, dy, dz)] = torch.cat([found[(dz + rz) * n : (dz + rz + 1) * n], found.new_full((1,), n)])
+                result[(dx, dy, dz)] = found[(dz + rz) * n : (dz + rz + 1) * n]
     return result
 
 
