@@ -81,7 +81,7 @@ def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     runs = _Runs(coords, time_padding=kernel_size[3] // 2)
     positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
     needed = {tuple(offsets[slot][:3]) for slot in positive}
-    neighbour_runs = _neighbour_runs(runs, coords.packer, needed, kernel_size[2])
+    neighbour_runs = _neighbour_runs(runs, coords.packer, needed)
     in_rows: list = [None] * num_slots
     out_rows: list = [None] * num_slots
     in_rows[center] = out_rows[center] = rows
@@ -132,32 +132,35 @@ class _Runs:
         return candidates, base
 
 
-def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set, kz: int) -> dict:
+def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set) -> dict:
     """For each spatial offset, the (runs,) index of the neighbour run, `runs.count` where absent.
 
-    The runs of one (dx, dy) column with dz in [-rz, rz] have keys in [first, first + kz), so they
-    sit at most kz positions after `searchsorted(first)`; each is written to its dz's row of `found`.
-    Probes past the last run read padding keys that are too far to match, and a too-far step is
-    clamped to kz, whose row of `found` is discarded: no masks.
+    The runs of one (dx, dy) column with dz in [lo, hi] have keys in [first, first + hi - lo], so
+    one `searchsorted(first)` finds them all: walking dz upwards, the run for dz sits `skipped`
+    places after that position, where `skipped` counts the dz below it that had a run. Reads past
+    the last run hit padding keys that match nothing.
     """
-    rz = kz // 2
     n = runs.count
-    own = torch.arange(n, device=runs.keys.device)
-    columns = sorted({(o[0], o[1]) for o in offsets})
-    deltas = [packer.spatial_delta((dx, dy, -rz)) for dx, dy in columns]
-    padded = torch.cat([runs.keys, runs.keys.new_full((kz,), (int(runs.keys[-1]) if n else 0) + max(deltas, default=0) + kz)])
+    by_column: dict = {}
+    for dx, dy, dz in offsets:
+        by_column.setdefault((dx, dy), []).append(dz)
+    lowest = {column: min(dzs) for column, dzs in by_column.items()}
+    deltas = {column: packer.spatial_delta((*column, lowest[column])) for column in by_column}
+    span = max((max(dzs) - lowest[c] + 1 for c, dzs in by_column.items()), default=0)
+    pad = (int(runs.keys[-1]) if n else 0) + max(deltas.values(), default=0) + span + 1
+    padded = torch.cat([runs.keys, runs.keys.new_full((span,), pad)])
     result = {}
-    for (dx, dy), delta in zip(columns, deltas):
-        first = runs.keys + delta
-        start = torch.searchsorted(runs.keys, first)
-        found = torch.full(((kz + 1) * n,), n, dtype=torch.int64, device=own.device)  # row kz: discard
-        for j in range(kz):
-            pos = start + j
-            step = (padded.index_select(0, pos) - first).clamp_(max=kz)
-            found.index_put_((torch.add(own, step, alpha=n),), pos)
-        for dz in range(-rz, rz + 1):
-            if (dx, dy, dz) in offsets:
-                result[(dx, dy, dz)] = found[(dz + rz) * n : (dz + rz + 1) * n]
+    for column, dzs in sorted(by_column.items()):
+        wanted = runs.keys + deltas[column]
+        position = torch.searchsorted(runs.keys, wanted)
+        skipped = torch.zeros_like(position)
+        for dz in range(lowest[column], max(dzs) + 1):
+            candidate = position + skipped
+            hit = padded.index_select(0, candidate) == wanted
+            if dz in dzs:
+                result[(*column, dz)] = torch.where(hit, candidate, n)
+            skipped += hit
+            wanted += 1
     return result
 
 
