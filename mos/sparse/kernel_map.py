@@ -81,7 +81,7 @@ def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     runs = _Runs(coords, time_padding=kernel_size[3] // 2)
     positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
     needed = {tuple(offsets[slot][:3]) for slot in positive}
-    neighbour_runs = _neighbour_runs(runs, coords.packer, needed)
+    neighbour_runs = _cached_neighbour_runs(coords, runs, needed)
     in_rows: list = [None] * num_slots
     out_rows: list = [None] * num_slots
     in_rows[center] = out_rows[center] = rows
@@ -130,6 +130,19 @@ class _Runs:
         candidates = (run < self.count).nonzero().squeeze(1)
         base = run.index_select(0, candidates) * self.width + self.row_column.index_select(0, candidates)
         return candidates, base
+
+
+# Neighbour runs of offsets within one voxel stay on the coordinate set: the stem's 5x5x5x1 search
+# on the input voxels covers every spatial offset of the 3^4 block convs on the same voxels.
+SHARED_RADIUS = 1
+
+
+def _cached_neighbour_runs(coords: CoordinateSet, runs: _Runs, offsets: set) -> dict:
+    """`_neighbour_runs` for `offsets`, reusing and keeping those within SHARED_RADIUS."""
+    shared = coords.cache.setdefault("neighbour_runs", {})
+    result = _neighbour_runs(runs, coords.packer, offsets - shared.keys())
+    shared.update({o: r for o, r in result.items() if max(map(abs, o)) <= SHARED_RADIUS})
+    return {**result, **{o: shared[o] for o in offsets & shared.keys()}}
 
 
 def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set) -> dict:
