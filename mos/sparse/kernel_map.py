@@ -99,10 +99,10 @@ def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
 
 
 class _Runs:
-    """Runs of rows with equal (batch, x, y, z) and a flat (runs + 1, T + 2 pad) table of their rows.
+    """Runs of rows with equal (batch, x, y, z) and a flat (runs, T + 2 pad) table of their rows.
 
-    table[run * width + pad + t] is the row at time t of the run, -1 where there is none; the extra
-    last run and the pad columns are all -1, so out-of-range neighbours need no masking.
+    table[run * width + pad + t] is the row at time t of the run, -1 where there is none; the pad
+    columns are all -1, so time offsets past the first or last slice need no masking.
     """
 
     def __init__(self, coords: CoordinateSet, time_padding: int):
@@ -117,7 +117,7 @@ class _Runs:
         t_index = t - (t.min() if n else 0)
         self.width = (int(t_index.max()) + 1 if n else 1) + 2 * time_padding
         self.row_column = t_index + time_padding
-        self.table = torch.full(((self.count + 1) * self.width,), -1, dtype=torch.int64, device=coords.device)
+        self.table = torch.full((self.count * self.width,), -1, dtype=torch.int64, device=coords.device)
         self.table[self.run_of_row * self.width + self.row_column] = torch.arange(n, device=coords.device)
 
     def rows_base(self, neighbour_run: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -148,10 +148,11 @@ def _cached_neighbour_runs(coords: CoordinateSet, runs: _Runs, offsets: set) -> 
 def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set) -> dict:
     """For each spatial offset, the (runs,) index of the neighbour run, `runs.count` where absent.
 
-    The runs of one (dx, dy) column with dz in [lo, hi] have keys in [first, first + hi - lo], so
-    one `searchsorted(first)` finds them all: walking dz upwards, the run for dz sits `skipped`
-    places after that position, where `skipped` counts the dz below it that had a run. Reads past
-    the last run hit padding keys that match nothing.
+    The neighbour runs of a run at key k in one (dx, dy) column with dz in [lo, hi] have keys in
+    [k + delta(dx, dy, lo), k + delta(dx, dy, hi)] (z is the fastest axis, one key per dz), so one
+    `searchsorted` finds them all: walking dz upwards, the run for dz sits `skipped` places after
+    that position, where `skipped` counts the dz below it that had a run. Reads past the last run
+    hit padding keys that match nothing.
     """
     n = runs.count
     by_column: dict = {}
@@ -173,7 +174,7 @@ def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set) -> dict:
             if dz in dzs:
                 result[(*column, dz)] = torch.where(hit, candidate, n)
             skipped += hit
-            wanted += 1
+            wanted += 1  # the next dz
     return result
 
 
