@@ -13,6 +13,10 @@ backward, Adam step) at 100k. Reports medians over repeats, ME / mosmap ratios (
 the median of the per-round ratios), peak RSS growth over the set-up (VmHWM), and the largest logit
 difference between the two. Prints a JSON and a table; the MinkowskiEngine columns need its venv
 (tools/build_minkowski.sh); without it only mosmap is measured.
+
+Threads: leave OMP_WAIT_POLICY unset (or ACTIVE). With PASSIVE, mosmap's many short parallel ops
+wake sleeping threads each time and run 2.2x slower (KITTI 100k inference 0.32 -> 0.76 s, training
+0.75 -> 1.86 s at 2 threads).
 """
 
 from __future__ import annotations
