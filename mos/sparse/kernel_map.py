@@ -81,26 +81,28 @@ def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     runs = _Runs(coords, time_padding=kernel_size[3] // 2)
     positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
     needed = {tuple(offsets[slot][:3]) for slot in positive}
-    neighbour_runs = _neighbour_runs(runs, coords.packer, needed, kernel_size[2])
-    neighbour_base = {offset: runs.rows_base(run) for offset, run in neighbour_runs.items()}
+    neighbour_runs = _cached_neighbour_runs(coords, runs, needed)
     in_rows: list = [None] * num_slots
     out_rows: list = [None] * num_slots
     in_rows[center] = out_rows[center] = rows
-    for slot in positive:
-        dx, dy, dz, dt = offsets[slot]
-        neighbour = runs.table.index_select(0, neighbour_base[(dx, dy, dz)] + dt)
-        found = (neighbour >= 0).nonzero().squeeze(1)
-        found_neighbours = neighbour.index_select(0, found)
-        in_rows[slot], out_rows[slot] = found_neighbours, found
-        in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = found, found_neighbours
+    for offset in sorted(needed):
+        candidates, base = runs.rows_base(neighbour_runs[offset])
+        for slot in positive:
+            if tuple(offsets[slot][:3]) != offset:
+                continue
+            neighbour = runs.table.index_select(0, base + offsets[slot][3])
+            found = (neighbour >= 0).nonzero().squeeze(1)
+            found_rows, found_neighbours = candidates.index_select(0, found), neighbour.index_select(0, found)
+            in_rows[slot], out_rows[slot] = found_neighbours, found_rows
+            in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = found_rows, found_neighbours
     return KernelMap(in_rows, out_rows, center)
 
 
 class _Runs:
-    """Runs of rows with equal (batch, x, y, z) and a flat (runs + 1, T + 2 pad) table of their rows.
+    """Runs of rows with equal (batch, x, y, z) and a flat (runs, T + 2 pad) table of their rows.
 
-    table[run * width + pad + t] is the row at time t of the run, -1 where there is none; the extra
-    last run and the pad columns are all -1, so out-of-range neighbours need no masking.
+    table[run * width + pad + t] is the row at time t of the run, -1 where there is none; the pad
+    columns are all -1, so time offsets past the first or last slice need no masking.
     """
 
     def __init__(self, coords: CoordinateSet, time_padding: int):
@@ -115,36 +117,64 @@ class _Runs:
         t_index = t - (t.min() if n else 0)
         self.width = (int(t_index.max()) + 1 if n else 1) + 2 * time_padding
         self.row_column = t_index + time_padding
-        self.table = torch.full(((self.count + 1) * self.width,), -1, dtype=torch.int64, device=coords.device)
+        self.table = torch.full((self.count * self.width,), -1, dtype=torch.int64, device=coords.device)
         self.table[self.run_of_row * self.width + self.row_column] = torch.arange(n, device=coords.device)
 
-    def rows_base(self, neighbour_run: torch.Tensor) -> torch.Tensor:
-        """(N,) table index of each row's time slot in the neighbour run (`count` = none)."""
-        return neighbour_run.index_select(0, self.run_of_row) * self.width + self.row_column
+    def rows_base(self, neighbour_run: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows whose run has a neighbour run (M,) and the table index of their time slot in it (M,).
+
+        Only those rows can have a neighbour at any time offset, so the per-slot lookups that follow
+        touch M rows instead of N.
+        """
+        run = neighbour_run.index_select(0, self.run_of_row)
+        candidates = (run < self.count).nonzero().squeeze(1)
+        base = run.index_select(0, candidates) * self.width + self.row_column.index_select(0, candidates)
+        return candidates, base
 
 
-def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set, kz: int) -> dict:
+# Neighbour runs of offsets within one voxel stay on the coordinate set: the stem's 5x5x5x1 search
+# on the input voxels covers every spatial offset of the 3^4 block convs on the same voxels.
+SHARED_RADIUS = 1
+
+
+def _cached_neighbour_runs(coords: CoordinateSet, runs: _Runs, offsets: set) -> dict:
+    """`_neighbour_runs` for `offsets`, reusing and keeping those within SHARED_RADIUS."""
+    shared = coords.cache.setdefault("neighbour_runs", {})
+    result = _neighbour_runs(runs, coords.packer, offsets - shared.keys())
+    shared.update({o: r for o, r in result.items() if max(map(abs, o)) <= SHARED_RADIUS})
+    return {**result, **{o: shared[o] for o in offsets & shared.keys()}}
+
+
+def _neighbour_runs(runs: _Runs, packer: KeyPacker, offsets: set) -> dict:
     """For each spatial offset, the (runs,) index of the neighbour run, `runs.count` where absent.
 
-    The runs of one (dx, dy) column with dz in [-rz, rz] have keys in [first, first + kz), so they
-    sit at most kz positions after `searchsorted(first)`; each is written to its dz's row of `found`.
+    The neighbour runs of a run at key k in one (dx, dy) column with dz in [lo, hi] have keys in
+    [k + delta(dx, dy, lo), k + delta(dx, dy, hi)] (z is the fastest axis, one key per dz), so one
+    `searchsorted` finds them all: walking dz upwards, the run for dz sits `skipped` places after
+    that position, where `skipped` counts the dz below it that had a run. Reads past the last run
+    hit padding keys that match nothing.
     """
-    rz = kz // 2
     n = runs.count
-    own = torch.arange(n, device=runs.keys.device)
+    by_column: dict = {}
+    for dx, dy, dz in offsets:
+        by_column.setdefault((dx, dy), []).append(dz)
+    lowest = {column: min(dzs) for column, dzs in by_column.items()}
+    deltas = {column: packer.spatial_delta((*column, lowest[column])) for column in by_column}
+    span = max((max(dzs) - lowest[c] + 1 for c, dzs in by_column.items()), default=0)
+    pad = (int(runs.keys[-1]) if n else 0) + max(deltas.values(), default=0) + span + 1
+    padded = torch.cat([runs.keys, runs.keys.new_full((span,), pad)])
     result = {}
-    for dx, dy in sorted({(o[0], o[1]) for o in offsets}):
-        first = runs.keys + packer.spatial_delta((dx, dy, -rz))
-        start = torch.searchsorted(runs.keys, first)
-        found = torch.full((kz * n + 1,), n, dtype=torch.int64, device=own.device)  # last entry: discard
-        for j in range(kz):
-            pos = (start + j).clamp_(max=max(n - 1, 0))
-            step = runs.keys.index_select(0, pos) - first
-            valid = (start + j < n) & (step < kz)
-            found.index_put_((torch.where(valid, step * n + own, kz * n),), pos)
-        for dz in range(-rz, rz + 1):
-            if (dx, dy, dz) in offsets:
-                result[(dx, dy, dz)] = torch.cat([found[(dz + rz) * n : (dz + rz + 1) * n], found.new_full((1,), n)])
+    for column, dzs in sorted(by_column.items()):
+        wanted = runs.keys + deltas[column]
+        position = torch.searchsorted(runs.keys, wanted)
+        skipped = torch.zeros_like(position)
+        for dz in range(lowest[column], max(dzs) + 1):
+            candidate = position + skipped
+            hit = padded.index_select(0, candidate) == wanted
+            if dz in dzs:
+                result[(*column, dz)] = torch.where(hit, candidate, n)
+            skipped += hit
+            wanted += 1  # the next dz
     return result
 
 
