@@ -53,12 +53,15 @@ def simulate(
 def convert_mapmos(
     mapmos_checkpoint: Path = typer.Argument(..., help="MapMOS Lightning checkpoint (.ckpt)"),
     output: Path = typer.Argument(..., help="mosmap MOS checkpoint to write (.pt)"),
+    max_range: float = typer.Option(50.0, "--max-range", min=0.1, help="Range crop in metres stored with the weights (MapMOS's default)."),
+    no_crop: bool = typer.Option(False, "--no-crop", help="Store no range crop (MapMOS's KITTI configs); overrides --max-range."),
 ) -> None:
     """Convert MapMOS (MinkowskiEngine) weights into a mosmap checkpoint that runs on CPU or GPU."""
     from mos.checkpoint import CheckpointError, convert_mapmos_checkpoint
+    from mos.config import MOSConfig
 
     try:
-        written = convert_mapmos_checkpoint(mapmos_checkpoint, output)
+        written = convert_mapmos_checkpoint(mapmos_checkpoint, output, MOSConfig(max_range=None if no_crop else max_range))
     except CheckpointError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc

@@ -107,8 +107,12 @@ def mapmos_to_mosmap_state_dict(mapmos_state_dict: dict) -> dict:
     return converted
 
 
-def convert_mapmos_checkpoint(source: str | Path, target: str | Path) -> Path:
-    """Convert a MapMOS checkpoint file to a mosmap checkpoint (voxel 0.1 m, MapMOS's 50 m crop)."""
+def convert_mapmos_checkpoint(source: str | Path, target: str | Path, config: MOSConfig | None = None) -> Path:
+    """Convert a MapMOS checkpoint file to a mosmap checkpoint.
+
+    `config` is stored with the weights; the default is MapMOS's (voxel 0.1 m, 50 m crop). MapMOS's KITTI
+    configs use no crop: pass `MOSConfig(max_range=None)` (`mosmap convert-mapmos --no-crop`) for those weights.
+    """
     payload = _torch_load(source)
     if not _is_mapmos(payload):
         raise CheckpointError(
@@ -122,7 +126,7 @@ def convert_mapmos_checkpoint(source: str | Path, target: str | Path) -> Path:
         "sha256": hashlib.sha256(Path(source).read_bytes()).hexdigest(),
         "converted_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
-    return save_checkpoint(target, network, MOSConfig(), provenance)
+    return save_checkpoint(target, network, config or MOSConfig(), provenance)
 
 
 def _is_mapmos(payload) -> bool:

@@ -121,6 +121,14 @@ def test_lightning_extras_are_not_executed_and_conversion_runs(tmp_path, monkeyp
     assert all(torch.equal(state[k], v) for k, v in net.state_dict().items())
 
 
+def test_cli_stores_the_chosen_range_crop(tmp_path):
+    torch.save({"state_dict": mapmos_layout(MinkUNet14())}, tmp_path / "kitti.ckpt")
+    for flags, crop in (([], 50.0), (["--max-range", "80"], 80.0), (["--no-crop"], None)):
+        result = CliRunner().invoke(app, ["convert-mapmos", str(tmp_path / "kitti.ckpt"), str(tmp_path / "out.pt"), *flags])
+        assert result.exit_code == 0, result.output
+        assert load_checkpoint(tmp_path / "out.pt")[1].max_range == crop
+
+
 def test_cli_reports_a_file_that_is_not_mapmos(tmp_path):
     (tmp_path / "notes.ckpt").write_bytes(b"\x00\x01garbage")
     result = CliRunner().invoke(app, ["convert-mapmos", str(tmp_path / "notes.ckpt"), str(tmp_path / "out.pt")])

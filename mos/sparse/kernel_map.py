@@ -39,10 +39,6 @@ class KernelMap:
     out_rows: list[torch.Tensor]
     center: int
 
-    @property
-    def num_pairs(self) -> int:
-        return sum(int(r.numel()) for r in self.in_rows)
-
 
 @dataclass
 class Downsampling:

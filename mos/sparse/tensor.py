@@ -100,7 +100,3 @@ class SparseTensor:
     def with_feats(self, feats: torch.Tensor) -> "SparseTensor":
         """Same coordinates, new (N, C') features."""
         return SparseTensor(feats, self.coords)
-
-    @property
-    def num_channels(self) -> int:
-        return self.feats.shape[1]
