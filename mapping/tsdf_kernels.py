@@ -36,6 +36,12 @@ def pack_block_key(bx: int, by: int, bz: int) -> np.int64:
     )
 
 
+def pack_keys(ijk: np.ndarray) -> np.ndarray:
+    """(B, 3) integer coordinates (each within +-2^20) -> (B,) int64 keys, vectorised `pack_block_key`."""
+    ijk = np.asarray(ijk, np.int64) + _KEY_OFFSET
+    return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
+
+
 def unpack_block_keys(keys: np.ndarray) -> np.ndarray:
     """(B,) int64 keys -> (B, 3) int64 block coordinates."""
     keys = keys.astype(np.int64)

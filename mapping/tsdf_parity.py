@@ -5,6 +5,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from mapping.tsdf import TSDFVolume
+from mapping.tsdf_kernels import pack_keys
 
 Voxels = tuple[np.ndarray, np.ndarray, np.ndarray]
 
@@ -22,17 +23,12 @@ def integrate_case(case: Mapping, threads: int | None = None) -> TSDFVolume:
     return volume
 
 
-def _keys(ijk: np.ndarray) -> np.ndarray:
-    ijk = np.asarray(ijk, np.int64) + (1 << 20)
-    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
-
-
 def compare_voxels(ours: Voxels, reference: Voxels) -> dict[str, float]:
     """Agreement of two voxel sets (ijk (V,3), tsdf (V,) metres, weight (V,)).
 
     shared = |common voxels| / |voxels in either|; tsdf and weight differences over the common voxels.
     """
-    keys_a, keys_b = _keys(ours[0]), _keys(reference[0])
+    keys_a, keys_b = pack_keys(ours[0]), pack_keys(reference[0])
     common, ia, ib = np.intersect1d(keys_a, keys_b, assume_unique=True, return_indices=True)
     union = len(keys_a) + len(keys_b) - len(common)
     tsdf_diff = np.abs(ours[1][ia].astype(np.float64) - reference[1][ib])
