@@ -228,9 +228,7 @@ class SemanticKittiSequence:
         """Labels of scan `index` as uint32 (N,), checked against the scan's point count."""
         raw = _raw_scan(self.scan_files[index])
         labels = read_labels(self.label_file(index), len(raw), self.scan_files[index])
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return labels[_finite_rows(raw, self.scan_files[index], self.nonfinite)]
+        return self._rows_kept(index, raw, labels)
 
     def point_times(self, index: int) -> np.ndarray | None:
         """Per-point times of scan `index`, (N,) float seconds since its sweep began, rows matching `scan(index)`.
@@ -247,9 +245,13 @@ class SemanticKittiSequence:
         raw = _raw_scan(self.scan_files[index])
         if times.ndim != 1 or len(times) != len(raw):
             raise DataError(f"{path}: {times.size} timestamps but {self.scan_files[index]} has {len(raw)} points")
+        return self._rows_kept(index, raw, times)
+
+    def _rows_kept(self, index: int, raw: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """`values`, one per point of scan `index`'s file (`raw`), restricted to the rows `scan(index)` keeps."""
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return times[_finite_rows(raw, self.scan_files[index], self.nonfinite)]
+            warnings.simplefilter("ignore")  # scan(index) reports the dropped rows once
+            return values[_finite_rows(raw, self.scan_files[index], self.nonfinite)]
 
     @property
     def calibration(self) -> dict[str, np.ndarray]:
