@@ -42,6 +42,9 @@ def save_checkpoint(path: str | Path, network: MinkUNet14, config: MOSConfig, pr
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    umask = os.umask(0o022)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)  # mkstemp's 0600 would outlive the rename
     os.close(fd)
     try:
         torch.save(payload, tmp)
