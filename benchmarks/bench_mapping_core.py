@@ -28,7 +28,7 @@ from kiss_icp.kiss_icp import KissICP
 from belief import VolumetricBelief
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig
-from mapping.semantic_kitti import read_scan
+from mapping.io.semantic_kitti import read_scan
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_city_22"
 

@@ -65,7 +65,7 @@ def kitti_drive() -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 def simulated_drive(out_dir: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """SCAN_ID + 1 scans of `mosmap simulate` (HDL-64 street with traffic) and their true poses."""
-    from mapping.semantic_kitti import SemanticKittiSequence
+    from mapping.io.semantic_kitti import SemanticKittiSequence
     from mapping.simulation import simulate
 
     sequence = SemanticKittiSequence(simulate(out_dir / "sim", "hdl64", SCAN_ID + 1, seed=0).parents[1])

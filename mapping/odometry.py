@@ -17,7 +17,7 @@ from kiss_icp.kiss_icp import KissICP
 from kiss_icp.preprocess import Preprocessor
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from mapping.poses import write_kitti_poses, write_tum_poses
+from mapping.io.poses import write_kitti_poses, write_tum_poses
 
 
 class OdometryConfig(BaseModel):

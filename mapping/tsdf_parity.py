@@ -5,7 +5,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from mapping.tsdf import TSDFVolume
-from mapping.tsdf_kernels import pack_keys
+from mapping.tsdf.kernels import pack_keys
 
 Voxels = tuple[np.ndarray, np.ndarray, np.ndarray]
 

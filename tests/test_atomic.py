@@ -1,6 +1,6 @@
 import pytest
 
-from mapping.atomic import atomic_path, write_text_atomic
+from mapping.io.atomic import atomic_path, write_text_atomic
 
 
 def test_failed_write_keeps_previous_file(tmp_path):

@@ -6,8 +6,8 @@ from kiss_icp.kiss_icp import KissICP
 from scipy.spatial import cKDTree
 
 from mapping.odometry import Odometry, OdometryConfig
-from mapping.poses import read_kitti_poses, read_tum_poses
-from mapping.semantic_kitti import read_scan
+from mapping.io.poses import read_kitti_poses, read_tum_poses
+from mapping.io.semantic_kitti import read_scan
 
 N_SCANS = 8
 
@@ -99,7 +99,7 @@ def test_bad_input_is_rejected_clearly():
 
 def simulate_drive(root, sensor: str, scans: int):
     """A simulated drive with ground-truth poses and per-point timestamps."""
-    from mapping.semantic_kitti import SemanticKittiSequence
+    from mapping.io.semantic_kitti import SemanticKittiSequence
     from mapping.simulation.drive import simulate
 
     simulate(root, sensor, scans=scans, seed=3)

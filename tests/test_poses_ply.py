@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mapping.errors import DataError
-from mapping.ply import read_ply_points, write_ply_points
-from mapping.poses import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
+from mapping.io.errors import DataError
+from mapping.io.ply import read_ply_points, write_ply_points
+from mapping.io.poses import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
 
 
 def random_poses(count: int, seed: int = 0) -> np.ndarray:
@@ -97,7 +97,7 @@ def test_bad_ply_is_an_error_naming_the_file(tmp_path):
 
 
 def test_interpolate_poses_is_exact_for_constant_motion():
-    from mapping.poses import interpolate_poses
+    from mapping.io.poses import interpolate_poses
 
     def pose(t):
         out = np.eye(4)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mapping.semantic_kitti import (
+from mapping.io.semantic_kitti import (
     DataError,
     SemanticKittiSequence,
     is_ignored,

@@ -8,9 +8,9 @@ import pytest
 from typer.testing import CliRunner
 
 from mapping.cli import app
-from mapping.mesh_io import load_mesh
-from mapping.poses import interpolate_poses, read_kitti_poses
-from mapping.semantic_kitti import SemanticKittiSequence, is_moving, read_calib, semantic_class
+from mapping.io.mesh_io import load_mesh
+from mapping.io.poses import interpolate_poses, read_kitti_poses
+from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, read_calib, semantic_class
 from mapping.simulation.drive import build_world
 from mapping.simulation.geometry import poses_from, rotation_matrices
 from mapping.simulation.sensors import SENSORS
@@ -201,7 +201,7 @@ def test_cli_rejects_unknown_sensor_and_empty_drive(tmp_path):
 
 
 def test_simulate_replaces_its_own_drive_but_not_other_data(tmp_path):
-    from mapping.semantic_kitti import write_scan
+    from mapping.io.semantic_kitti import write_scan
 
     runner = CliRunner()
     first = runner.invoke(app, ["simulate", str(tmp_path / "sim"), "--sensor", "livox-mid40", "--scans", "3"])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mapping.semantic_kitti import SemanticKittiSequence
+from mapping.io.semantic_kitti import SemanticKittiSequence
 from mapping.simulation import SENSORS, simulate
 
 POINTS_PER_SCAN = {"hdl64": (80_000, 140_000), "vlp32": (15_000, 70_000), "os1-128": (60_000, 140_000), "livox-mid40": (3_000, 30_000), "livox-avia": (10_000, 60_000)}

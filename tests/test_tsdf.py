@@ -101,9 +101,9 @@ def test_growing_tables_and_pools_mid_scan_changes_nothing(monkeypatch, threads)
     reference = TSDFVolume(0.1, 0.3)
     for points, origin in scans:
         reference.integrate(points, origin)
-    monkeypatch.setattr("mapping.tsdf._INITIAL_SLOTS", 16)
-    monkeypatch.setattr("mapping.tsdf._INITIAL_BLOCKS", 4)
-    monkeypatch.setattr("mapping.tsdf._MAX_RECORDS", 5000)
+    monkeypatch.setattr("mapping.tsdf.volume._INITIAL_SLOTS", 16)
+    monkeypatch.setattr("mapping.tsdf.volume._INITIAL_BLOCKS", 4)
+    monkeypatch.setattr("mapping.tsdf.volume._MAX_RECORDS", 5000)
     grown = TSDFVolume(0.1, 0.3, threads=threads)
     for points, origin in scans:
         grown.integrate(points, origin)

@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mapping.semantic_kitti import SemanticKittiSequence, is_moving, semantic_class
+from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, semantic_class
 
 PARKED_CLASSES = (10, 11, 18, 20, 30, 31)
 

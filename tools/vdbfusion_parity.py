@@ -164,7 +164,7 @@ def sequence_scans(root: Path, n_scans: int, stride: int = 1,
                    offset: np.ndarray = np.zeros(3)) -> list[tuple[np.ndarray, np.ndarray]]:
     """The first n_scans of a SemanticKITTI sequence (e.g. `mosmap simulate` output), every `stride`-th
     point, in world metres."""
-    from mapping.semantic_kitti import SemanticKittiSequence
+    from mapping.io.semantic_kitti import SemanticKittiSequence
 
     sequence = SemanticKittiSequence(root)
     poses = sequence.poses

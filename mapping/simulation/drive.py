@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.atomic import atomic_path, write_text_atomic
-from mapping.mesh_io import mesh_from_arrays, save_mesh
-from mapping.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
+from mapping.io.atomic import atomic_path, write_text_atomic
+from mapping.io.mesh_io import mesh_from_arrays, save_mesh
+from mapping.io.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
 from mapping.simulation.agents import MOVING_SPEED, SAMPLE_DT, Agent, AgentFactory, EgoMotion
 from mapping.simulation.geometry import poses_from
 from mapping.simulation.meshes import Mesh

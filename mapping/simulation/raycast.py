@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.semantic_kitti import STATIC
+from mapping.io.semantic_kitti import STATIC
 from mapping.simulation.agents import MOVING_SPEED, PEDESTRIAN_HEIGHTS, Agent
 from mapping.simulation.geometry import rotation_matrices
 from mapping.simulation.meshes import MATERIAL_ID, REFLECTIVITY, Mesh

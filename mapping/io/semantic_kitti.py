@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.atomic import atomic_path, write_text_atomic
-from mapping.errors import DataError, existing_file
-from mapping.poses import read_kitti_poses, write_kitti_poses
+from mapping.io.atomic import atomic_path, write_text_atomic
+from mapping.io.errors import DataError, existing_file
+from mapping.io.poses import read_kitti_poses, write_kitti_poses
 
 __all__ = [
     "DataError",

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from mapping.atomic import atomic_path
+from mapping.io.atomic import atomic_path
 
 BACKENDS = ("numba", "vdbfusion")
 _MAX_LOAD = 0.5
@@ -26,7 +26,7 @@ _INITIAL_BLOCKS = 1 << 16
 _POOL_GROWTH = 4
 # Multi-threaded integration records at most this many voxel updates (16 bytes each) between fusing.
 _MAX_RECORDS = 1 << 22
-# Block coordinates fit 21 bits each in the hash keys (mapping.tsdf_kernels), voxel indices 24.
+# Block coordinates fit 21 bits each in the hash keys (mapping.tsdf.kernels), voxel indices 24.
 MAX_BLOCK_COORD = (1 << 20) - 1
 
 
@@ -133,7 +133,7 @@ class _NumbaBackend:
     def __init__(self, volume: TSDFVolume, threads: int | None):
         import numba
 
-        from mapping import tsdf_kernels
+        from mapping.tsdf import kernels as tsdf_kernels
 
         threads = numba.get_num_threads() if threads is None else int(threads)
 
@@ -234,7 +234,7 @@ class _NumbaBackend:
         return block_coords[block] * 8 + offsets, tsdf[block, local], weights[block, local]
 
     def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
-        from mapping.tsdf_mesh import mesh_from_blocks
+        from mapping.tsdf.mesh import mesh_from_blocks
 
         return mesh_from_blocks(*self._blocks(), self._volume.voxel_size, min_weight)
 

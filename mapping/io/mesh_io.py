@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from mapping.atomic import atomic_path
-from mapping.errors import DataError, existing_file
+from mapping.io.atomic import atomic_path
+from mapping.io.errors import DataError, existing_file
 
 MESH_SUFFIXES = (".ply", ".obj")
 

@@ -4,8 +4,8 @@ import os
 
 import numpy as np
 
-from mapping.atomic import atomic_path
-from mapping.errors import DataError, existing_file
+from mapping.io.atomic import atomic_path
+from mapping.io.errors import DataError, existing_file
 
 
 def read_ply_points(path: str | os.PathLike) -> np.ndarray:
