@@ -26,9 +26,9 @@ import numpy as np
 from kiss_icp.kiss_icp import KissICP
 
 from belief import VolumetricBelief
+from mapping.io.semantic_kitti import read_scan
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig
-from mapping.io.semantic_kitti import read_scan
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_city_22"
 
@@ -122,7 +122,7 @@ def bench_belief(results, maps, map_share: float, passes: int, prefill: int = 0)
         rng = np.random.default_rng(0)
         belief = prefilled_belief(prefill, rng)
         update_query_pass, prune_pass, fused, growth = [], [], [], []
-        for result, (map_points, _) in zip(results, maps):
+        for result, (map_points, _) in zip(results, maps, strict=True):
             before = len(belief)
             scan_world = result.world_points()
             moving_map = map_points[rng.random(map_points.shape[0]) < map_share]
@@ -195,7 +195,9 @@ def print_table(reports: dict[str, dict]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder with velodyne/*.bin")
-    parser.add_argument("--sim-scans", type=int, default=60, help="also run on a simulated HDL-64E drive of this many scans (0: skip)")
+    parser.add_argument(
+        "--sim-scans", type=int, default=60, help="also run on a simulated HDL-64E drive of this many scans (0: skip)"
+    )
     parser.add_argument("--passes", type=int, default=3, help="passes over the scans; each scan's fastest pass counts")
     parser.add_argument("--map-share", type=float, default=0.10, help="share of map points fused (predicted moving)")
     parser.add_argument(

@@ -77,7 +77,7 @@ def write_inputs(frames: list[np.ndarray], poses: list[np.ndarray], out_dir: Pat
     """Last frame as the scan, the earlier ones moved into its frame as the map; one npz per size."""
     to_current = np.linalg.inv(poses[-1])
     map_points, map_ids = [], []
-    for i, (frame, pose) in enumerate(zip(frames[:-1], poses[:-1])):
+    for i, (frame, pose) in enumerate(zip(frames[:-1], poses[:-1], strict=True)):
         relative = to_current @ pose
         map_points.append(frame @ relative[:3, :3].T + relative[:3, 3])
         map_ids.append(np.full(len(frame), i, dtype=np.float64))
@@ -170,7 +170,7 @@ def _minkowski_runner(case, weights: Path, mode: str):
     from make_minkowski_fixtures import MEMapMOSNet
 
     net = MEMapMOSNet()
-    net.load_state_dict({k[len("mos."):]: v.float() for k, v in torch.load(weights)["state_dict"].items()})
+    net.load_state_dict({k[len("mos.") :]: v.float() for k, v in torch.load(weights)["state_dict"].items()})
     points, indices = _network_inputs(case)
     coordinates = torch.cat([torch.zeros(len(points), 1), points], 1)
     if mode == "inference":
@@ -198,13 +198,15 @@ def make_minkowski_weights(path: Path) -> None:
 class Worker:
     """A `worker` subprocess (mosmap in this venv, MinkowskiEngine in its own) answering one JSON line a command."""
 
-    def __init__(self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path,
-                 threads: int):
+    def __init__(
+        self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path, threads: int
+    ):
         env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(ROOT))
         cmd = [python, __file__, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
         self.name, self.log = impl, log
-        self.process = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                        stderr=log.open("w"), text=True)
+        self.process = subprocess.Popen(
+            cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log.open("w"), text=True
+        )
         self.ask(None)
 
     def ask(self, command: str | None) -> dict:
@@ -255,8 +257,11 @@ def main() -> None:
         ours_weights = tmp / "mosmap.pt"
         if with_me:
             me_weights = tmp / "mapmos_random.ckpt"
-            subprocess.run([args.me_python, __file__, "--make-me-weights", str(me_weights)], check=True,
-                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
+            subprocess.run(
+                [args.me_python, __file__, "--make-me-weights", str(me_weights)],
+                check=True,
+                env=dict(os.environ, PYTHONPATH=str(ROOT)),
+            )
             from mos.checkpoint import convert_mapmos_checkpoint
 
             convert_mapmos_checkpoint(me_weights, ours_weights)
@@ -273,14 +278,22 @@ def main() -> None:
             impls = [("mosmap", sys.executable, ours_weights)]
             impls += [("minkowski", args.me_python, me_weights)] if with_me else []
             workers = [
-                Worker(python, impl, mode, inputs[data][size], weights, tmp / f"{impl}_{data}_{size}.npy",
-                       tmp / f"{impl}.log", args.threads)
+                Worker(
+                    python,
+                    impl,
+                    mode,
+                    inputs[data][size],
+                    weights,
+                    tmp / f"{impl}_{data}_{size}.npy",
+                    tmp / f"{impl}.log",
+                    args.threads,
+                )
                 for impl, python, weights in impls
             ]
             row.update(measure(workers, args.repeats))
             if with_me:
                 row["speedup"] = row["minkowski"]["median_s"] / row["mosmap"]["median_s"]
-                paired = [m / o for m, o in zip(row["minkowski"]["times_s"], row["mosmap"]["times_s"])]
+                paired = [m / o for m, o in zip(row["minkowski"]["times_s"], row["mosmap"]["times_s"], strict=True)]
                 row["speedup_paired_median"] = statistics.median(paired)
                 if mode == "inference":
                     ours_logits, me_logits = (np.load(tmp / f"{i}_{data}_{size}.npy") for i in ("mosmap", "minkowski"))
@@ -303,13 +316,13 @@ def main() -> None:
 def print_table(results: list[dict]) -> None:
     columns = ["data", "workload", "points", "mosmap s", "RSS+ MB", "ME s", "RSS+ MB", "ME/ours", "max |dlogit|"]
     widths = [5, 10, 7, 9, 8, 7, 8, 7, 12]
-    print(" ".join(f"{c:>{w}}" for c, w in zip(columns, widths)))
+    print(" ".join(f"{c:>{w}}" for c, w in zip(columns, widths, strict=True)))
     for r in results:
         ours, me = r["mosmap"], r.get("minkowski")
         cells = [r["data"], r["workload"], r["points"], f"{ours['median_s']:.3f}", f"{ours['workload_rss_mb']:.0f}"]
         cells += [f"{me['median_s']:.3f}", f"{me['workload_rss_mb']:.0f}", f"{r['speedup']:.2f}x"] if me else ["-"] * 3
         cells.append(f"{r['max_abs_logit_diff']:.1e}" if "max_abs_logit_diff" in r else "-")
-        print(" ".join(f"{c:>{w}}" for c, w in zip(cells, widths)))
+        print(" ".join(f"{c:>{w}}" for c, w in zip(cells, widths, strict=True)))
 
 
 if __name__ == "__main__":

@@ -20,7 +20,13 @@ from mapping.simulation import SENSORS, simulate
 
 DRIVE_TARGET_S = 60.0
 # points per scan of the real sensors in a street scene (issue 2)
-REAL_POINTS = {"hdl64": (80_000, 140_000), "vlp32": (15_000, 70_000), "os1-128": (60_000, 140_000), "livox-mid40": (3_000, 30_000), "livox-avia": (10_000, 60_000)}
+REAL_POINTS = {
+    "hdl64": (80_000, 140_000),
+    "vlp32": (15_000, 70_000),
+    "os1-128": (60_000, 140_000),
+    "livox-mid40": (3_000, 30_000),
+    "livox-avia": (10_000, 60_000),
+}
 
 
 def sensor_figures(out: Path, sensor: str, scans: int, seed: int) -> dict:
@@ -55,14 +61,25 @@ def main() -> None:
         drive_seconds = time.perf_counter() - start
     result = {
         "sensors": sensors,
-        "hdl64_drive": {"scans": args.drive_scans, "seconds": drive_seconds, "target_seconds": DRIVE_TARGET_S, "ratio_to_target": drive_seconds / DRIVE_TARGET_S},
+        "hdl64_drive": {
+            "scans": args.drive_scans,
+            "seconds": drive_seconds,
+            "target_seconds": DRIVE_TARGET_S,
+            "ratio_to_target": drive_seconds / DRIVE_TARGET_S,
+        },
     }
     print(json.dumps(result, indent=2))
     print(f"\n{'sensor':<12} {'s/scan':>8} {'points/scan':>12} {'min':>8} {'max':>8} {'real range':>16} {'setup s':>8}")
     for name, row in sensors.items():
         real = f"{row['real_range'][0] // 1000}k-{row['real_range'][1] // 1000}k"
-        print(f"{name:<12} {row['seconds_per_scan']:>8.3f} {row['points_per_scan']:>12,} {row['points_min']:>8,} {row['points_max']:>8,} {real:>16} {row['setup_seconds']:>8.2f}")
-    print(f"\nhdl64 drive of {args.drive_scans} scans: {drive_seconds:.1f} s (target < {DRIVE_TARGET_S:.0f} s, ratio {drive_seconds / DRIVE_TARGET_S:.2f})")
+        print(
+            f"{name:<12} {row['seconds_per_scan']:>8.3f} {row['points_per_scan']:>12,} {row['points_min']:>8,} "
+            f"{row['points_max']:>8,} {real:>16} {row['setup_seconds']:>8.2f}"
+        )
+    print(
+        f"\nhdl64 drive of {args.drive_scans} scans: {drive_seconds:.1f} s "
+        f"(target < {DRIVE_TARGET_S:.0f} s, ratio {drive_seconds / DRIVE_TARGET_S:.2f})"
+    )
 
 
 if __name__ == "__main__":

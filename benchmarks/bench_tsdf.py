@@ -87,25 +87,48 @@ def main() -> None:
     vdb_s = statistics.median(r["integrate_s"] for r in vdb_runs)
     contenders = {"vdbfusion": (vdb_s, statistics.median(r["peak_rss_growth_mib"] for r in vdb_runs))}
     for threads, runs in ours.items():
-        contenders[f"ours_{threads}_thread"] = (statistics.median(r[0] for r in runs),
-                                                statistics.median(r[1] for r in runs))
+        contenders[f"ours_{threads}_thread"] = (
+            statistics.median(r[0] for r in runs),
+            statistics.median(r[1] for r in runs),
+        )
     result = {
-        "source": source, "scans": len(scans), "points": n_points, "voxel_m": VOXEL_M, "trunc_m": TRUNC_M,
-        "repeats": args.repeats, "blocks": volume.n_blocks, "mesh_s_ours": mesh_s,
-        **{name: {"integrate_s_median": s, "points_per_s": n_points / s, "peak_rss_growth_mib": mib,
-                  "speedup_vs_vdbfusion": vdb_s / s} for name, (s, mib) in contenders.items()},
+        "source": source,
+        "scans": len(scans),
+        "points": n_points,
+        "voxel_m": VOXEL_M,
+        "trunc_m": TRUNC_M,
+        "repeats": args.repeats,
+        "blocks": volume.n_blocks,
+        "mesh_s_ours": mesh_s,
+        **{
+            name: {
+                "integrate_s_median": s,
+                "points_per_s": n_points / s,
+                "peak_rss_growth_mib": mib,
+                "speedup_vs_vdbfusion": vdb_s / s,
+            }
+            for name, (s, mib) in contenders.items()
+        },
         "agreement": agreement,
     }
     print(json.dumps(result, indent=2))
-    print(f"\n{source}: {len(scans)} scans, {n_points / 1e6:.2f} M points, voxel {VOXEL_M} m, trunc {TRUNC_M} m, "
-          f"median of {args.repeats}")
-    print(f"{'contender':16s} {'integrate s':>11s} {'M points/s':>10s} {'peak RSS growth MiB':>20s} {'vs vdbfusion':>12s}")
+    print(
+        f"\n{source}: {len(scans)} scans, {n_points / 1e6:.2f} M points, voxel {VOXEL_M} m, trunc {TRUNC_M} m, "
+        f"median of {args.repeats}"
+    )
+    print(
+        f"{'contender':16s} {'integrate s':>11s} {'M points/s':>10s} {'peak RSS growth MiB':>20s} {'vs vdbfusion':>12s}"
+    )
     for name in contenders:
         r = result[name]
-        print(f"{name:16s} {r['integrate_s_median']:11.2f} {r['points_per_s'] / 1e6:10.2f} "
-              f"{r['peak_rss_growth_mib']:20.0f} {r['speedup_vs_vdbfusion']:11.2f}x")
-    print(f"voxels shared {100 * agreement['shared']:.4f} %, mean |tsdf diff| "
-          f"{agreement['tsdf_abs_diff_mean_m']:.1e} m, mesh Chamfer {agreement['mesh_chamfer_m'] * 1e3:.4f} mm")
+        print(
+            f"{name:16s} {r['integrate_s_median']:11.2f} {r['points_per_s'] / 1e6:10.2f} "
+            f"{r['peak_rss_growth_mib']:20.0f} {r['speedup_vs_vdbfusion']:11.2f}x"
+        )
+    print(
+        f"voxels shared {100 * agreement['shared']:.4f} %, mean |tsdf diff| "
+        f"{agreement['tsdf_abs_diff_mean_m']:.1e} m, mesh Chamfer {agreement['mesh_chamfer_m'] * 1e3:.4f} mm"
+    )
 
 
 if __name__ == "__main__":

@@ -31,37 +31,46 @@ def distance_to_surface(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray
     scene = o3d.t.geometry.RaycastingScene()
     # Distances are computed in float32: centre both sides to keep precision far from the world origin.
     centre = mesh.vertices.mean(0)
-    scene.add_triangles(o3d.core.Tensor((mesh.vertices - centre).astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor((mesh.vertices - centre).astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
     query = o3d.core.Tensor((np.asarray(points, np.float64) - centre).astype(np.float32))
     return scene.compute_distance(query).numpy().astype(np.float64)
 
 
-def accuracy(mesh: trimesh.Trimesh, reference: trimesh.Trimesh, n_samples: int = DEFAULT_SAMPLES,
-             seed: int = 0) -> dict[str, float]:
+def accuracy(
+    mesh: trimesh.Trimesh, reference: trimesh.Trimesh, n_samples: int = DEFAULT_SAMPLES, seed: int = 0
+) -> dict[str, float]:
     """How close the mesh lies to the reference surface: mean and 95th percentile distance (metres)
     from samples of `mesh` to `reference`."""
     d = distance_to_surface(sample_surface(mesh, n_samples, seed), reference)
     return {"mean_m": float(d.mean()), "p95_m": float(np.percentile(d, 95))}
 
 
-def completeness(mesh: trimesh.Trimesh, reference: trimesh.Trimesh, radius: float = COMPLETENESS_RADIUS_M,
-                 n_samples: int = DEFAULT_SAMPLES, seed: int = 0) -> float:
+def completeness(
+    mesh: trimesh.Trimesh,
+    reference: trimesh.Trimesh,
+    radius: float = COMPLETENESS_RADIUS_M,
+    n_samples: int = DEFAULT_SAMPLES,
+    seed: int = 0,
+) -> float:
     """Fraction of the reference surface (by area, via samples) within `radius` metres of the mesh."""
     d = distance_to_surface(sample_surface(reference, n_samples, seed), mesh)
     return float(np.mean(d <= radius))
 
 
-def chamfer_distance(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh, n_samples: int = DEFAULT_SAMPLES,
-                     seed: int = 0) -> float:
+def chamfer_distance(
+    mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh, n_samples: int = DEFAULT_SAMPLES, seed: int = 0
+) -> float:
     """Symmetric Chamfer distance in metres: the mean of the two mean sample-to-surface distances."""
     a_to_b = distance_to_surface(sample_surface(mesh_a, n_samples, seed), mesh_b)
     b_to_a = distance_to_surface(sample_surface(mesh_b, n_samples, seed + 1), mesh_a)
     return float(0.5 * (a_to_b.mean() + b_to_a.mean()))
 
 
-def ghost_area(mesh: trimesh.Trimesh, moving_points: np.ndarray, static_points: np.ndarray,
-               radius: float = GHOST_RADIUS_M) -> float:
+def ghost_area(
+    mesh: trimesh.Trimesh, moving_points: np.ndarray, static_points: np.ndarray, radius: float = GHOST_RADIUS_M
+) -> float:
     """Mesh area (square metres) left by moving objects: triangles whose centroid lies within `radius`
     metres of a moving point (M,3) and farther than `radius` from every static point (S,3).
 
@@ -71,11 +80,13 @@ def ghost_area(mesh: trimesh.Trimesh, moving_points: np.ndarray, static_points: 
     if len(mesh.faces) == 0 or len(moving_points) == 0:
         return 0.0
     centroids = mesh.triangles_center
-    near_moving = np.isfinite(cKDTree(np.asarray(moving_points, np.float64)).query(
-        centroids, distance_upper_bound=radius)[0])
+    near_moving = np.isfinite(
+        cKDTree(np.asarray(moving_points, np.float64)).query(centroids, distance_upper_bound=radius)[0]
+    )
     if len(static_points):
-        near_static = np.isfinite(cKDTree(np.asarray(static_points, np.float64)).query(
-            centroids, distance_upper_bound=radius)[0])
+        near_static = np.isfinite(
+            cKDTree(np.asarray(static_points, np.float64)).query(centroids, distance_upper_bound=radius)[0]
+        )
     else:
         near_static = np.zeros(len(centroids), bool)
     return float(mesh.area_faces[near_moving & ~near_static].sum())

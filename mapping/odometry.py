@@ -157,9 +157,7 @@ class Odometry:
         squared_range = np.einsum("ij,ij->i", frame, frame)
         kept = np.flatnonzero((squared_range > self.config.min_range**2) & (squared_range < self.config.max_range**2))
         if kept.shape[0] == 0:
-            raise ValueError(
-                f"no point of the scan lies between {self.config.min_range} and {self.config.max_range} m"
-            )
+            raise ValueError(f"no point of the scan lies between {self.config.min_range} and {self.config.max_range} m")
         frame = np.ascontiguousarray(frame[kept])
 
         # KissICP.register_frame's steps, keeping the downsampled frame it adds to its map.

@@ -14,10 +14,11 @@ def integrate_case(case: Mapping, threads: int | None = None) -> TSDFVolume:
     """Integrate a parity case (points (N,3), scan_ends (S,), origins (S,3), voxel_size, sdf_trunc,
     space_carving: see tools/vdbfusion_parity.py) scan by scan, in order, with the numba backend
     (threads: see TSDFVolume)."""
-    volume = TSDFVolume(float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]),
-                        threads=threads)
+    volume = TSDFVolume(
+        float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]), threads=threads
+    )
     start = 0
-    for end, origin in zip(case["scan_ends"], case["origins"]):
+    for end, origin in zip(case["scan_ends"], case["origins"], strict=True):
         volume.integrate(case["points"][start:end], origin)
         start = int(end)
     return volume

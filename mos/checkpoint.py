@@ -15,7 +15,7 @@ import pickle
 import re
 import tempfile
 import types
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import torch
@@ -100,7 +100,7 @@ def mapmos_to_mosmap_state_dict(mapmos_state_dict: dict) -> dict:
     for key, value in mapmos_state_dict.items():
         if not key.startswith(MAPMOS_PREFIX):
             raise CheckpointError(f"unexpected key {key!r}: MapMOS network keys start with {MAPMOS_PREFIX!r}")
-        name = key[len(MAPMOS_PREFIX):]
+        name = key[len(MAPMOS_PREFIX) :]
         name = re.sub(r"^(block\d)\.0\.", r"\1.", name)
         name = name.replace(".bn.", ".")
         name = re.sub(r"\.kernel$", ".weight", name)
@@ -127,7 +127,7 @@ def convert_mapmos_checkpoint(source: str | Path, target: str | Path, config: MO
         "source": "MapMOS checkpoint converted by mosmap convert-mapmos",
         "file": Path(source).name,
         "sha256": hashlib.sha256(Path(source).read_bytes()).hexdigest(),
-        "converted_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "converted_at": datetime.now(UTC).isoformat(timespec="seconds"),
     }
     return save_checkpoint(target, network, config or MOSConfig(), provenance)
 

@@ -23,7 +23,7 @@ class MOSConfig(BaseModel):
     device: str = "cpu"
 
     @model_validator(mode="after")
-    def _ranges_ordered(self) -> "MOSConfig":
+    def _ranges_ordered(self) -> MOSConfig:
         if self.max_range is not None and self.min_range >= self.max_range:
             raise ValueError(f"min_range {self.min_range} must be below max_range {self.max_range}")
         return self

@@ -78,7 +78,7 @@ class ScanToMapMOS:
         self.network = network.to(self.config.device)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | None = None) -> "ScanToMapMOS":
+    def from_checkpoint(cls, path: str | Path, device: str | None = None) -> ScanToMapMOS:
         """Load a mosmap checkpoint (see mos.checkpoint); `device` overrides the default "cpu"."""
         state_dict, config, _ = load_checkpoint(path)
         if device is not None:
@@ -114,15 +114,24 @@ class ScanToMapMOS:
         xyz = torch.from_numpy(np.concatenate([scan_points[scan_keep], map_points[map_keep]])).to(device)
         times = torch.full((len(xyz), 1), MAP_TIME, device=device)
         times[:num_scan] = SCAN_TIME
-        indices = torch.cat([
-            torch.full((num_scan,), float(scan_index)),
-            torch.from_numpy(map_timestamps[map_keep]).to(torch.float32),
-        ]).to(device)
+        indices = torch.cat(
+            [
+                torch.full((num_scan,), float(scan_index)),
+                torch.from_numpy(map_timestamps[map_keep]).to(torch.float32),
+            ]
+        ).to(device)
         self.network.eval()
         with torch.inference_mode():
-            logits = point_logits(
-                self.network, torch.cat([xyz, times], 1), normalized_age(indices).view(-1, 1), self.config.voxel_size
-            ).cpu().numpy()
+            logits = (
+                point_logits(
+                    self.network,
+                    torch.cat([xyz, times], 1),
+                    normalized_age(indices).view(-1, 1),
+                    self.config.voxel_size,
+                )
+                .cpu()
+                .numpy()
+            )
         scan_logits[scan_keep] = logits[:num_scan]
         map_logits[map_keep] = logits[num_scan:]
         return scan_logits, map_logits

@@ -24,7 +24,7 @@ class DictBelief:
 
     def update(self, points, logits):
         hits = defaultdict(list)
-        for p, logit in zip(points, logits):
+        for p, logit in zip(points, logits, strict=True):
             hits[self.voxel(p)].append(logit)
         for v, values in hits.items():
             self.log_odds[v] = self.log_odds.get(v, 0.0) + sum(values) / len(values)
@@ -47,7 +47,7 @@ def random_scan(rng, n, center, spread):
 def assert_same(belief: VolumetricBelief, ref: DictBelief):
     centers, log_odds = belief.voxels()
     assert len(belief) == len(ref.log_odds) == centers.shape[0]
-    got = {ref.voxel(c): lo for c, lo in zip(centers, log_odds)}
+    got = {ref.voxel(c): lo for c, lo in zip(centers, log_odds, strict=True)}
     assert got.keys() == ref.log_odds.keys()
     for v, lo in ref.log_odds.items():
         assert got[v] == pytest.approx(lo, abs=1e-9)

@@ -56,7 +56,7 @@ def test_round_trip_keeps_weights_config_and_predictions(tmp_path):
     stamps = rng.integers(0, 5, 600)
     expected = ScanToMapMOS(config, net).predict(scan, map_points, stamps)
     got = ScanToMapMOS.from_checkpoint(path).predict(scan, map_points, stamps)
-    assert all(np.array_equal(a, b) for a, b in zip(expected, got))
+    assert all(np.array_equal(a, b) for a, b in zip(expected, got, strict=True))
 
 
 def test_wrong_files_give_clear_errors(tmp_path):
@@ -126,7 +126,9 @@ def test_lightning_extras_are_not_executed_and_conversion_runs(tmp_path, monkeyp
 def test_cli_stores_the_chosen_range_crop(tmp_path):
     torch.save({"state_dict": mapmos_layout(MinkUNet14())}, tmp_path / "kitti.ckpt")
     for flags, crop in (([], 50.0), (["--max-range", "80"], 80.0), (["--no-crop"], None)):
-        result = CliRunner().invoke(app, ["convert-mapmos", str(tmp_path / "kitti.ckpt"), str(tmp_path / "out.pt"), *flags])
+        result = CliRunner().invoke(
+            app, ["convert-mapmos", str(tmp_path / "kitti.ckpt"), str(tmp_path / "out.pt"), *flags]
+        )
         assert result.exit_code == 0, result.output
         assert load_checkpoint(tmp_path / "out.pt")[1].max_range == crop
     umask = os.umask(0o022)

@@ -34,7 +34,7 @@ def grouped(local_map: LocalMap, ref: DictLocalMap):
     np.testing.assert_array_equal(points, local_map.points())
     np.testing.assert_array_equal(scans, local_map.timestamps())
     out: dict = {}
-    for p, s in zip(points, scans):
+    for p, s in zip(points, scans, strict=True):
         out.setdefault(ref.voxel(p), []).append((tuple(p), int(s)))
     return out
 

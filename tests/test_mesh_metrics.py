@@ -40,8 +40,9 @@ def test_plane_against_shifted_plane():
 def test_completeness_is_the_covered_fraction_of_the_reference():
     half = _rectangle([0, 0, 0.02], [5, 0, 0], [0, 10, 0])
     # Samples within 10 cm of the half-plane: x < 5 plus a 10 cm strip beyond its edge.
-    assert completeness(half, _plane(), n_samples=50_000) == pytest.approx(0.5 + np.sqrt(0.1**2 - 0.02**2) / 10,
-                                                                             abs=0.01)
+    assert completeness(half, _plane(), n_samples=50_000) == pytest.approx(
+        0.5 + np.sqrt(0.1**2 - 0.02**2) / 10, abs=0.01
+    )
 
 
 def test_sphere_against_larger_sphere():

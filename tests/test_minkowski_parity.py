@@ -63,7 +63,7 @@ def test_training_mode_logits_and_gradients_match(case, converted):
     me_names = [k for k in case if k.startswith("grad/")]
     assert len(me_names) == 5
     for me_name in me_names:
-        ours = mapmos_to_mosmap_state_dict({"mos.MinkUNet." + me_name[len("grad/"):]: torch.zeros(1)})
+        ours = mapmos_to_mosmap_state_dict({"mos.MinkUNet." + me_name[len("grad/") :]: torch.zeros(1)})
         grad = params[next(iter(ours))].grad.numpy()
         expected = case[me_name].reshape(grad.shape)
         np.testing.assert_allclose(grad, expected, rtol=0, atol=1e-4 * np.abs(expected).max(), err_msg=me_name)

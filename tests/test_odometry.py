@@ -5,9 +5,9 @@ import pytest
 from kiss_icp.kiss_icp import KissICP
 from scipy.spatial import cKDTree
 
-from mapping.odometry import Odometry, OdometryConfig
 from mapping.io.poses import read_kitti_poses, read_tum_poses
 from mapping.io.semantic_kitti import read_scan
+from mapping.odometry import Odometry, OdometryConfig
 
 N_SCANS = 8
 
@@ -35,7 +35,9 @@ def test_poses_match_kiss_icp_and_motion_is_sensible(kitti_scans):
     # a car in city traffic at 10 Hz: moving, well under 3 m a scan, mostly straight ahead, level
     assert 0.2 < np.median(steps) < 3.0
     assert abs(poses[-1, 0, 3]) > 3 * abs(poses[-1, 1, 3]) and abs(poses[-1, 2, 3]) < 1.0
-    np.testing.assert_allclose(poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1), np.tile(np.eye(3), (N_SCANS, 1, 1)), atol=1e-9)
+    np.testing.assert_allclose(
+        poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1), np.tile(np.eye(3), (N_SCANS, 1, 1)), atol=1e-9
+    )
 
 
 def test_poses_export_as_kitti_and_tum(kitti_scans, tmp_path):
@@ -137,6 +139,8 @@ def test_documented_livox_settings_track_a_simulated_livox_drive(tmp_path):
     odometry = Odometry(OdometryConfig(voxel_size=0.25, max_range=50.0, min_range=1.0, deskew=False))
     for index in range(len(drive)):
         odometry.register(drive[index][:, :3].astype(np.float64))
-    step_error = np.linalg.norm(relative_motion(odometry.poses)[:, :3, 3] - relative_motion(drive.poses)[:, :3, 3], axis=1)
+    step_error = np.linalg.norm(
+        relative_motion(odometry.poses)[:, :3, 3] - relative_motion(drive.poses)[:, :3, 3], axis=1
+    )
     # 0.65 m steps; the Livox frames are not deskewed, so a few centimetres of error a step remain
     assert np.median(step_error) < 0.05 and step_error.max() < 0.15

@@ -59,7 +59,7 @@ def test_default_scan_index_is_one_after_the_newest_map_scan(predictor):
     implicit = predictor.predict(scan, map_points, stamps)
     explicit = predictor.predict(scan, map_points, stamps, scan_index=stamps.max() + 1)
     older = predictor.predict(scan, map_points, stamps, scan_index=stamps.max() + 5)
-    assert all(np.array_equal(a, b) for a, b in zip(implicit, explicit))
+    assert all(np.array_equal(a, b) for a, b in zip(implicit, explicit, strict=True))
     assert not np.array_equal(implicit[1], older[1])
 
 

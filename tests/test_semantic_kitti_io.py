@@ -189,7 +189,7 @@ def test_sequence_without_poses_file_is_an_error(tmp_path):
     folder, *_ = make_sequence(tmp_path, np.random.default_rng(4), count=1)
     (folder / "poses.txt").unlink()
     with pytest.raises(DataError, match=r"poses\.txt: poses file not found"):
-        SemanticKittiSequence(tmp_path).poses
+        _ = SemanticKittiSequence(tmp_path).poses
 
 
 def test_missing_sequence_folder_is_an_error(tmp_path):

@@ -106,7 +106,9 @@ def test_deskewed_static_points_lie_on_the_static_mesh(world_points, mesh_scene,
         assert np.median(distance) < 0.02 and np.percentile(distance, 90) < 0.05, f"scan {k}"
         skewed = points[static] @ poses[k][:3, :3].T + poses[k][:3, 3]
         skewed_distance = mesh_scene.compute_distance(skewed.astype(np.float32)).numpy()
-        assert np.percentile(skewed_distance, 90) > 1.5 * np.percentile(distance, 90), "scans carry the motion within the sweep"
+        assert np.percentile(skewed_distance, 90) > 1.5 * np.percentile(distance, 90), (
+            "scans carry the motion within the sweep"
+        )
 
 
 def test_consecutive_scans_align_with_the_true_poses(world_points):
@@ -127,7 +129,12 @@ def agent_frame(agent: dict, world: np.ndarray, times: np.ndarray) -> tuple[np.n
 
 
 def in_box(local: np.ndarray, box: dict, margin: float) -> np.ndarray:
-    return (np.abs(local[:, 0]) <= box["length"] / 2 + margin) & (np.abs(local[:, 1]) <= box["width"] / 2 + margin) & (local[:, 2] >= -margin) & (local[:, 2] <= box["height"] + margin)
+    return (
+        (np.abs(local[:, 0]) <= box["length"] / 2 + margin)
+        & (np.abs(local[:, 1]) <= box["width"] / 2 + margin)
+        & (local[:, 2] >= -margin)
+        & (local[:, 2] <= box["height"] + margin)
+    )
 
 
 def test_moving_labels_lie_on_agents_moving_at_that_instant(world_points, sequence):
@@ -163,7 +170,9 @@ def test_agents_file_reads_back_the_simulated_agents(sequence):
 
     world = build_world(SENSORS["hdl64"], SCANS, 0)
     agents = read_agents(sequence.folder / "agents.json")
-    assert [(a.id, a.kind, a.behaviour, a.length) for a in agents] == [(a.id, a.kind, a.behaviour, a.length) for a in world.agents]
+    assert [(a.id, a.kind, a.behaviour, a.length) for a in agents] == [
+        (a.id, a.kind, a.behaviour, a.length) for a in world.agents
+    ]
     for mine, truth in zip(agents, world.agents, strict=True):
         np.testing.assert_array_equal(mine.trajectory.position, truth.trajectory.position)
         np.testing.assert_array_equal(mine.trajectory.yaw, truth.trajectory.yaw)
@@ -208,12 +217,17 @@ def test_simulate_replaces_its_own_drive_but_not_other_data(tmp_path):
     assert first.exit_code == 0, first.output
     again = runner.invoke(app, ["simulate", str(tmp_path / "sim"), "--sensor", "livox-mid40", "--scans", "1"])
     assert again.exit_code == 0, again.output
-    assert len(SemanticKittiSequence(tmp_path / "sim")) == 1 and len(list((tmp_path / "sim/sequences/00/labels").iterdir())) == 1
+    assert (
+        len(SemanticKittiSequence(tmp_path / "sim")) == 1
+        and len(list((tmp_path / "sim/sequences/00/labels").iterdir())) == 1
+    )
     write_scan(tmp_path / "real/sequences/00/velodyne/000000.bin", np.ones((10, 4)))
     refused = runner.invoke(app, ["simulate", str(tmp_path / "real"), "--scans", "1"])
     assert refused.exit_code != 0 and "simulate did not write" in refused.output
     assert (tmp_path / "real/sequences/00/velodyne/000000.bin").stat().st_size == 160
-    forced = runner.invoke(app, ["simulate", str(tmp_path / "real"), "--sensor", "livox-mid40", "--scans", "1", "--overwrite"])
+    forced = runner.invoke(
+        app, ["simulate", str(tmp_path / "real"), "--sensor", "livox-mid40", "--scans", "1", "--overwrite"]
+    )
     assert forced.exit_code == 0, forced.output
 
 

@@ -6,13 +6,21 @@ import pytest
 from mapping.io.semantic_kitti import SemanticKittiSequence
 from mapping.simulation import SENSORS, simulate
 
-POINTS_PER_SCAN = {"hdl64": (80_000, 140_000), "vlp32": (15_000, 70_000), "os1-128": (60_000, 140_000), "livox-mid40": (3_000, 30_000), "livox-avia": (10_000, 60_000)}
+POINTS_PER_SCAN = {
+    "hdl64": (80_000, 140_000),
+    "vlp32": (15_000, 70_000),
+    "os1-128": (60_000, 140_000),
+    "livox-mid40": (3_000, 30_000),
+    "livox-avia": (10_000, 60_000),
+}
 SPINNING = {"hdl64": (64, 2.0, -24.9, 0.1), "vlp32": (32, 10.67, -30.67, 0.05), "os1-128": (128, 22.5, -22.5, 0.1)}
 
 
 def angles(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Azimuth and elevation in degrees of unit directions (..., 3)."""
-    return np.degrees(np.arctan2(directions[..., 1], directions[..., 0])), np.degrees(np.arcsin(np.clip(directions[..., 2], -1, 1)))
+    return np.degrees(np.arctan2(directions[..., 1], directions[..., 0])), np.degrees(
+        np.arcsin(np.clip(directions[..., 2], -1, 1))
+    )
 
 
 @pytest.mark.parametrize("name", list(SPINNING))

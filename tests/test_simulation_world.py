@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mapping.simulation.agents import MOVING_SPEED, PARKING_OFFSET
-from mapping.simulation.drive import ego_motion, build_world
+from mapping.simulation.drive import build_world, ego_motion
 from mapping.simulation.meshes import MATERIAL_ID
 from mapping.simulation.raycast import AgentAtlas
 from mapping.simulation.sensors import SENSORS
@@ -82,7 +82,19 @@ def test_walking_pedestrians_swing_their_legs():
 
 def test_static_scene_has_the_street_furniture(world):
     materials = np.bincount(world.static_mesh.materials, minlength=len(MATERIAL_ID))
-    for name in ("asphalt", "sidewalk", "facade", "glass", "foliage", "bark", "metal", "sign", "wood", "concrete", "tyre"):
+    for name in (
+        "asphalt",
+        "sidewalk",
+        "facade",
+        "glass",
+        "foliage",
+        "bark",
+        "metal",
+        "sign",
+        "wood",
+        "concrete",
+        "tyre",
+    ):
         assert materials[MATERIAL_ID[name]] > 0, name
 
 

@@ -47,7 +47,7 @@ def at_voxels(dense: torch.Tensor, coords: torch.Tensor, low: torch.Tensor) -> t
 def assert_same_values_and_gradients(out, ref, inputs):
     assert torch.allclose(out, ref, atol=1e-12)
     grad = torch.randn_like(out)
-    for a, r in zip(torch.autograd.grad(out, inputs, grad), torch.autograd.grad(ref, inputs, grad)):
+    for a, r in zip(torch.autograd.grad(out, inputs, grad), torch.autograd.grad(ref, inputs, grad), strict=True):
         assert torch.allclose(a, r, atol=1e-12)
 
 
@@ -108,7 +108,7 @@ def test_kernel_map_pairs_are_true_neighbours():
         assert torch.equal(coords[src, 1:], coords[dst, 1:] + offsets[slot])
         assert torch.equal(coords[src, 0], coords[dst, 0])
         assert dst.unique().numel() == dst.numel()
-        all_pairs |= set(zip(src.tolist(), dst.tolist()))
+        all_pairs |= set(zip(src.tolist(), dst.tolist(), strict=True))
     diff = (coords[:, None, 1:] - coords[None, :, 1:]).abs().max(2).values
     same_batch = coords[:, None, 0] == coords[None, :, 0]
     assert len(all_pairs) == int(((diff <= 1) & same_batch).sum())
@@ -155,7 +155,8 @@ def test_downsampling_floors_negative_coordinates():
     down = downsampling(cs)
     assert down.child.stride == 2
     children = down.child.coords[down.child_row].tolist()
-    by_parent = {tuple(p): (tuple(c), s) for p, c, s in zip(cs.coords.tolist(), children, down.slot.tolist())}
+    parents = zip(cs.coords.tolist(), children, down.slot.tolist(), strict=True)
+    by_parent = {tuple(p): (tuple(c), s) for p, c, s in parents}
     assert by_parent[(0, -1, -2, 3, 0)] == ((0, -1, -1, 1, 0), 1 + 0 + 4)
     assert by_parent[(0, -2, -1, 2, 0)] == ((0, -1, -1, 1, 0), 0 + 2 + 0)
     assert by_parent[(0, 1, 0, 0, -1)] == ((0, 0, 0, 0, -1), 1)

@@ -89,7 +89,7 @@ def test_result_is_identical_for_any_thread_count():
     reference = volumes[0].voxels()
     assert len(reference[0]) > 10_000
     for volume in volumes[1:]:
-        for got, want in zip(volume.voxels(), reference):
+        for got, want in zip(volume.voxels(), reference, strict=True):
             np.testing.assert_array_equal(got, want)
 
 
@@ -108,7 +108,7 @@ def test_growing_tables_and_pools_mid_scan_changes_nothing(monkeypatch, threads)
     for points, origin in scans:
         grown.integrate(points, origin)
     assert grown.n_blocks == reference.n_blocks > 1000
-    for got, want in zip(grown.voxels(), reference.voxels()):
+    for got, want in zip(grown.voxels(), reference.voxels(), strict=True):
         np.testing.assert_array_equal(got, want)
 
 
@@ -231,6 +231,6 @@ def test_pose_origin_and_empty_scan():
     a.integrate(points, pose)
     b.integrate(points, pose[:3, 3])
     b.integrate(np.zeros((0, 3)), pose[:3, 3])
-    for x, y in zip(a.voxels(), b.voxels()):
+    for x, y in zip(a.voxels(), b.voxels(), strict=True):
         np.testing.assert_array_equal(x, y)
     assert len(TSDFVolume(0.1, 0.3).extract_mesh().faces) == 0

@@ -211,7 +211,7 @@ def main() -> None:
     scan = load_points(args.data, SCAN_ID, SCAN_POINTS, rng)
     maps = [load_points(args.data, i, MAP_POINTS_PER_SCAN, rng) for i in MAP_IDS]
     map_points = np.concatenate(maps)
-    map_timestamps = np.concatenate([np.full(len(m), i, dtype=np.float64) for m, i in zip(maps, MAP_IDS)])
+    map_timestamps = np.concatenate([np.full(len(m), i, dtype=np.float64) for m, i in zip(maps, MAP_IDS, strict=True)])
 
     net = MEMapMOSNet()
     randomize(net, generator)
@@ -232,8 +232,10 @@ def main() -> None:
     params = dict(net.MinkUNet.named_parameters())
 
     args.out.mkdir(parents=True, exist_ok=True)
-    torch.save({"epoch": 0, "global_step": 0, "pytorch-lightning_version": "1.6.4", "state_dict": state},
-               args.out / "mapmos_random.ckpt")
+    torch.save(
+        {"epoch": 0, "global_step": 0, "pytorch-lightning_version": "1.6.4", "state_dict": state},
+        args.out / "mapmos_random.ckpt",
+    )
     np.savez_compressed(
         args.out / "case.npz",
         scan_points=scan,
@@ -241,7 +243,7 @@ def main() -> None:
         map_timestamps=map_timestamps,
         scan_index=np.float64(SCAN_ID),
         eval_scan_logits=eval_logits[: len(scan)],
-        eval_map_logits=eval_logits[len(scan):],
+        eval_map_logits=eval_logits[len(scan) :],
         train_logits=train_logits.detach().numpy(),
         upstream=upstream.numpy(),
         **{"grad/" + k: params[k].grad.numpy() for k in GRADIENT_PARAMS},
@@ -252,8 +254,10 @@ def main() -> None:
         minkowski_version=np.array(ME.__version__),
         torch_version=np.array(torch.__version__),
     )
-    print(f"wrote {args.out}: {len(scan)} scan + {len(map_points)} map points, "
-          f"eval logits std {eval_logits.std():.3f}, range [{eval_logits.min():.3f}, {eval_logits.max():.3f}]")
+    print(
+        f"wrote {args.out}: {len(scan)} scan + {len(map_points)} map points, "
+        f"eval logits std {eval_logits.std():.3f}, range [{eval_logits.min():.3f}, {eval_logits.max():.3f}]"
+    )
 
 
 if __name__ == "__main__":

@@ -31,16 +31,30 @@ VDB_PYTHON = os.environ.get("VDBFUSION_PYTHON", "/work/vdb-venv/bin/python")
 PYOPENVDB_PYTHON = os.environ.get("PYOPENVDB_PYTHON", "/usr/bin/python3")
 FIXTURES = ROOT / "tests" / "fixtures" / "vdbfusion"
 SCENE_OFFSET = np.array([0.01234, 0.04321, 0.02718])
+_NO_OFFSET = np.zeros(3)  # read-only default: scans stay where they are
 KITTI_00 = ROOT.parent / "shared" / "data" / "kitti_odometry_00_first6"
 
 
-def save_case(path: Path, scans: list[tuple[np.ndarray, np.ndarray]], voxel_size: float, sdf_trunc: float,
-              space_carving: bool, min_weights: tuple[float, ...], source: str) -> None:
+def save_case(
+    path: Path,
+    scans: list[tuple[np.ndarray, np.ndarray]],
+    voxel_size: float,
+    sdf_trunc: float,
+    space_carving: bool,
+    min_weights: tuple[float, ...],
+    source: str,
+) -> None:
     """One case as npz: points (N,3) float64 of all scans in order, scan_ends (S,), origins (S,3), settings."""
     np.savez_compressed(
-        path, points=np.concatenate([p for p, _ in scans]), scan_ends=np.cumsum([len(p) for p, _ in scans]),
-        origins=np.stack([o for _, o in scans]), voxel_size=voxel_size, sdf_trunc=sdf_trunc,
-        space_carving=space_carving, min_weights=np.asarray(min_weights, np.float64), source=source,
+        path,
+        points=np.concatenate([p for p, _ in scans]),
+        scan_ends=np.cumsum([len(p) for p, _ in scans]),
+        origins=np.stack([o for _, o in scans]),
+        voxel_size=voxel_size,
+        sdf_trunc=sdf_trunc,
+        space_carving=space_carving,
+        min_weights=np.asarray(min_weights, np.float64),
+        source=source,
     )
 
 
@@ -48,7 +62,7 @@ def case_scans(case) -> list[tuple[np.ndarray, np.ndarray]]:
     """(points (n,3), origin (3,)) per scan of a loaded case npz (each array read once)."""
     points, ends, origins = case["points"], case["scan_ends"], case["origins"]
     starts = np.concatenate([[0], ends[:-1]])
-    return [(points[a:b], origins[i]) for i, (a, b) in enumerate(zip(starts, ends))]
+    return [(points[a:b], origins[i]) for i, (a, b) in enumerate(zip(starts, ends, strict=True))]
 
 
 def rss_kib(field: str) -> int:
@@ -72,8 +86,9 @@ def run_reference(case_path: Path, out: Path) -> None:
     case = dict(np.load(case_path))
     scans = [(np.ascontiguousarray(p), np.ascontiguousarray(o)) for p, o in case_scans(case)]
     out.mkdir(parents=True, exist_ok=True)
-    volume = TSDFVolume(float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]),
-                        backend="vdbfusion")
+    volume = TSDFVolume(
+        float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]), backend="vdbfusion"
+    )
     reset_peak_rss()
     rss_before = rss_kib("VmRSS")
     start = time.perf_counter()
@@ -85,8 +100,11 @@ def run_reference(case_path: Path, out: Path) -> None:
     for i, m in enumerate(case["min_weights"]):
         mesh = volume.extract_mesh(float(m))
         np.savez(out / f"mesh_{i}.npz", vertices=mesh.vertices, faces=mesh.faces)
-    (out / "timing.json").write_text(json.dumps(
-        {"integrate_s": seconds, "points": int(case["scan_ends"][-1]), "peak_rss_growth_mib": peak_growth_mib}))
+    (out / "timing.json").write_text(
+        json.dumps(
+            {"integrate_s": seconds, "points": int(case["scan_ends"][-1]), "peak_rss_growth_mib": peak_growth_mib}
+        )
+    )
 
 
 def read_vdb(grids_path: Path, out: Path) -> None:
@@ -113,8 +131,9 @@ def read_vdb(grids_path: Path, out: Path) -> None:
 def _run(python: str, *args: str) -> None:
     if not Path(python).exists():
         raise FileNotFoundError(f"{python} not found: run tools/setup_vdbfusion_venv.sh first")
-    subprocess.run([python, str(Path(__file__).resolve()), *args], check=True, env=dict(os.environ, PYTHONPATH=str(ROOT)),
-                   cwd=ROOT)
+    subprocess.run(
+        [python, str(Path(__file__).resolve()), *args], check=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=ROOT
+    )
 
 
 def run_vdbfusion(case_path: Path, workdir: Path) -> dict:
@@ -137,8 +156,12 @@ def _to_world(points: np.ndarray, pose: np.ndarray, offset: np.ndarray) -> tuple
     return points @ pose[:3, :3].T + pose[:3, 3] + offset, pose[:3, 3] + offset
 
 
-def kiss_icp_scans(paths: list[Path], keep_range: tuple[float, float] = (0.0, np.inf), stride: int = 1,
-                   offset: np.ndarray = np.zeros(3)) -> list[tuple[np.ndarray, np.ndarray]]:
+def kiss_icp_scans(
+    paths: list[Path],
+    keep_range: tuple[float, float] = (0.0, np.inf),
+    stride: int = 1,
+    offset: np.ndarray = _NO_OFFSET,
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Real KITTI .bin scans registered with KISS-ICP (MapMOS's odometry settings), in world metres.
 
     Registration sees every point; every `stride`-th point within `keep_range` metres is returned.
@@ -160,16 +183,19 @@ def kiss_icp_scans(paths: list[Path], keep_range: tuple[float, float] = (0.0, np
     return scans
 
 
-def sequence_scans(root: Path, n_scans: int, stride: int = 1,
-                   offset: np.ndarray = np.zeros(3)) -> list[tuple[np.ndarray, np.ndarray]]:
+def sequence_scans(
+    root: Path, n_scans: int, stride: int = 1, offset: np.ndarray = _NO_OFFSET
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """The first n_scans of a SemanticKITTI sequence (e.g. `mosmap simulate` output), every `stride`-th
     point, in world metres."""
     from mapping.io.semantic_kitti import SemanticKittiSequence
 
     sequence = SemanticKittiSequence(root)
     poses = sequence.poses
-    return [_to_world(sequence.scan(i)[::stride, :3].astype(np.float64), poses[i], offset)
-            for i in range(min(n_scans, len(sequence)))]
+    return [
+        _to_world(sequence.scan(i)[::stride, :3].astype(np.float64), poses[i], offset)
+        for i in range(min(n_scans, len(sequence)))
+    ]
 
 
 def simulated_scans(workdir: Path, n_scans: int, stride: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -178,16 +204,35 @@ def simulated_scans(workdir: Path, n_scans: int, stride: int, seed: int) -> list
     The simulated street has axis-aligned planes at round coordinates; the shift keeps them off grid planes.
     """
     root = workdir / "sim"
-    subprocess.run([sys.executable, "-m", "mapping.cli", "simulate", str(root), "--sensor", "hdl64",
-                    "--scans", str(n_scans), "--seed", str(seed)], check=True, cwd=ROOT,
-                   env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mapping.cli",
+            "simulate",
+            str(root),
+            "--sensor",
+            "hdl64",
+            "--scans",
+            str(n_scans),
+            "--seed",
+            str(seed),
+        ],
+        check=True,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     return sequence_scans(root, n_scans, stride, SCENE_OFFSET)
 
 
 def cases(workdir: Path) -> dict[str, Path]:
     """Write every fixture case's inputs under workdir; returns case name -> inputs path."""
-    kitti = kiss_icp_scans([KITTI_00 / "velodyne" / f"{i:06d}.bin" for i in range(3)], keep_range=(3.0, 40.0),
-                           stride=12, offset=SCENE_OFFSET)
+    kitti = kiss_icp_scans(
+        [KITTI_00 / "velodyne" / f"{i:06d}.bin" for i in range(3)],
+        keep_range=(3.0, 40.0),
+        stride=12,
+        offset=SCENE_OFFSET,
+    )
     kitti_source = "KITTI odometry 00 scans 0-2, KISS-ICP poses"
     sim = simulated_scans(workdir, n_scans=4, stride=16, seed=7)
     sim_source = "mosmap simulate --sensor hdl64 --scans 4 --seed 7, every 16th point"
@@ -206,9 +251,10 @@ def cases(workdir: Path) -> dict[str, Path]:
 def write_fixtures(out: Path) -> None:
     """Build the cases, run vdbfusion on each, store inputs + its voxels + meshes, print our parity."""
     sys.path.insert(0, str(ROOT))
-    from mapping.tsdf_parity import compare_voxels, integrate_case
-    from mapping.mesh_metrics import chamfer_distance
     import trimesh
+
+    from mapping.mesh_metrics import chamfer_distance
+    from mapping.tsdf_parity import compare_voxels, integrate_case
 
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -216,8 +262,9 @@ def write_fixtures(out: Path) -> None:
             ref = vdbfusion_reference(inputs, Path(tmp) / name)
             case = dict(np.load(inputs))
             meshes = {f"mesh{i}_{k}": m[k] for i, m in enumerate(ref["meshes"]) for k in ("vertices", "faces")}
-            np.savez_compressed(out / f"{name}.npz", **case, ijk=ref["ijk"], tsdf=ref["tsdf"], weight=ref["weight"],
-                                **meshes)
+            np.savez_compressed(
+                out / f"{name}.npz", **case, ijk=ref["ijk"], tsdf=ref["tsdf"], weight=ref["weight"], **meshes
+            )
             ours = integrate_case(case)
             stats = compare_voxels(ours.voxels(), (ref["ijk"], ref["tsdf"], ref["weight"]))
             for i, m in enumerate(case["min_weights"]):

@@ -48,7 +48,10 @@ def _records(path: str | os.PathLike, dtype: type, width: int, what: str, layout
     path = existing_file(path, what)
     size, record = path.stat().st_size, np.dtype(dtype).itemsize * width
     if size % record:
-        raise DataError(f"{path}: size {size} bytes is not a multiple of {record} ({layout}); file is truncated or not a {what} file")
+        raise DataError(
+            f"{path}: size {size} bytes is not a multiple of {record} ({layout}); "
+            f"file is truncated or not a {what} file"
+        )
     values = np.fromfile(path, dtype=dtype)
     return values.reshape(-1, width) if width > 1 else values
 
@@ -92,7 +95,9 @@ def write_scan(path: str | os.PathLike, points: np.ndarray) -> None:
         np.ascontiguousarray(points, dtype=np.float32).tofile(tmp)
 
 
-def read_labels(path: str | os.PathLike, num_points: int | None = None, scan_path: str | os.PathLike | None = None) -> np.ndarray:
+def read_labels(
+    path: str | os.PathLike, num_points: int | None = None, scan_path: str | os.PathLike | None = None
+) -> np.ndarray:
     """Read a .label file as uint32 (N,); with `num_points`, a count that differs is a DataError."""
     labels = _records(path, np.uint32, 1, "label", "one uint32 a point")
     if num_points is not None and len(labels) != num_points:
@@ -277,7 +282,9 @@ class SemanticKittiSequence:
         return camera_to_lidar_poses(poses, calib["Tr"])
 
 
-def write_sequence_scan(folder: str | os.PathLike, index: int, points: np.ndarray, labels: np.ndarray | None = None) -> None:
+def write_sequence_scan(
+    folder: str | os.PathLike, index: int, points: np.ndarray, labels: np.ndarray | None = None
+) -> None:
     """Write scan `index` (and its labels) into a sequence folder as velodyne/NNNNNN.bin and labels/NNNNNN.label."""
     folder = Path(folder)
     if labels is not None and len(labels) != len(points):

@@ -71,7 +71,16 @@ def read_agents(path: str | os.PathLike) -> list[Agent]:
     try:
         document = json.loads(path.read_text())
         return [
-            Agent(a["id"], a["kind"], a["shape"], a["behaviour"], Trajectory.from_json(a["trajectory"]), a["box"]["length"], a["box"]["width"], a["box"]["height"])
+            Agent(
+                a["id"],
+                a["kind"],
+                a["shape"],
+                a["behaviour"],
+                Trajectory.from_json(a["trajectory"]),
+                a["box"]["length"],
+                a["box"]["width"],
+                a["box"]["height"],
+            )
             for a in document["agents"]
         ]
     except (ValueError, KeyError, TypeError) as error:
@@ -80,7 +89,8 @@ def read_agents(path: str | os.PathLike) -> list[Agent]:
 
 @dataclass
 class ParkingSpot:
-    """A parking place: centre (2,), the street's unit direction (2,) with the spot on the right, and the street axis."""
+    """A parking place: centre (2,), the street's unit direction (2,) with the spot on the right, and the
+    street axis."""
 
     centre: np.ndarray
     direction: np.ndarray
@@ -103,7 +113,9 @@ class EgoMotion:
         return np.where(t < self.times[0], before, np.interp(t, self.times, self.s))
 
 
-def body_trajectory(path: Path, s: np.ndarray, speed: np.ndarray, terrain: Terrain, upright: bool, times: np.ndarray) -> Trajectory:
+def body_trajectory(
+    path: Path, s: np.ndarray, speed: np.ndarray, terrain: Terrain, upright: bool, times: np.ndarray
+) -> Trajectory:
     """Pose samples of a body moving along `path` with arc length `s` (K,) at uniform `times` (K,)."""
     x, y, heading = path.at(s)
     if upright:
@@ -111,7 +123,9 @@ def body_trajectory(path: Path, s: np.ndarray, speed: np.ndarray, terrain: Terra
     else:
         pitch, roll = terrain.slope_angles(x, y, heading)
     z = terrain.surface(x, y)
-    return Trajectory(float(times[0]), SAMPLE_DT, np.stack([x, y, z], axis=1), heading, pitch, roll, speed, s - s[0]).rounded()
+    return Trajectory(
+        float(times[0]), SAMPLE_DT, np.stack([x, y, z], axis=1), heading, pitch, roll, speed, s - s[0]
+    ).rounded()
 
 
 def _dimensions(shape: str, height: float = 1.75) -> tuple[float, float, float]:
@@ -126,7 +140,9 @@ def _dimensions(shape: str, height: float = 1.75) -> tuple[float, float, float]:
 class AgentFactory:
     """Builds agents for one drive; every candidate is checked against the ego and the agents accepted so far."""
 
-    def __init__(self, rng: np.random.Generator, grid: StreetGrid, terrain: Terrain, ego: EgoMotion, duration: float) -> None:
+    def __init__(
+        self, rng: np.random.Generator, grid: StreetGrid, terrain: Terrain, ego: EgoMotion, duration: float
+    ) -> None:
         self.rng = rng
         self.grid = grid
         self.terrain = terrain
@@ -151,18 +167,34 @@ class AgentFactory:
         sample = trajectory.sample(self._check_times)
         xy, heading = sample["position"][:, :2], sample["yaw"]
         offsets, radius = self._circles_of(length, width)
-        mine = xy[:, None, :] + offsets[None, :, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)[:, None, :]
+        mine = (
+            xy[:, None, :] + offsets[None, :, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)[:, None, :]
+        )
         for other_xy, other_heading, other_offsets, other_radius in self._footprints:
             near = np.linalg.norm(xy - other_xy, axis=1) < (length + np.ptp(other_offsets) + 2 * other_radius) / 2 + 1.0
             if not near.any():
                 continue
-            theirs = other_xy[near][:, None, :] + other_offsets[None, :, None] * np.stack([np.cos(other_heading[near]), np.sin(other_heading[near])], axis=1)[:, None, :]
+            theirs = (
+                other_xy[near][:, None, :]
+                + other_offsets[None, :, None]
+                * np.stack([np.cos(other_heading[near]), np.sin(other_heading[near])], axis=1)[:, None, :]
+            )
             gaps = np.linalg.norm(mine[near][:, :, None, :] - theirs[:, None, :, :], axis=-1)
             if (gaps < radius + other_radius).any():
                 return True
         return False
 
-    def add(self, kind: str, shape: str, behaviour: str, path: Path, plan: SpeedPlan, s_start: float = 0.0, height: float = 1.75, s_override: tuple[np.ndarray, np.ndarray] | None = None) -> Agent | None:
+    def add(
+        self,
+        kind: str,
+        shape: str,
+        behaviour: str,
+        path: Path,
+        plan: SpeedPlan,
+        s_start: float = 0.0,
+        height: float = 1.75,
+        s_override: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> Agent | None:
         """Plan, check and keep one agent; returns None when it collides or never moves during the drive."""
         s, speed = s_override if s_override is not None else plan_motion(path, plan, self.times, s_start)
         trajectory = body_trajectory(path, s, speed, self.terrain, kind in ("pedestrian", "cyclist"), self.times)
@@ -198,12 +230,22 @@ class AgentFactory:
             gap = float(self.rng.uniform(9.0, 16.0))
             kind, shape = self.vehicle_kind() if sign < 0 else ("car", CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))])
             s = self.ego.s_at(self.times + sign * lag) + sign * gap
-            self.add(kind, shape, "lead" if sign > 0 else "follow", self.ego.path, SpeedPlan(0.0), s_override=(s, np.gradient(s, self.times)))
+            self.add(
+                kind,
+                shape,
+                "lead" if sign > 0 else "follow",
+                self.ego.path,
+                SpeedPlan(0.0),
+                s_override=(s, np.gradient(s, self.times)),
+            )
 
     def add_oncoming(self, count: int) -> None:
         """Vehicles and cyclists in the opposite lane of the ego's streets, meeting the ego during the drive."""
         waypoints = self.ego.waypoints[::-1]
-        lanes = {"vehicle": Path.from_polyline(lane_corners(waypoints, LANE_WIDTH / 2)), "cyclist": Path.from_polyline(lane_corners(waypoints, LANE_WIDTH - 0.45))}
+        lanes = {
+            "vehicle": Path.from_polyline(lane_corners(waypoints, LANE_WIDTH / 2)),
+            "cyclist": Path.from_polyline(lane_corners(waypoints, LANE_WIDTH - 0.45)),
+        }
         for _ in range(count):
             cyclist = self.rng.random() < 0.2
             path = lanes["cyclist" if cyclist else "vehicle"]
@@ -211,14 +253,19 @@ class AgentFactory:
             cruise = self.rng.uniform(4.0, 7.0) if cyclist else self.rng.uniform(7.0, 13.0)
             s_meet = path.length - self.ego.s_at(meet) + self.rng.uniform(-20, 40)
             s_start = float(np.clip(s_meet - cruise * meet, 0, path.length - 50))
-            stops = (Stop(s_start + self.rng.uniform(10, 60), self.rng.uniform(1, 4)),) if self.rng.random() < 0.3 else ()
+            stops = (
+                (Stop(s_start + self.rng.uniform(10, 60), self.rng.uniform(1, 4)),) if self.rng.random() < 0.3 else ()
+            )
             plan = SpeedPlan(cruise, start_speed=cruise, stops=stops)
             kind, shape = ("cyclist", "cyclist") if cyclist else self.vehicle_kind()
             self.add(kind, shape, "oncoming", path, plan, s_start)
 
     def junctions_on_route(self) -> list[tuple[np.ndarray, float, int]]:
         """(junction centre, ego arc length there, axis of the ego's street there) for junctions the ego passes."""
-        return [(centre, s, 0 if abs(np.cos(heading)) > 0.7 else 1) for centre, s, heading in junctions_along(self.ego.path, self.grid)]
+        return [
+            (centre, s, 0 if abs(np.cos(heading)) > 0.7 else 1)
+            for centre, s, heading in junctions_along(self.ego.path, self.grid)
+        ]
 
     def add_cross_traffic(self, per_junction: int) -> None:
         """Vehicles on the cross streets of the ego's junctions, passing near the time the ego gets there."""
@@ -232,10 +279,33 @@ class AgentFactory:
                 cruise = self.rng.uniform(6.0, 12.0)
                 arrive = t_junction + self.rng.uniform(-6, 6)
                 start = centre - direction * max(15.0, cruise * max(arrive, 0.5))
-                path = Path.from_polyline(lane_corners(grid_route(self.grid, self.rng, start, direction, 400.0, 0.3, first_turn_after=np.linalg.norm(centre - start) + 1), LANE_WIDTH / 2))
-                stops = (Stop(np.linalg.norm(centre - start) - 12.0, self.rng.uniform(1, 5)),) if self.rng.random() < 0.4 else ()
+                path = Path.from_polyline(
+                    lane_corners(
+                        grid_route(
+                            self.grid,
+                            self.rng,
+                            start,
+                            direction,
+                            400.0,
+                            0.3,
+                            first_turn_after=np.linalg.norm(centre - start) + 1,
+                        ),
+                        LANE_WIDTH / 2,
+                    )
+                )
+                stops = (
+                    (Stop(np.linalg.norm(centre - start) - 12.0, self.rng.uniform(1, 5)),)
+                    if self.rng.random() < 0.4
+                    else ()
+                )
                 kind, shape = self.vehicle_kind()
-                self.add(kind, shape, "cross", path, SpeedPlan(cruise, start_speed=cruise, stops=tuple(s for s in stops if s.s > 5)))
+                self.add(
+                    kind,
+                    shape,
+                    "cross",
+                    path,
+                    SpeedPlan(cruise, start_speed=cruise, stops=tuple(s for s in stops if s.s > 5)),
+                )
 
     def add_parking_manoeuvres(self, spots: list[ParkingSpot], count: int) -> None:
         """Cars that drive up and park in a free spot during the drive, and parked cars that pull out and leave."""
@@ -248,7 +318,9 @@ class AgentFactory:
             leaving = used % 2 == 1
             t_event = self.rng.uniform(0.1, 0.8) * self.duration
             ahead = float(np.dot(spot.centre - self._ego_pose(np.array([t_event]))[0][0], spot.direction))
-            kind, shape = ("car", CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))]) if self.rng.random() < 0.85 else ("van", "van")
+            kind, shape = (
+                ("car", CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))]) if self.rng.random() < 0.85 else ("van", "van")
+            )
             shift = PARKING_OFFSET - LANE_WIDTH / 2
             if leaving:
                 path = _lane_change_path(spot.centre, spot.direction, 0.0, 160.0, 0.0, shift, 2.0, 14.0)
@@ -289,22 +361,45 @@ class AgentFactory:
                 start[axis] += self.rng.choice([-1.0, 1.0]) * (cross_street.half_road + 0.5 * cross_street.sidewalk)
                 before = self.rng.uniform(3, 15) + ego_street.half_road
                 start[1 - axis] -= direction[1 - axis] * before
-                curb_wait = Stop(before - ego_street.half_road - 0.4, self.rng.uniform(0.5, 5)) if self.rng.random() < 0.6 else None
-                self._walker(start, direction, before + ego_street.half_road + self.rng.uniform(5, 30), "crosses_street", curb_wait)
+                curb_wait = (
+                    Stop(before - ego_street.half_road - 0.4, self.rng.uniform(0.5, 5))
+                    if self.rng.random() < 0.6
+                    else None
+                )
+                self._walker(
+                    start,
+                    direction,
+                    before + ego_street.half_road + self.rng.uniform(5, 30),
+                    "crosses_street",
+                    curb_wait,
+                )
 
-    def _walker(self, start: np.ndarray, direction: np.ndarray, distance: float, behaviour: str, stop: Stop | None = None) -> None:
+    def _walker(
+        self, start: np.ndarray, direction: np.ndarray, distance: float, behaviour: str, stop: Stop | None = None
+    ) -> None:
         path = Path.from_polyline(np.array([start, start + direction * distance]))
         stops = [stop] if stop is not None and stop.s > 0.5 else []
         if self.rng.random() < 0.25:
             stops.append(Stop(self.rng.uniform(2, distance - 2), self.rng.uniform(1, 4)))
         delay = self.rng.uniform(0.2, 0.6) * self.duration if self.rng.random() < 0.3 else 0.0
         speed = self.rng.uniform(1.0, 1.6)
-        plan = SpeedPlan(speed, accel=1.0, decel=1.5, start_speed=0.0 if delay else speed, start_delay=delay, stops=tuple(stops))
+        plan = SpeedPlan(
+            speed, accel=1.0, decel=1.5, start_speed=0.0 if delay else speed, start_delay=delay, stops=tuple(stops)
+        )
         height = PEDESTRIAN_HEIGHTS[self.rng.integers(len(PEDESTRIAN_HEIGHTS))]
         self.add("pedestrian", f"pedestrian_{PEDESTRIAN_HEIGHTS.index(height)}", behaviour, path, plan, height=height)
 
 
-def _lane_change_path(centre: np.ndarray, direction: np.ndarray, s_from: float, s_to: float, shift_start: float, shift_end: float, ramp_from: float, ramp_to: float) -> Path:
+def _lane_change_path(
+    centre: np.ndarray,
+    direction: np.ndarray,
+    s_from: float,
+    s_to: float,
+    shift_start: float,
+    shift_end: float,
+    ramp_from: float,
+    ramp_to: float,
+) -> Path:
     """A straight path along `direction` from `s_from` to `s_to` metres past a parking spot at `centre`.
 
     Its offset to the left of the spot (towards the lane) blends from `shift_start` to `shift_end`

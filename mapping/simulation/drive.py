@@ -75,7 +75,9 @@ def ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, peri
     then speed changes, slow-downs in turns and stops before some junctions."""
     start_speed = float(rng.uniform(6.0, 10.0))
     length = EGO_BACKWARD + 14.0 * (duration + 12.0) + 100.0
-    waypoints = grid_route(grid, rng, np.array([-EGO_BACKWARD, EGO_STREET_OFFSET]), np.array([1.0, 0.0]), length, 0.45, EGO_BACKWARD + 45.0)
+    waypoints = grid_route(
+        grid, rng, np.array([-EGO_BACKWARD, EGO_STREET_OFFSET]), np.array([1.0, 0.0]), length, 0.45, EGO_BACKWARD + 45.0
+    )
     path = RoutePath.from_polyline(lane_corners(waypoints, LANE_WIDTH / 2))
     free_from = EGO_BACKWARD + 45.0
     cruise = np.full(len(path.s), start_speed)
@@ -84,14 +86,21 @@ def ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, peri
         span = rng.uniform(40, 120)
         cruise[(path.s >= position) & (path.s < position + span)] = rng.uniform(6.0, 13.9)
         position += span
-    candidates = [s_junction - 14.0 for _, s_junction, _ in junctions_along(path, grid) if s_junction - 14.0 > free_from]
+    candidates = [
+        s_junction - 14.0 for _, s_junction, _ in junctions_along(path, grid) if s_junction - 14.0 > free_from
+    ]
     chosen = [s_stop for s_stop in candidates if rng.random() < 0.4]
     reachable = [s_stop for s_stop in candidates if s_stop < free_from + 6.0 * duration]
     if reachable and not any(s_stop < free_from + 6.0 * duration for s_stop in chosen):
         chosen.append(reachable[0])
     stops = [Stop(s_stop, float(rng.uniform(1.0, 4.0))) for s_stop in sorted(chosen)]
     times = np.arange(0.0, duration + 10.0, EGO_DT)
-    s, _ = plan_motion(path, SpeedPlan(cruise, accel=1.5, decel=2.5, start_speed=start_speed, stops=tuple(stops)), times, EGO_BACKWARD - start_speed * period)
+    s, _ = plan_motion(
+        path,
+        SpeedPlan(cruise, accel=1.5, decel=2.5, start_speed=start_speed, stops=tuple(stops)),
+        times,
+        EGO_BACKWARD - start_speed * period,
+    )
     return EgoMotion(path, times, s, start_speed, waypoints)
 
 
@@ -120,7 +129,9 @@ def build_world(sensor: Sensor, scans: int, seed: int) -> World:
     factory.add_cross_traffic(2)
     factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
     factory.add_pedestrians(4 + int(duration / 1.5), 2)
-    return World(sensor, scans, grid, terrain, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents)
+    return World(
+        sensor, scans, grid, terrain, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents
+    )
 
 
 def _agents_document(world: World, seed: int) -> dict:
@@ -131,7 +142,10 @@ def _agents_document(world: World, seed: int) -> dict:
         "sensor": sensor,
         "scans": world.scans,
         "scan_period": world.sensor.period,
-        "frame": "world = LiDAR frame of pose 0; agent pose = Rz(yaw) Ry(pitch) Rx(roll) about the ground point under the box centre",
+        "frame": (
+            "world = LiDAR frame of pose 0; "
+            "agent pose = Rz(yaw) Ry(pitch) Rx(roll) about the ground point under the box centre"
+        ),
         "sample_dt": SAMPLE_DT,
         "moving_speed": MOVING_SPEED,
         "agents": [agent.to_json() for agent in world.agents],
@@ -156,11 +170,16 @@ def _check_target(folder: Path, overwrite: bool) -> None:
     (real data, say) is refused unless `overwrite`."""
     old = _scan_files(folder)
     if old and not (overwrite or _is_simulated(folder)):
-        raise FileExistsError(f"{folder} already holds a sequence that simulate did not write ({len(old)} scan files); choose another folder or overwrite it")
+        raise FileExistsError(
+            f"{folder} already holds a sequence that simulate did not write ({len(old)} scan files); "
+            "choose another folder or overwrite it"
+        )
 
 
 def _scan_files(folder: Path) -> list[Path]:
-    return [p for sub, suffix in SCAN_FOLDERS.items() if (folder / sub).is_dir() for p in (folder / sub).glob(f"*{suffix}")]
+    return [
+        p for sub, suffix in SCAN_FOLDERS.items() if (folder / sub).is_dir() for p in (folder / sub).glob(f"*{suffix}")
+    ]
 
 
 def _move_into(staging: Path, folder: Path) -> None:
@@ -175,7 +194,14 @@ def _move_into(staging: Path, folder: Path) -> None:
             os.replace(path, target)
 
 
-def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, seed: int = 0, progress: Callable[[int, int], None] | None = None, overwrite: bool = False) -> Path:
+def simulate(
+    out: str | os.PathLike,
+    sensor: str = "hdl64",
+    scans: int = 100,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+    overwrite: bool = False,
+) -> Path:
     """Simulate a labelled drive into the SemanticKITTI root `out`; returns the sequence folder."""
     if sensor not in SENSORS:
         raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
@@ -195,7 +221,9 @@ def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, se
     return folder
 
 
-def _write_drive(folder: Path, model: Sensor, scans: int, seed: int, progress: Callable[[int, int], None] | None) -> None:
+def _write_drive(
+    folder: Path, model: Sensor, scans: int, seed: int, progress: Callable[[int, int], None] | None
+) -> None:
     """Simulate and write every file of the sequence folder."""
     world = build_world(model, scans, seed)
     caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid)

@@ -33,11 +33,28 @@ MATERIALS = {
 MATERIAL_ID = {name: index for index, name in enumerate(MATERIALS)}
 REFLECTIVITY = np.array(list(MATERIALS.values()), dtype=np.float32)
 
-_BOX_CORNERS = np.array(
-    [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]], dtype=np.float64
-) * 0.5
+_BOX_CORNERS = (
+    np.array(
+        [[-1, -1, -1], [1, -1, -1], [1, 1, -1], [-1, 1, -1], [-1, -1, 1], [1, -1, 1], [1, 1, 1], [-1, 1, 1]],
+        dtype=np.float64,
+    )
+    * 0.5
+)
 _BOX_FACES = np.array(
-    [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]]
+    [
+        [0, 2, 1],
+        [0, 3, 2],
+        [4, 5, 6],
+        [4, 6, 7],
+        [0, 1, 5],
+        [0, 5, 4],
+        [1, 2, 6],
+        [1, 6, 5],
+        [2, 3, 7],
+        [2, 7, 6],
+        [3, 0, 4],
+        [3, 4, 7],
+    ]
 )
 
 
@@ -68,7 +85,9 @@ class Mesh:
         return self.vertices.min(axis=0), self.vertices.max(axis=0)
 
 
-def boxes(centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray | float = 0.0, material: str | np.ndarray = "concrete") -> Mesh:
+def boxes(
+    centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray | float = 0.0, material: str | np.ndarray = "concrete"
+) -> Mesh:
     """K boxes: (K,3) centres, (K,3) full sizes (length along the yawed x, width, height), (K,) yaw radians."""
     centers = np.atleast_2d(np.asarray(centers, dtype=np.float64))
     sizes = np.broadcast_to(np.atleast_2d(np.asarray(sizes, dtype=np.float64)), centers.shape)
@@ -91,7 +110,12 @@ def cylinder(radius: float, height: float, segments: int = 10, material: str = "
     i = np.arange(segments)
     j = (i + 1) % segments
     sides = np.concatenate([np.stack([i, j, j + segments], 1), np.stack([i, j + segments, i + segments], 1)])
-    caps = np.concatenate([np.stack([np.full(segments, 2 * segments), j, i], 1), np.stack([np.full(segments, 2 * segments + 1), i + segments, j + segments], 1)])
+    caps = np.concatenate(
+        [
+            np.stack([np.full(segments, 2 * segments), j, i], 1),
+            np.stack([np.full(segments, 2 * segments + 1), i + segments, j + segments], 1),
+        ]
+    )
     triangles = np.concatenate([sides, caps])
     if axis == "y":
         vertices = vertices[:, [0, 2, 1]] - [0, height / 2, 0]
@@ -106,7 +130,14 @@ def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(sphere.vertices), np.asarray(sphere.faces, dtype=np.int64)
 
 
-def blob(center: np.ndarray, radii: np.ndarray, rng: np.random.Generator, roughness: float = 0.15, subdivisions: int = 2, material: str = "foliage") -> Mesh:
+def blob(
+    center: np.ndarray,
+    radii: np.ndarray,
+    rng: np.random.Generator,
+    roughness: float = 0.15,
+    subdivisions: int = 2,
+    material: str = "foliage",
+) -> Mesh:
     """An ellipsoid (radii (3,) metres) whose surface is pushed in and out at random: tree crowns, bushes."""
     vertices, triangles = _icosphere(subdivisions)
     bumps = 1.0 + roughness * rng.uniform(-1, 1, len(vertices))
@@ -116,7 +147,11 @@ def blob(center: np.ndarray, radii: np.ndarray, rng: np.random.Generator, roughn
 
 def sphere(center: np.ndarray, radius: float, material: str = "skin", subdivisions: int = 1) -> Mesh:
     vertices, triangles = _icosphere(subdivisions)
-    return Mesh(vertices * radius + np.asarray(center), triangles, np.full(len(triangles), MATERIAL_ID[material], dtype=np.int32))
+    return Mesh(
+        vertices * radius + np.asarray(center),
+        triangles,
+        np.full(len(triangles), MATERIAL_ID[material], dtype=np.int32),
+    )
 
 
 def prism(bottom: np.ndarray, top: np.ndarray, material: str) -> Mesh:

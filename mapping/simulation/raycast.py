@@ -18,7 +18,15 @@ from mapping.simulation.agents import MOVING_SPEED, PEDESTRIAN_HEIGHTS, Agent
 from mapping.simulation.geometry import rotation_matrices
 from mapping.simulation.meshes import MATERIAL_ID, REFLECTIVITY, Mesh
 from mapping.simulation.sensors import Sensor
-from mapping.simulation.shapes import GAIT_POSES, MAX_SWING, STRIDE, VEHICLES, cyclist_mesh, pedestrian_mesh, vehicle_mesh
+from mapping.simulation.shapes import (
+    GAIT_POSES,
+    MAX_SWING,
+    STRIDE,
+    VEHICLES,
+    cyclist_mesh,
+    pedestrian_mesh,
+    vehicle_mesh,
+)
 from mapping.simulation.streets import StreetGrid
 from mapping.simulation.trajectory import Trajectory
 
@@ -30,7 +38,9 @@ def _scene(mesh: Mesh):
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
+    )
     return scene
 
 
@@ -57,7 +67,9 @@ class AgentAtlas:
         side = int(np.ceil(len(meshes) ** (1 / 3)))
         lattice = np.stack(np.unravel_index(np.arange(len(meshes)), (side, side, side)), axis=1)
         self.offsets = (lattice - (side - 1) / 2) * ATLAS_SPACING
-        parts = [mesh.transformed(np.eye(3), offset) for mesh, offset in zip(meshes.values(), self.offsets, strict=True)]
+        parts = [
+            mesh.transformed(np.eye(3), offset) for mesh, offset in zip(meshes.values(), self.offsets, strict=True)
+        ]
         self.mesh = Mesh.concatenate(parts)
         self.radius = {name: float(np.linalg.norm(np.abs(m.vertices).max(axis=0))) for name, m in meshes.items()}
         self.scene = _scene(self.mesh)
@@ -73,7 +85,8 @@ class AgentAtlas:
 
 @dataclass
 class Sweep:
-    """One scan: points (N,3) sensor frame at each point's own time, intensity (N,), labels (N,) uint32, times (N,) seconds in the sweep."""
+    """One scan: points (N,3) sensor frame at each point's own time, intensity (N,), labels (N,) uint32,
+    times (N,) seconds in the sweep."""
 
     points: np.ndarray
     intensity: np.ndarray
@@ -84,7 +97,9 @@ class Sweep:
 class SweepCaster:
     """Casts sweeps of one sensor in one static scene with a set of agents."""
 
-    def __init__(self, sensor: Sensor, static_mesh: Mesh, agents: list[Agent], atlas: AgentAtlas, grid: StreetGrid | None = None) -> None:
+    def __init__(
+        self, sensor: Sensor, static_mesh: Mesh, agents: list[Agent], atlas: AgentAtlas, grid: StreetGrid | None = None
+    ) -> None:
         self.sensor = sensor
         self.grid = grid
         self.asphalt = np.asarray(static_mesh.materials == MATERIAL_ID["asphalt"])
@@ -95,7 +110,8 @@ class SweepCaster:
         self.agents = agents
 
     def cast(self, ego: Trajectory, sweep_start: float, scan_index: int, rng: np.random.Generator) -> Sweep:
-        """Sweep `scan_index`, starting at `sweep_start` seconds, from the ego trajectory; `rng` draws noise and dropout."""
+        """Sweep `scan_index`, starting at `sweep_start` seconds, from the ego trajectory; `rng` draws noise
+        and dropout."""
         sensor = self.sensor
         group_times, local_dirs = sensor.firing(scan_index, rng)
         beams = local_dirs.shape[1]
@@ -123,15 +139,34 @@ class SweepCaster:
         local = local_dirs.reshape(-1, 3)
         cos_incidence = np.abs(np.einsum("ij,ij->i", normal, flat_dirs))
         hit = np.isfinite(t_hit) & (t_hit >= sensor.min_range) & (t_hit <= sensor.max_range)
-        signal = reflectivity * np.maximum(cos_incidence, 0.05) * (0.5 * sensor.max_range / np.maximum(t_hit, 1e-3)) ** 2
+        signal = (
+            reflectivity * np.maximum(cos_incidence, 0.05) * (0.5 * sensor.max_range / np.maximum(t_hit, 1e-3)) ** 2
+        )
         keep_probability = (1 - sensor.dropout) * np.clip(signal / 0.05, 0, 1)
         keep = hit & (rng.random(len(t_hit)) < keep_probability)
         ranges = t_hit[keep] + rng.normal(0, sensor.range_noise, int(keep.sum()))
-        intensity = np.clip(reflectivity[keep] * (0.3 + 0.7 * cos_incidence[keep]) + rng.normal(0, 0.02, len(ranges)), 0, 1)
+        intensity = np.clip(
+            reflectivity[keep] * (0.3 + 0.7 * cos_incidence[keep]) + rng.normal(0, 0.02, len(ranges)), 0, 1
+        )
         times = np.repeat(group_times, beams)[keep]
-        return Sweep((local[keep] * ranges[:, None]).astype(np.float32), intensity.astype(np.float32), labels[keep], times.astype(np.float32))
+        return Sweep(
+            (local[keep] * ranges[:, None]).astype(np.float32),
+            intensity.astype(np.float32),
+            labels[keep],
+            times.astype(np.float32),
+        )
 
-    def _cast_agents(self, times: np.ndarray, origins: np.ndarray, world_dirs: np.ndarray, fan: tuple[np.ndarray, np.ndarray], t_hit: np.ndarray, normal: np.ndarray, reflectivity: np.ndarray, labels: np.ndarray) -> None:
+    def _cast_agents(
+        self,
+        times: np.ndarray,
+        origins: np.ndarray,
+        world_dirs: np.ndarray,
+        fan: tuple[np.ndarray, np.ndarray],
+        t_hit: np.ndarray,
+        normal: np.ndarray,
+        reflectivity: np.ndarray,
+        labels: np.ndarray,
+    ) -> None:
         """Cast the rays that may meet an agent in the atlas and keep hits nearer than the static ones (in place).
 
         `fan` is each ray group's central world direction (G,3) and angular half-width (G,) radians: groups
@@ -142,7 +177,9 @@ class SweepCaster:
         ray_ids, atlas_origins, atlas_dirs, bodies, agent_ids, moving = [], [], [], [], [], []
         for agent in self.agents:
             state = agent.trajectory.sample(times)
-            radius = self.atlas.radius[agent.shape if not agent.shape.startswith("pedestrian") else f"{agent.shape}/0"] + 0.3
+            radius = (
+                self.atlas.radius[agent.shape if not agent.shape.startswith("pedestrian") else f"{agent.shape}/0"] + 0.3
+            )
             centre = state["position"] + [0, 0, agent.height / 2]
             offset = centre - origins
             distance = np.linalg.norm(offset, axis=1)
@@ -154,14 +191,19 @@ class SweepCaster:
             near_groups = np.nonzero(cos_to_fan >= np.cos(np.minimum(cone + fan_spread, np.pi)))[0]
             if not len(near_groups):
                 continue
-            inside = np.einsum("gbi,gi->gb", world_dirs[near_groups], towards[near_groups]) >= np.cos(cone[near_groups])[:, None]
+            inside = (
+                np.einsum("gbi,gi->gb", world_dirs[near_groups], towards[near_groups])
+                >= np.cos(cone[near_groups])[:, None]
+            )
             hit_group, beam = np.nonzero(inside)
             if not len(hit_group):
                 continue
             group = near_groups[hit_group]
             body = rotation_matrices(state["yaw"][group], state["pitch"][group], state["roll"][group])
             entry = self.atlas.entries_for(agent, state["speed"][group], state["distance"][group])
-            local_origin = np.einsum("kji,kj->ki", body, origins[group] - state["position"][group]) + self.atlas.offsets[entry]
+            local_origin = (
+                np.einsum("kji,kj->ki", body, origins[group] - state["position"][group]) + self.atlas.offsets[entry]
+            )
             local_dir = np.einsum("kji,kj->ki", body, world_dirs[group, beam])
             ray_ids.append(group * beams + beam)
             atlas_origins.append(local_origin)
@@ -172,7 +214,9 @@ class SweepCaster:
         if not ray_ids:
             return
         ray_ids, agent_ids, moving = np.concatenate(ray_ids), np.concatenate(agent_ids), np.concatenate(moving)
-        agent_t, primitive, agent_normal = _cast(self.atlas.scene, np.concatenate(atlas_origins), np.concatenate(atlas_dirs))
+        agent_t, primitive, agent_normal = _cast(
+            self.atlas.scene, np.concatenate(atlas_origins), np.concatenate(atlas_dirs)
+        )
         nearer = (agent_t <= self.sensor.max_range) & ~(agent_t >= t_hit[ray_ids])
         order = np.lexsort((agent_t[nearer], ray_ids[nearer]))
         candidates = np.nonzero(nearer)[0][order]

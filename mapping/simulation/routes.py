@@ -31,8 +31,11 @@ class Path:
         return Path(s, points, np.concatenate([heading, heading[-1:]]))
 
     @staticmethod
-    def from_polyline(corners: np.ndarray, radius: float = LEFT_TURN_RADIUS, right_radius: float = RIGHT_TURN_RADIUS) -> "Path":
-        """Straight legs between `corners` (K,2), each corner replaced by a circular arc (metres; right turns tighter)."""
+    def from_polyline(
+        corners: np.ndarray, radius: float = LEFT_TURN_RADIUS, right_radius: float = RIGHT_TURN_RADIUS
+    ) -> "Path":
+        """Straight legs between `corners` (K,2), each corner replaced by a circular arc (metres; right
+        turns tighter)."""
         corners = np.asarray(corners, dtype=np.float64)
         points = [corners[0]]
         for a, b, c in zip(corners[:-2], corners[1:-1], corners[2:], strict=True):
@@ -42,7 +45,10 @@ class Path:
             if abs(turn) < 1e-6:
                 points.append(b)
                 continue
-            r = min(radius if turn > 0 else right_radius, 0.45 * min(np.linalg.norm(b - a), np.linalg.norm(c - b)) / np.tan(abs(turn) / 2))
+            r = min(
+                radius if turn > 0 else right_radius,
+                0.45 * min(np.linalg.norm(b - a), np.linalg.norm(c - b)) / np.tan(abs(turn) / 2),
+            )
             tangent = r * np.tan(abs(turn) / 2)
             start = b - u1 * tangent
             normal = np.sign(turn) * np.array([-u1[1], u1[0]])
@@ -50,7 +56,12 @@ class Path:
             angles = np.linspace(0, turn, max(4, int(abs(turn) * r / SAMPLE_SPACING)))
             offset = start - centre
             cos, sin = np.cos(angles), np.sin(angles)
-            points.extend(np.stack([centre[0] + cos * offset[0] - sin * offset[1], centre[1] + sin * offset[0] + cos * offset[1]], axis=1))
+            points.extend(
+                np.stack(
+                    [centre[0] + cos * offset[0] - sin * offset[1], centre[1] + sin * offset[0] + cos * offset[1]],
+                    axis=1,
+                )
+            )
         points.append(corners[-1])
         return Path.from_points(_densify(np.array(points)))
 
@@ -60,7 +71,11 @@ class Path:
 
     def at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x, y, heading) at arc lengths `s` (clamped to the path)."""
-        return np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1]), np.interp(s, self.s, self.heading)
+        return (
+            np.interp(s, self.s, self.xy[:, 0]),
+            np.interp(s, self.s, self.xy[:, 1]),
+            np.interp(s, self.s, self.heading),
+        )
 
     def curvature(self) -> np.ndarray:
         """(M,) absolute curvature, 1/metres."""
@@ -87,8 +102,17 @@ def _left(heading: np.ndarray) -> np.ndarray:
     return np.array([-heading[1], heading[0]])
 
 
-def grid_route(grid: StreetGrid, rng: np.random.Generator, start: np.ndarray, heading: np.ndarray, length: float, turn_probability: float = 0.45, first_turn_after: float = 0.0) -> list[np.ndarray]:
-    """Centre-line waypoints of a drive along the grid from `start` (on a centre line) in direction `heading` (unit, axis-aligned).
+def grid_route(
+    grid: StreetGrid,
+    rng: np.random.Generator,
+    start: np.ndarray,
+    heading: np.ndarray,
+    length: float,
+    turn_probability: float = 0.45,
+    first_turn_after: float = 0.0,
+) -> list[np.ndarray]:
+    """Centre-line waypoints of a drive along the grid from `start` (on a centre line) in direction
+    `heading` (unit, axis-aligned).
 
     At each junction it goes straight or turns left or right; the route ends after `length` metres.
     """
@@ -127,7 +151,8 @@ def lane_corners(waypoints: list[np.ndarray], lateral: float) -> np.ndarray:
 
 
 def junctions_along(path: Path, grid: StreetGrid, within: float = 4.0) -> list[tuple[np.ndarray, float, float]]:
-    """(junction centre (2,), arc length, heading) where `path` passes within `within` metres of a junction, in path order."""
+    """(junction centre (2,), arc length, heading) where `path` passes within `within` metres of a
+    junction, in path order."""
     out = []
     for x_street in grid.x_streets:
         for y_street in grid.y_streets:

@@ -33,7 +33,11 @@ def _frame(axis: int, along: np.ndarray, across: np.ndarray) -> np.ndarray:
 def _segments(grid: StreetGrid, street: Street, margin: float) -> list[tuple[float, float]]:
     """Stretches (start, end) of a street between cross streets, `margin` metres clear of each junction."""
     cross = sorted(grid.streets(1 - street.axis), key=lambda s: s.offset)
-    return [(a.offset + a.half_width + margin, b.offset - b.half_width - margin) for a, b in zip(cross[:-1], cross[1:], strict=True) if b.offset - b.half_width - a.offset - a.half_width > 2 * margin + 5]
+    return [
+        (a.offset + a.half_width + margin, b.offset - b.half_width - margin)
+        for a, b in zip(cross[:-1], cross[1:], strict=True)
+        if b.offset - b.half_width - a.offset - a.half_width > 2 * margin + 5
+    ]
 
 
 class StaticSceneBuilder:
@@ -109,7 +113,12 @@ class StaticSceneBuilder:
                 continue
             shape = CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))] if self.rng.random() < 0.9 else "van"
             jitter = self.rng.uniform(-0.4, 0.4) * np.array([np.cos(heading), np.sin(heading)])
-            self.place(vehicle_mesh(VEHICLES[shape]), xy[k] + jitter, heading + self.rng.normal(0, 0.03), self.terrain.hills(*xy[k]) )
+            self.place(
+                vehicle_mesh(VEHICLES[shape]),
+                xy[k] + jitter,
+                heading + self.rng.normal(0, 0.03),
+                self.terrain.hills(*xy[k]),
+            )
         return free
 
     def _junction_furniture(self, street: Street) -> None:
@@ -131,7 +140,11 @@ class StaticSceneBuilder:
                 y0, y1 = low_y.offset + low_y.half_width, high_y.offset - high_y.half_width
                 if x1 - x0 < 20 or y1 - y0 < 20:
                     continue
-                style = {"height": self.rng.uniform(6, 22), "setback": self.rng.uniform(0, 3), "light": self.rng.random() < 0.5}
+                style = {
+                    "height": self.rng.uniform(6, 22),
+                    "setback": self.rng.uniform(0, 3),
+                    "light": self.rng.random() < 0.5,
+                }
                 edges = [
                     (np.array([x0, y0]), np.array([1.0, 0.0]), x1 - x0),
                     (np.array([x1, y1]), np.array([-1.0, 0.0]), x1 - x0),
@@ -156,7 +169,16 @@ class StaticSceneBuilder:
                     self._gap_filler(front, along, width)
             position += width + (self.rng.uniform(2, 6) if self.rng.random() < 0.3 else 0.0)
 
-    def _building(self, front: np.ndarray, along: np.ndarray, inward: np.ndarray, width: float, depth: float, height: float, light: bool) -> None:
+    def _building(
+        self,
+        front: np.ndarray,
+        along: np.ndarray,
+        inward: np.ndarray,
+        width: float,
+        depth: float,
+        height: float,
+        light: bool,
+    ) -> None:
         corners = front + np.array([s * along * width / 2 + d * inward * depth for s in (-1, 1) for d in (0, 1)])
         base = float(self.terrain.surface(corners[:, 0], corners[:, 1]).min()) - 0.3
         yaw = float(np.arctan2(along[1], along[0]))
@@ -174,7 +196,9 @@ class StaticSceneBuilder:
         roll = self.rng.random()
         if roll < 0.4:
             height = self.rng.uniform(1.2, 2.5)
-            self.parts.append(boxes([[*front, ground + height / 2 - 0.1]], [[width, 0.3, height + 0.2]], yaw, "concrete"))
+            self.parts.append(
+                boxes([[*front, ground + height / 2 - 0.1]], [[width, 0.3, height + 0.2]], yaw, "concrete")
+            )
         elif roll < 0.75:
             self.parts.append(_fence(front, along, width, ground))
         else:
@@ -182,7 +206,15 @@ class StaticSceneBuilder:
                 self.place(bush_mesh(self.rng, self.rng.uniform(0.6, 1.0)), front + along * offset + inward * 1.7, 0.0)
 
 
-def _facade(rng: np.random.Generator, front: np.ndarray, along: np.ndarray, outward: np.ndarray, width: float, base: float, height: float) -> Mesh:
+def _facade(
+    rng: np.random.Generator,
+    front: np.ndarray,
+    along: np.ndarray,
+    outward: np.ndarray,
+    width: float,
+    base: float,
+    height: float,
+) -> Mesh:
     """Street-side facade relief: floor bands, window panes with sills, pilasters, balconies, a cornice."""
     yaw = float(np.arctan2(along[1], along[0]))
     centres, sizes, materials = [], [], []

@@ -93,7 +93,9 @@ class StreetGrid:
         """Index of the street of `axis` whose centre line is nearest each coordinate (streets are sorted)."""
         offsets = np.array([s.offset for s in self.streets(axis)])
         right = np.clip(np.searchsorted(offsets, coordinate), 1, len(offsets) - 1)
-        return np.where(np.abs(coordinate - offsets[right - 1]) <= np.abs(coordinate - offsets[right]), right - 1, right)
+        return np.where(
+            np.abs(coordinate - offsets[right - 1]) <= np.abs(coordinate - offsets[right]), right - 1, right
+        )
 
     def classify(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Boolean masks (road, sidewalk) for points (x, y)."""
@@ -146,7 +148,9 @@ class Terrain:
         bumps = 0.05 * np.sin(1.7 * x + 0.3) * np.sin(2.1 * y + 1.1)
         return self.hills(x, y) + np.where(road, 0.0, CURB_HEIGHT) + np.where(lot, bumps, 0.0)
 
-    def slope_angles(self, x: np.ndarray, y: np.ndarray, heading: np.ndarray, half_base: float = 1.2) -> tuple[np.ndarray, np.ndarray]:
+    def slope_angles(
+        self, x: np.ndarray, y: np.ndarray, heading: np.ndarray, half_base: float = 1.2
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(pitch, roll) radians of a body of half wheelbase `half_base` metres resting on the hills."""
         c, s = np.cos(heading), np.sin(heading)
         front = self.hills(x + half_base * c, y + half_base * s) - self.hills(x - half_base * c, y - half_base * s)
@@ -158,7 +162,12 @@ class Terrain:
 
         def lines(low: float, high: float, streets: list[Street]) -> np.ndarray:
             regular = np.arange(low, high + step, step)
-            curbs = [street.offset + sign * street.half_road + eps for street in streets for sign in (-1, 1) for eps in (-0.01, 0.01)]
+            curbs = [
+                street.offset + sign * street.half_road + eps
+                for street in streets
+                for sign in (-1, 1)
+                for eps in (-0.01, 0.01)
+            ]
             curbs = [c for c in curbs if low < c < high]
             return np.unique(np.concatenate([regular, curbs]))
 
@@ -173,5 +182,7 @@ class Terrain:
         cx = ((xs[:-1] + xs[1:]) / 2)[:, None] * np.ones(ny - 1)
         cy = np.ones(nx - 1)[:, None] * ((ys[:-1] + ys[1:]) / 2)
         road, walk = self.grid.classify(cx, cy)
-        material = np.where(road, MATERIAL_ID["asphalt"], np.where(walk, MATERIAL_ID["sidewalk"], MATERIAL_ID["grass"])).reshape(-1)
+        material = np.where(
+            road, MATERIAL_ID["asphalt"], np.where(walk, MATERIAL_ID["sidewalk"], MATERIAL_ID["grass"])
+        ).reshape(-1)
         return Mesh(vertices, triangles, np.concatenate([material, material]).astype(np.int32))

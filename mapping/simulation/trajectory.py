@@ -76,7 +76,8 @@ def plan_motion(path: Path, plan: SpeedPlan, times: np.ndarray, s_start: float =
 
 @dataclass
 class Trajectory:
-    """A rigid body's pose sampled every `dt` seconds from time `t0`: position (K,3), yaw/pitch/roll (K,), speed (K,)."""
+    """A rigid body's pose sampled every `dt` seconds from time `t0`: position (K,3), yaw/pitch/roll (K,),
+    speed (K,)."""
 
     t0: float
     dt: float
@@ -90,7 +91,16 @@ class Trajectory:
     def rounded(self) -> "Trajectory":
         """Values rounded to 0.1 mm / 1 microradian, so a JSON copy reproduces them exactly."""
         r4, r6 = (lambda a: np.round(a, 4)), (lambda a: np.round(a, 6))
-        return Trajectory(self.t0, self.dt, r4(self.position), r6(self.yaw), r6(self.pitch), r6(self.roll), r4(self.speed), r4(self.distance))
+        return Trajectory(
+            self.t0,
+            self.dt,
+            r4(self.position),
+            r6(self.yaw),
+            r6(self.pitch),
+            r6(self.roll),
+            r4(self.speed),
+            r4(self.distance),
+        )
 
     def _weights(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         position = np.clip((np.asarray(times, dtype=np.float64) - self.t0) / self.dt, 0, len(self.yaw) - 1 - 1e-9)

@@ -45,7 +45,10 @@ def pack_keys(ijk: np.ndarray) -> np.ndarray:
 def unpack_block_keys(keys: np.ndarray) -> np.ndarray:
     """(B,) int64 keys -> (B, 3) int64 block coordinates."""
     keys = keys.astype(np.int64)
-    return np.stack([(keys >> (2 * _KEY_BITS)) & _KEY_MASK, (keys >> _KEY_BITS) & _KEY_MASK, keys & _KEY_MASK], 1) - _KEY_OFFSET
+    return (
+        np.stack([(keys >> (2 * _KEY_BITS)) & _KEY_MASK, (keys >> _KEY_BITS) & _KEY_MASK, keys & _KEY_MASK], 1)
+        - _KEY_OFFSET
+    )
 
 
 @nb.njit(cache=True, inline="always")
@@ -134,9 +137,24 @@ def new_block_cache() -> tuple[np.ndarray, np.ndarray]:
 
 @nb.njit(cache=True, error_model="numpy")
 def walk_rays(
-    points, origin, voxel_size, sdf_trunc, space_carving, weight,
-    table_keys, table_index, pool, n_blocks, start, max_blocks, cache_keys, cache_rows,
-    n_partitions, record_key, record_voxel, record_sdf,
+    points,
+    origin,
+    voxel_size,
+    sdf_trunc,
+    space_carving,
+    weight,
+    table_keys,
+    table_index,
+    pool,
+    n_blocks,
+    start,
+    max_blocks,
+    cache_keys,
+    cache_rows,
+    n_partitions,
+    record_key,
+    record_voxel,
+    record_sdf,
 ):
     """Walk the rays origin -> points[start:] and either fuse their updates (n_partitions == 0) or
     record them (n_partitions = P > 0) in ray order; returns (n_blocks, next ray, records written).
@@ -216,8 +234,9 @@ def walk_rays(
                         n_records += 1
                     else:
                         if block < 0:
-                            block, n_blocks = _table_row(key, near, cache_keys, cache_rows, table_keys,
-                                                         table_index, n_blocks)
+                            block, n_blocks = _table_row(
+                                key, near, cache_keys, cache_rows, table_keys, table_index, n_blocks
+                            )
                         _fuse(pool, block, local, sdf, sdf_trunc, weight)
             # OpenVDB's math::MinIndex, ties included: x only when strictly smallest, then y before z.
             if next_x < next_y and next_x < next_z:
@@ -232,8 +251,19 @@ def walk_rays(
 
 
 @nb.njit(cache=True, parallel=True)
-def record_chunks(points, origin, voxel_size, sdf_trunc, space_carving, bounds, n_partitions,
-                  record_key, record_voxel, record_sdf, n_records):
+def record_chunks(
+    points,
+    origin,
+    voxel_size,
+    sdf_trunc,
+    space_carving,
+    bounds,
+    n_partitions,
+    record_key,
+    record_voxel,
+    record_sdf,
+    n_records,
+):
     """Phase 1 of multi-threaded integration: thread c records the updates of rays
     points[bounds[c]:bounds[c+1]] into row c of record_key, record_voxel, record_sdf (C, capacity),
     and their count into n_records[c] (see `walk_rays`)."""
@@ -241,15 +271,42 @@ def record_chunks(points, origin, voxel_size, sdf_trunc, space_carving, bounds, 
     no_pool = np.empty((0, BLOCK_VOXELS, 2), np.float32)
     for c in nb.prange(len(bounds) - 1):
         _, _, n_records[c] = walk_rays(
-            points[bounds[c]:bounds[c + 1]], origin, voxel_size, sdf_trunc, space_carving, np.float32(0.0),
-            no_table, no_table, no_pool, 0, 0, 1, no_table, no_table, n_partitions,
-            record_key[c], record_voxel[c], record_sdf[c],
+            points[bounds[c] : bounds[c + 1]],
+            origin,
+            voxel_size,
+            sdf_trunc,
+            space_carving,
+            np.float32(0.0),
+            no_table,
+            no_table,
+            no_pool,
+            0,
+            0,
+            1,
+            no_table,
+            no_table,
+            n_partitions,
+            record_key[c],
+            record_voxel[c],
+            record_sdf[c],
         )
 
 
 @nb.njit(cache=True, parallel=True)
-def apply_records(record_key, record_voxel, record_sdf, n_records, sdf_trunc, weight,
-                  table_keys, table_index, pool, n_blocks, progress, max_blocks):
+def apply_records(
+    record_key,
+    record_voxel,
+    record_sdf,
+    n_records,
+    sdf_trunc,
+    weight,
+    table_keys,
+    table_index,
+    pool,
+    n_blocks,
+    progress,
+    max_blocks,
+):
     """Phase 2: the thread of partition p fuses the records it owns, chunk after chunk, so every voxel
     sees its updates in ray order. table_keys, table_index (P, slots) int64; pool (P, rows, 512, 2)
     float32; n_blocks (P,). progress (P,) int64: the flat record position (chunk * capacity + index)

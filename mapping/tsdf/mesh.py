@@ -33,7 +33,12 @@ def mesh_from_blocks(
     if len(block_coords) == 0:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), process=False)
     grid = o3d.t.geometry.VoxelBlockGrid(
-        ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1,), (1,)), float(voxel_size), 8, len(block_coords) + 16,
+        ("tsdf", "weight"),
+        (o3c.float32, o3c.float32),
+        ((1,), (1,)),
+        float(voxel_size),
+        8,
+        len(block_coords) + 16,
         o3c.Device("CPU:0"),
     )
     keys = o3c.Tensor.from_numpy(np.ascontiguousarray(block_coords, dtype=np.int32))

@@ -10,7 +10,6 @@ vdbfusion package where it is importable (Python <= 3.10 with numpy < 2).
 """
 
 import os
-from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -65,8 +64,14 @@ class TSDFVolume:
     hdl64 drive about 1.3x faster than 1; where another process keeps a core busy, threads=1 is faster.
     """
 
-    def __init__(self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, backend: str = "numba",
-                 threads: int | None = None):
+    def __init__(
+        self,
+        voxel_size: float,
+        sdf_trunc: float,
+        space_carving: bool = False,
+        backend: str = "numba",
+        threads: int | None = None,
+    ):
         if not voxel_size > 0 or not sdf_trunc > 0:
             raise ValueError(f"voxel_size and sdf_trunc must be positive, got {voxel_size} and {sdf_trunc}")
         if backend not in BACKENDS:
@@ -184,7 +189,9 @@ class _NumbaBackend:
         else:
             batch = max(1, _MAX_RECORDS // ray_voxels)
             for start in range(0, len(points), batch):
-                self._integrate_recorded(points[start:start + batch], origin, settings, np.float32(weight), ray_voxels)
+                self._integrate_recorded(
+                    points[start : start + batch], origin, settings, np.float32(weight), ray_voxels
+                )
 
     def _make_room(self) -> None:
         """Grow until every partition has room for one more ray's new blocks."""
@@ -197,8 +204,19 @@ class _NumbaBackend:
         while next_ray < len(points):
             self._make_room()
             self._n_blocks[0], next_ray, _ = self._k.walk_rays(
-                points, origin, *settings, weight, self._keys[0], self._index[0], self._pool[0],
-                self._n_blocks[0], next_ray, self._max_blocks(), *self._cache, 0, *self._no_records,
+                points,
+                origin,
+                *settings,
+                weight,
+                self._keys[0],
+                self._index[0],
+                self._pool[0],
+                self._n_blocks[0],
+                next_ray,
+                self._max_blocks(),
+                *self._cache,
+                0,
+                *self._no_records,
             )
 
     def _integrate_recorded(self, points, origin, settings, weight, ray_voxels) -> None:
@@ -208,16 +226,29 @@ class _NumbaBackend:
         bounds = np.linspace(0, len(points), shares + 1).astype(np.int64)
         capacity = int(np.diff(bounds).max()) * ray_voxels
         if self._records is None or self._records[0].shape[1] < capacity:
-            self._records = (np.empty((shares, capacity), np.int64), np.empty((shares, capacity), np.int32),
-                             np.empty((shares, capacity), np.float32))
+            self._records = (
+                np.empty((shares, capacity), np.int64),
+                np.empty((shares, capacity), np.int32),
+                np.empty((shares, capacity), np.float32),
+            )
         n_records = np.zeros(shares, np.int64)
         self._k.record_chunks(points, origin, *settings, bounds, len(self._keys), *self._records, n_records)
         progress = np.zeros(len(self._keys), np.int64)
         done = shares * self._records[0].shape[1]
         while progress.min() < done:
             self._make_room()
-            self._k.apply_records(*self._records, n_records, settings[1], weight, self._keys, self._index,
-                                  self._pool, self._n_blocks, progress, self._max_blocks())
+            self._k.apply_records(
+                *self._records,
+                n_records,
+                settings[1],
+                weight,
+                self._keys,
+                self._index,
+                self._pool,
+                self._n_blocks,
+                progress,
+                self._max_blocks(),
+            )
 
     def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""
@@ -273,4 +304,3 @@ class _VDBFusionBackend:
     def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
         vertices, faces = self._vdb.extract_triangle_mesh(fill_holes=False, min_weight=min_weight)
         return trimesh.Trimesh(np.asarray(vertices), np.asarray(faces, dtype=np.int64).reshape(-1, 3), process=False)
-

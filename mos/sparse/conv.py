@@ -27,7 +27,7 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
 
 def _im2col_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
     columns = x.new_zeros(weight.shape[0], x.shape[0], x.shape[1])  # slot-major: contiguous writes
-    for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows)):
+    for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows, strict=True)):
         columns[slot].index_copy_(0, dst, x.index_select(0, src))
     return torch.einsum("knc,kco->no", columns, weight)
 
@@ -48,7 +48,7 @@ class _SlotLoopConv(torch.autograd.Function):
         ctx.kernel_map = kernel_map
         c = kernel_map.center
         out = x @ weight[c]
-        for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows)):
+        for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows, strict=True)):
             if slot != c and src.numel():
                 _add_rows_mm_(out, dst, x.index_select(0, src), weight[slot])
         return out
@@ -63,7 +63,7 @@ class _SlotLoopConv(torch.autograd.Function):
         grad_w = torch.zeros_like(weight) if need_w else None
         if need_w:
             grad_w[c] = x.t() @ grad_out
-        for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows)):
+        for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows, strict=True)):
             if slot == c or not src.numel():
                 continue
             grad_dst = grad_out.index_select(0, dst)

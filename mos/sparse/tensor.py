@@ -52,7 +52,7 @@ class KeyPacker:
     def spatial_delta(self, offset: tuple[int, int, int]) -> int:
         """Change of `spatial_key` for a move of (dx, dy, dz) voxels."""
         strides = (self.strides[1:4] // self.spans[4]).tolist()
-        return sum(d * s for d, s in zip(offset, strides))
+        return sum(d * s for d, s in zip(offset, strides, strict=True))
 
 
 class CoordinateSet:
@@ -71,7 +71,7 @@ class CoordinateSet:
         self.cache: dict = {}
 
     @classmethod
-    def from_coords(cls, coords: torch.Tensor, stride: int = 1) -> tuple["CoordinateSet", torch.Tensor]:
+    def from_coords(cls, coords: torch.Tensor, stride: int = 1) -> tuple[CoordinateSet, torch.Tensor]:
         """Build from (N, 5) int coordinates that may repeat; returns the set and (N,) row of each input."""
         coords = coords.long()
         packer = KeyPacker(coords)
@@ -97,6 +97,6 @@ class SparseTensor:
         if self.feats.dim() != 2 or self.feats.shape[0] != len(self.coords):
             raise ValueError(f"features {tuple(self.feats.shape)} do not match {len(self.coords)} coordinates")
 
-    def with_feats(self, feats: torch.Tensor) -> "SparseTensor":
+    def with_feats(self, feats: torch.Tensor) -> SparseTensor:
         """Same coordinates, new (N, C') features."""
         return SparseTensor(feats, self.coords)
