@@ -8,13 +8,12 @@ of a drive (MapMOS measures the voxel's minimum corner and drops at `>=`: at mos
 """
 
 import os
-import tempfile
-from pathlib import Path
 
 import numba
 import numpy as np
 
 from belief.voxel_hash import VoxelHash, VoxelHashBacked, as_center, key_index
+from mosmap_common import DataError, atomic_path
 
 _FORMAT = "mosmap-volumetric-belief-v1"
 
@@ -114,45 +113,34 @@ class VolumetricBelief(VoxelHashBacked):
         return self._hash.voxel_centers(rows), self._hash.columns["log_odds"][rows].copy()
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the belief to an .npz file atomically (temp file beside it, then rename)."""
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
+        """Write the belief to an .npz file atomically (voxel keys and log-odds, with the settings)."""
         rows = self._hash.live_rows()
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.tmp-", suffix=".npz", dir=target.parent)
-        umask = os.umask(0o022)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # mkstemp's 0600 would outlive the rename
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(
-                    f,
-                    format=np.array(_FORMAT),
-                    voxel_size=np.float64(self.voxel_size),
-                    max_range=np.float64(self.max_range),
-                    keys=self._hash.row_keys[rows],
-                    log_odds=self._hash.columns["log_odds"][rows],
-                )
-            os.replace(tmp, target)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(path) as tmp, tmp.open("wb") as handle:
+            np.savez(
+                handle,
+                format=np.array(_FORMAT),
+                voxel_size=np.float64(self.voxel_size),
+                max_range=np.float64(self.max_range),
+                keys=self._hash.row_keys[rows],
+                log_odds=self._hash.columns["log_odds"][rows],
+            )
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "VolumetricBelief":
-        """Read a belief written by `save`; a clear error if the file is not one."""
+        """Read a belief written by `save`; a DataError naming the file if it is not one."""
         try:
             with np.load(path, allow_pickle=False) as data:
                 fields = {name: data[name] for name in data.files}
         except (OSError, ValueError) as error:
-            raise ValueError(f"{path}: not a readable .npz belief file ({error})") from error
+            raise DataError(f"{path}: not a readable .npz belief file ({error})") from None
         missing = {"format", "voxel_size", "max_range", "keys", "log_odds"} - set(fields)
         if missing or str(fields.get("format")) != _FORMAT:
-            raise ValueError(f"{path}: not a {_FORMAT} file (missing {sorted(missing)} or wrong format tag)")
+            raise DataError(f"{path}: not a {_FORMAT} file (missing {sorted(missing)} or wrong format tag)")
         keys, log_odds = fields["keys"], fields["log_odds"]
         if keys.dtype != np.int64 or keys.shape != log_odds.shape or keys.ndim != 1 or (keys < 0).any():
-            raise ValueError(f"{path}: keys and log_odds must be two equal-length 1-D arrays of valid keys")
+            raise DataError(f"{path}: keys and log_odds must be two equal-length 1-D arrays of valid keys")
         if np.unique(keys).shape[0] != keys.shape[0]:
-            raise ValueError(f"{path}: duplicate voxel keys")
+            raise DataError(f"{path}: duplicate voxel keys")
         belief = cls(float(fields["voxel_size"]), float(fields["max_range"]))
         rows = belief._hash.find_or_insert(keys)
         belief._hash.columns["log_odds"][rows] = log_odds

@@ -10,10 +10,8 @@ conversion renames keys and reshapes the 1x1 conv bias.
 from __future__ import annotations
 
 import hashlib
-import os
 import pickle
 import re
-import tempfile
 import types
 from datetime import UTC, datetime
 from pathlib import Path
@@ -22,12 +20,13 @@ import torch
 
 from mos.config import MOSConfig
 from mos.network import MinkUNet14
+from mosmap_common import DataError, atomic_path
 
 FORMAT = "mosmap-mos/1"
 MAPMOS_PREFIX = "mos.MinkUNet."
 
 
-class CheckpointError(ValueError):
+class CheckpointError(DataError):
     """A file that is not a readable checkpoint of the expected kind."""
 
 
@@ -40,18 +39,8 @@ def save_checkpoint(path: str | Path, network: MinkUNet14, config: MOSConfig, pr
         "config": config.stored(),
         "provenance": dict(provenance),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    umask = os.umask(0o022)
-    os.umask(umask)
-    os.fchmod(fd, 0o666 & ~umask)  # mkstemp's 0600 would outlive the rename
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(payload, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

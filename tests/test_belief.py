@@ -1,14 +1,13 @@
 """VolumetricBelief against a brute-force reference: a Python dict of log-odds per voxel."""
 
 import math
-import os
-import stat
 from collections import defaultdict
 
 import numpy as np
 import pytest
 
 from belief import VolumetricBelief
+from mosmap_common import DataError
 from tests.ring_sensor import assert_plateau, ring_drive
 
 
@@ -130,23 +129,22 @@ def test_save_load_round_trip(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["belief.npz"]
 
 
-def test_save_creates_its_folder_and_a_readable_file(tmp_path):
+def test_save_creates_its_folder_and_keeps_any_file_name(tmp_path):
     belief = VolumetricBelief()
     belief.update(np.zeros((1, 3)), np.ones(1))
-    path = tmp_path / "run" / "belief.npz"
+    path = tmp_path / "run" / "belief.bin"
     belief.save(path)
-    umask = os.umask(0o022)
-    os.umask(umask)
-    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+    assert [p.name for p in path.parent.iterdir()] == ["belief.bin"]
+    assert len(VolumetricBelief.load(path)) == 1
 
 
 def test_load_rejects_other_files(tmp_path):
     path = tmp_path / "other.npz"
     np.savez(path, a=np.zeros(3))
-    with pytest.raises(ValueError, match="other.npz"):
+    with pytest.raises(DataError, match="other.npz: not a mosmap-volumetric-belief-v1 file"):
         VolumetricBelief.load(path)
     (tmp_path / "garbage.npz").write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match="garbage.npz"):
+    with pytest.raises(DataError, match="garbage.npz: not a readable .npz belief file"):
         VolumetricBelief.load(tmp_path / "garbage.npz")
 
 

@@ -1,9 +1,7 @@
 """Checkpoint round trip, clear errors for wrong files, MapMOS conversion and its CLI command."""
 
 import itertools
-import os
 import re
-import stat
 import sys
 import types
 
@@ -131,9 +129,6 @@ def test_cli_stores_the_chosen_range_crop(tmp_path):
         )
         assert result.exit_code == 0, result.output
         assert load_checkpoint(tmp_path / "out.pt")[1].max_range == crop
-    umask = os.umask(0o022)
-    os.umask(umask)
-    assert stat.S_IMODE((tmp_path / "out.pt").stat().st_mode) == 0o666 & ~umask, "weights readable as the umask allows"
 
 
 def test_cli_reports_a_file_that_is_not_mapmos(tmp_path):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from mapping.io.errors import DataError
 from mapping.io.mesh_io import load_mesh, mesh_from_arrays, save_mesh
+from mosmap_common import DataError
 
 
 @pytest.mark.parametrize("suffix", [".ply", ".obj"])

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mapping.io.errors import DataError
 from mapping.io.ply import read_ply_points, write_ply_points
 from mapping.io.poses import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
+from mosmap_common import DataError
 
 
 def random_poses(count: int, seed: int = 0) -> np.ndarray:

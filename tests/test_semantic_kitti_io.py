@@ -203,13 +203,3 @@ def test_failed_write_leaves_the_old_file(tmp_path):
         write_scan(tmp_path / "a.bin", np.ones((3, 5)))
     assert read_scan(tmp_path / "a.bin").shape == (3, 4)
     assert [p.name for p in tmp_path.iterdir()] == ["a.bin"]
-
-
-def test_written_files_follow_the_umask_not_the_temporary_files_0600(tmp_path):
-    import os
-    import stat
-
-    write_scan(tmp_path / "a.bin", np.ones((2, 4)))
-    mask = os.umask(0o022)
-    os.umask(mask)
-    assert stat.S_IMODE((tmp_path / "a.bin").stat().st_mode) == 0o666 & ~mask

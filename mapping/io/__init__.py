@@ -1,5 +1,5 @@
 """Files in and out: SemanticKITTI sequences, KITTI/TUM poses, PLY point clouds, meshes, atomic writes.
 
-Every reader raises `mapping.io.errors.DataError` naming the file and the problem; every writer goes
-through `mapping.io.atomic`, so a crashed run never leaves half a file.
+Every reader raises `mosmap_common.DataError` naming the file and the problem; every writer goes
+through `mosmap_common.atomic_path`, so a crashed run never leaves half a file.
 """

@@ -6,8 +6,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from mapping.io.atomic import atomic_path
-from mapping.io.errors import DataError, existing_file
+from mosmap_common import DataError, atomic_path, existing_file
 
 MESH_SUFFIXES = (".ply", ".obj")
 

@@ -4,8 +4,7 @@ import os
 
 import numpy as np
 
-from mapping.io.atomic import atomic_path
-from mapping.io.errors import DataError, existing_file
+from mosmap_common import DataError, atomic_path, existing_file
 
 
 def read_ply_points(path: str | os.PathLike) -> np.ndarray:

@@ -8,8 +8,7 @@ import os
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mapping.io.atomic import write_text_atomic
-from mapping.io.errors import DataError, existing_file
+from mosmap_common import DataError, existing_file, write_text_atomic
 
 
 def _numeric_rows(path: str | os.PathLike, width: int, what: str) -> list[tuple[int, np.ndarray]]:

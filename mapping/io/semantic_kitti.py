@@ -14,9 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.io.atomic import atomic_path, write_text_atomic
-from mapping.io.errors import DataError, existing_file
 from mapping.io.poses import read_kitti_poses, write_kitti_poses
+from mosmap_common import DataError, atomic_path, existing_file, write_text_atomic
 
 __all__ = [
     "DataError",

@@ -65,7 +65,7 @@ class Agent:
 
 def read_agents(path: str | os.PathLike) -> list[Agent]:
     """The agents of a simulated drive from its agents.json, trajectories included."""
-    from mapping.io.errors import DataError, existing_file
+    from mosmap_common import DataError, existing_file
 
     path = existing_file(path, "agents")
     try:

@@ -29,7 +29,6 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.io.atomic import atomic_path, write_text_atomic
 from mapping.io.mesh_io import mesh_from_arrays, save_mesh
 from mapping.io.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
 from mapping.simulation.agents import MOVING_SPEED, SAMPLE_DT, Agent, AgentFactory, EgoMotion
@@ -42,6 +41,7 @@ from mapping.simulation.sensors import SENSORS, Sensor
 from mapping.simulation.static_scene import NEAR_ROUTE, StaticSceneBuilder
 from mapping.simulation.streets import EGO_STREET_OFFSET, LANE_WIDTH, StreetGrid, Terrain
 from mapping.simulation.trajectory import SpeedPlan, Stop, Trajectory, plan_motion
+from mosmap_common import atomic_path, write_text_atomic
 
 # KITTI odometry sequence 00's calibration (LiDAR -> left camera, and the camera projections).
 KITTI_TR = np.array(

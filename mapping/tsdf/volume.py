@@ -14,7 +14,7 @@ import os
 import numpy as np
 import trimesh
 
-from mapping.io.atomic import atomic_path
+from mosmap_common import atomic_path
 
 BACKENDS = ("numba", "vdbfusion")
 _MAX_LOAD = 0.5

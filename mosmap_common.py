@@ -1,0 +1,92 @@
+"""What `mapping`, `mos` and `belief` all use: the bad-file error, atomic writes, the range-crop rule.
+
+It lives outside the three packages because `mos` and `belief` never import `mapping` (the dependency
+rule), and needs nothing beyond numpy and the standard library, so every package may import it cheaply.
+
+Bad files: every reader raises `DataError` (a ValueError) for a file that is missing, malformed or
+inconsistent, with a one-line message that names the file and the problem; subclasses (e.g.
+`mos.checkpoint.CheckpointError`) say which kind of file.
+
+Atomic writes: a writer writes a temporary file beside the target and renames it over the target, so a
+crash never leaves half a file, and the finished file gets the permissions the umask allows (mkstemp's
+0600 would outlive the rename).
+
+Range: a point is within range when min_range < |p| < max_range (metres from the sensor, both strict),
+KISS-ICP's crop. The odometry and the MOS crop use `within_range`; the local map and the belief prune
+by the same rule, applied to the voxel centre (`belief.voxel_hash.VoxelHash.rows_beyond`).
+"""
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+
+class DataError(ValueError):
+    """A file is missing, malformed or inconsistent; the message names the file and the problem."""
+
+
+def existing_file(path: str | os.PathLike, what: str) -> Path:
+    """`path` as a Path, or a DataError naming it when there is no such file (`what`: 'scan', 'label', ...)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: {what} file not found")
+    return path
+
+
+def _umask() -> int:
+    """The process umask (read by setting and restoring it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path in the target's folder (created if missing); on success it is renamed onto `path`.
+
+    A crash or an exception inside the block leaves any existing `path` untouched and removes the
+    temporary file. `suffix` defaults to the target's own suffix, so writers that pick a format from
+    the file name (Open3D, trimesh, numpy) still work.
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(
+        prefix=f".{target.name}.tmp-", suffix=target.suffix if suffix is None else suffix, dir=target.parent
+    )
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        yield tmp
+        if tmp.exists():
+            os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write `text` (UTF-8) to `path` atomically."""
+    write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def within_range(points: np.ndarray, min_range: float, max_range: float | None) -> np.ndarray:
+    """(N,) bool: min_range < |p| < max_range for (N,3) points in metres from the sensor (None: no upper limit).
+
+    |p| is the Euclidean norm, as KISS-ICP's preprocessing compares it, so the odometry keeps exactly the
+    points KISS-ICP keeps.
+    """
+    ranges = np.sqrt(np.einsum("ij,ij->i", points, points))
+    keep = ranges > min_range
+    if max_range is not None:
+        keep &= ranges < max_range
+    return keep
