@@ -1,7 +1,9 @@
 """A growable voxel hash: int64 voxel keys -> dense rows of per-voxel data (numba, open addressing).
 
 Keys pack the integer voxel coordinates `floor(p / voxel_size)` into 21 bits an axis (about +-1048k voxels,
-+-262 km at 0.25 m). Slots use linear probing with tombstones; a row is the index into the per-voxel
++-262 km at 0.25 m): `pack_key`, `pack_coords`, `key_index`, `unpack_keys` and the Fibonacci hash `hash_key`
+are the one definition of that packing, which the TSDF's block table (`mapping.tsdf.kernels`) shares.
+Slots use linear probing with tombstones; a row is the index into the per-voxel
 columns (numpy arrays whose first axis is the row) that the owner declares. Removed rows go on a free
 stack and are zeroed, so a recycled row always starts from zero; the slot table and the columns are
 rebuilt smaller when many voxels were removed, so memory follows the live voxel count, not the history.
@@ -18,9 +20,31 @@ AXIS_MASK = (1 << AXIS_BITS) - 1
 EMPTY = -1
 TOMBSTONE = -2
 MAX_LOAD = 0.5
-_HASH_MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)
+HASH_MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)  # 2^64 / golden ratio: Fibonacci hashing
 _MIN_SLOT_BITS = 10
 _MIN_ROWS = 1024
+
+
+@numba.njit(cache=True, inline="always")
+def pack_key(ix, iy, iz) -> np.int64:
+    """Integer voxel coordinates (each within +-2^20) -> one non-negative int64 key, x in the highest bits."""
+    return (
+        ((np.int64(ix) + AXIS_OFFSET) << (2 * AXIS_BITS))
+        | ((np.int64(iy) + AXIS_OFFSET) << AXIS_BITS)
+        | (np.int64(iz) + AXIS_OFFSET)
+    )
+
+
+def pack_coords(ijk: np.ndarray) -> np.ndarray:
+    """(N,3) integer voxel coordinates -> (N,) int64 keys: `pack_key` over numpy arrays."""
+    ijk = np.asarray(ijk, np.int64) + AXIS_OFFSET
+    return (ijk[:, 0] << (2 * AXIS_BITS)) | (ijk[:, 1] << AXIS_BITS) | ijk[:, 2]
+
+
+@numba.njit(cache=True, inline="always")
+def hash_key(key: np.int64) -> np.uint64:
+    """Fibonacci hash of a key: its high bits are well mixed (take them with a right shift)."""
+    return np.uint64(key) * HASH_MULTIPLIER
 
 
 @numba.njit(cache=True)
@@ -31,13 +55,10 @@ def _pack_keys(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, int]:
     n = points.shape[0]
     keys = np.empty(n, np.int64)
     for i in range(n):
-        packed = np.int64(0)
-        for axis in range(3):
-            v = points[i, axis] / voxel_size
-            if not (np.abs(v) < AXIS_OFFSET - 1):
-                return keys, i
-            packed = (packed << AXIS_BITS) | (np.int64(np.floor(v)) + AXIS_OFFSET)
-        keys[i] = packed
+        vx, vy, vz = points[i, 0] / voxel_size, points[i, 1] / voxel_size, points[i, 2] / voxel_size
+        if not (np.abs(vx) < AXIS_OFFSET - 1 and np.abs(vy) < AXIS_OFFSET - 1 and np.abs(vz) < AXIS_OFFSET - 1):
+            return keys, i
+        keys[i] = pack_key(np.floor(vx), np.floor(vy), np.floor(vz))
     return keys, -1
 
 
@@ -59,7 +80,7 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True, inline="always")
 def _home_slot(key: np.int64, shift: np.uint64) -> np.int64:
-    return np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> shift)
+    return np.int64(hash_key(key) >> shift)
 
 
 @numba.njit(cache=True)

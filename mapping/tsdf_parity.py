@@ -4,8 +4,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from belief.voxel_hash import pack_coords
 from mapping.tsdf import TSDFVolume
-from mapping.tsdf.kernels import pack_keys
 
 Voxels = tuple[np.ndarray, np.ndarray, np.ndarray]
 
@@ -29,7 +29,7 @@ def compare_voxels(ours: Voxels, reference: Voxels) -> dict[str, float]:
 
     shared = |common voxels| / |voxels in either|; tsdf and weight differences over the common voxels.
     """
-    keys_a, keys_b = pack_keys(ours[0]), pack_keys(reference[0])
+    keys_a, keys_b = pack_coords(ours[0]), pack_coords(reference[0])
     common, ia, ib = np.intersect1d(keys_a, keys_b, assume_unique=True, return_indices=True)
     union = len(keys_a) + len(keys_b) - len(common)
     tsdf_diff = np.abs(ours[1][ia].astype(np.float64) - reference[1][ib])

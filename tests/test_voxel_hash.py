@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from belief.voxel_hash import VoxelHash, unpack_keys
+from belief.voxel_hash import VoxelHash, pack_coords, unpack_keys
 
 
 def test_churn_keeps_keys_rows_and_columns_consistent_with_a_dict():
@@ -36,7 +36,9 @@ def test_churn_keeps_keys_rows_and_columns_consistent_with_a_dict():
 def test_keys_round_trip_to_floor_voxel_coordinates():
     table = VoxelHash(0.25, {})
     points = np.array([[-0.01, 0.0, 0.26], [1e5, -1e5, 3.0]])
-    np.testing.assert_array_equal(unpack_keys(table.keys(points)), [[-1, 0, 1], [400000, -400000, 12]])
+    keys = table.keys(points)
+    np.testing.assert_array_equal(unpack_keys(keys), [[-1, 0, 1], [400000, -400000, 12]])
+    np.testing.assert_array_equal(pack_coords(unpack_keys(keys)), keys)
 
 
 def test_voxel_index_is_floor_of_the_division_like_kiss_icp():

@@ -3,7 +3,8 @@
 The arithmetic follows VDBFusion 0.1.6 (Vizzo et al., Sensors 2022, MIT licence) and the OpenVDB
 `Ray<float>` / `DDA` it walks with, operation by operation and in the same precision (float32 where
 they use float, float64 where they use double), so that the voxels match the real library bit for bit
-except on rare rounding ties. Storage is ours: an open-addressing table of int64 block keys pointing
+except on rare rounding ties. Storage is ours: an open-addressing table of int64 block keys (packed and hashed as
+`belief.voxel_hash` packs voxel keys) pointing
 into a pool of (block, 512, 2) float32 (tsdf, weight) pairs, side by side so that an update touches
 one cache line; local voxel index = x | y << 3 | z << 6.
 
@@ -17,43 +18,17 @@ same bit for bit for any number of threads. One thread fuses while it walks, wit
 import numba as nb
 import numpy as np
 
+from belief.voxel_hash import AXIS_BITS, EMPTY, hash_key, pack_key
+
 BLOCK_BITS = 3
 BLOCK_VOXELS = 1 << (3 * BLOCK_BITS)
-EMPTY_KEY = np.int64(-1)
-_KEY_BITS = 21
-_KEY_OFFSET = 1 << (_KEY_BITS - 1)
-_KEY_MASK = (1 << _KEY_BITS) - 1
+EMPTY_KEY = np.int64(EMPTY)
 _FLT_MAX = np.float32(np.finfo(np.float32).max)
 
 
 @nb.njit(cache=True, inline="always")
-def pack_block_key(bx: int, by: int, bz: int) -> np.int64:
-    """Block coordinates (each within +-2^20) -> one non-negative int64 key."""
-    return (
-        (np.int64(bx + _KEY_OFFSET) << (2 * _KEY_BITS))
-        | (np.int64(by + _KEY_OFFSET) << _KEY_BITS)
-        | np.int64(bz + _KEY_OFFSET)
-    )
-
-
-def pack_keys(ijk: np.ndarray) -> np.ndarray:
-    """(B, 3) integer coordinates (each within +-2^20) -> (B,) int64 keys, vectorised `pack_block_key`."""
-    ijk = np.asarray(ijk, np.int64) + _KEY_OFFSET
-    return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
-
-
-def unpack_block_keys(keys: np.ndarray) -> np.ndarray:
-    """(B,) int64 keys -> (B, 3) int64 block coordinates."""
-    keys = keys.astype(np.int64)
-    return (
-        np.stack([(keys >> (2 * _KEY_BITS)) & _KEY_MASK, (keys >> _KEY_BITS) & _KEY_MASK, keys & _KEY_MASK], 1)
-        - _KEY_OFFSET
-    )
-
-
-@nb.njit(cache=True, inline="always")
 def _key_hash(key):
-    return (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(24)
+    return hash_key(key) >> np.uint64(24)
 
 
 @nb.njit(cache=True, inline="always")
@@ -104,7 +79,7 @@ def _step(next_t, delta, voxel, step, point, origin, vs_d, half_vs_d):
 def _cache_slot(key):
     """Slot of a block in the recent-block cache: its coordinates mod 8. Neighbouring rays mostly meet
     the same few blocks, and the cache skips 9 in 10 lookups in the (much larger, cache-missing) table."""
-    return (key & 7) | (((key >> _KEY_BITS) & 7) << 3) | (((key >> (2 * _KEY_BITS)) & 7) << 6)
+    return (key & 7) | (((key >> AXIS_BITS) & 7) << 3) | (((key >> (2 * AXIS_BITS)) & 7) << 6)
 
 
 @nb.njit(cache=True, inline="always")
@@ -215,7 +190,7 @@ def walk_rays(
         while True:
             if entered:
                 entered = False
-                key = pack_block_key(vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS)
+                key = pack_key(vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS)
                 near = _cache_slot(key)
                 block = cache_rows[near] if cache_keys[near] == key else -1
                 if record:

@@ -14,6 +14,7 @@ import os
 import numpy as np
 import trimesh
 
+from belief.voxel_hash import AXIS_OFFSET, unpack_keys
 from mosmap_common import atomic_path
 
 BACKENDS = ("numba", "vdbfusion")
@@ -25,8 +26,8 @@ _INITIAL_BLOCKS = 1 << 16
 _POOL_GROWTH = 4
 # Multi-threaded integration records at most this many voxel updates (16 bytes each) between fusing.
 _MAX_RECORDS = 1 << 22
-# Block coordinates fit 21 bits each in the hash keys (mapping.tsdf.kernels), voxel indices 24.
-MAX_BLOCK_COORD = (1 << 20) - 1
+# Block coordinates fit the 21 bits an axis of the packed keys (belief.voxel_hash), voxel indices 24.
+MAX_BLOCK_COORD = AXIS_OFFSET - 1
 
 
 def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -254,7 +255,7 @@ class _NumbaBackend:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""
         partition, slot = np.nonzero(self._keys != self._k.EMPTY_KEY)
         rows = self._index[partition, slot]
-        coords = self._k.unpack_block_keys(self._keys[partition, slot])
+        coords = unpack_keys(self._keys[partition, slot])
         pool = self._pool[partition, rows]
         return coords, pool[..., 0], pool[..., 1]
 
