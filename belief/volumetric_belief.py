@@ -2,9 +2,9 @@
 
 A binary Bayes filter with prior 0.5 (log-odds 0), unclamped: each update adds, to every voxel hit,
 the mean logit of the points that fell in it during that update (a voxel counts once per update, however
-many points hit it). Unknown voxels read 0 (static). Voxels whose centre lies strictly farther than
-`max_range` from the pruning centre are dropped, which bounds memory by range rather than by the length
-of a drive (MapMOS measures the voxel's minimum corner and drops at `>=`: at most a voxel diagonal apart).
+many points hit it). Unknown voxels read 0 (static). `prune` drops the voxels out of range of the
+sensor (`VoxelHashBacked.prune`: centre at `max_range` or farther), which bounds memory by range rather
+than by the length of a drive.
 """
 
 import os
@@ -12,7 +12,7 @@ import os
 import numba
 import numpy as np
 
-from belief.voxel_hash import VoxelHash, VoxelHashBacked, as_center, key_index
+from belief.voxel_hash import VoxelHash, VoxelHashBacked
 from mosmap_common import DataError, atomic_path
 
 _FORMAT = "mosmap-volumetric-belief-v1"
@@ -45,30 +45,13 @@ def _gather_or_zero(values, rows):
     return out
 
 
-@numba.njit(cache=True)
-def _far_mask(row_keys, voxel_size, center, max_range):
-    """(R,) bool: the row is live and its voxel centre is farther than max_range from center (strictly).
-
-    Branch-free so that the compiler vectorises it: this pass over every voxel is most of `prune`.
-    """
-    far = np.empty(row_keys.shape[0], np.bool_)
-    limit = max_range * max_range
-    for row in range(row_keys.shape[0]):
-        key = row_keys[row]
-        dx = (key_index(key, 0) + 0.5) * voxel_size - center[0]
-        dy = (key_index(key, 1) + 0.5) * voxel_size - center[1]
-        dz = (key_index(key, 2) + 0.5) * voxel_size - center[2]
-        far[row] = (key >= 0) & (dx * dx + dy * dy + dz * dz > limit)
-    return far
-
-
 class VolumetricBelief(VoxelHashBacked):
     """Voxel hash of log-odds that points are moving, fused with a binary Bayes filter.
 
     >>> belief = VolumetricBelief(voxel_size=0.25, max_range=150.0)
     >>> belief.update(points, logits)            # (N,3) world metres, (N,) network logits
     >>> moving = belief.query(points) > 0        # (N,) log-odds, 0 for unknown voxels
-    >>> belief.prune(sensor_position)            # drop voxels whose centre is > max_range away
+    >>> belief.prune(sensor_position)            # drop voxels whose centre is >= max_range away
     """
 
     def __init__(self, voxel_size: float = 0.25, max_range: float = 150.0):
@@ -100,12 +83,6 @@ class VolumetricBelief(VoxelHashBacked):
         """(N,3) world metres -> (N,) log-odds of the voxel each point falls in (0 where unknown)."""
         rows = self._hash.find(self._hash.keys(points))
         return _gather_or_zero(self._hash.columns["log_odds"], rows)
-
-    def prune(self, center: np.ndarray) -> None:
-        """Drop every voxel whose centre is farther than max_range from `center` (3,) metres."""
-        center = as_center(center)
-        far = _far_mask(self._hash.row_keys[: self._hash.row_span], self.voxel_size, center, self.max_range)
-        self._hash.remove(np.flatnonzero(far))
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray]:
         """Every voxel: centres (V,3) metres and log-odds (V,)."""

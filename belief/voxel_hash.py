@@ -173,6 +173,23 @@ def _fill_slots(slot_keys, slot_rows, shift, row_keys):
         slot_rows[s] = row
 
 
+@numba.njit(cache=True)
+def _beyond_mask(row_keys, voxel_size, center, max_range):
+    """(R,) bool: the row is live and its voxel centre is max_range or farther from center.
+
+    Branch-free so that the compiler vectorises it: this pass over every voxel is most of a prune.
+    """
+    far = np.empty(row_keys.shape[0], np.bool_)
+    limit = max_range * max_range
+    for row in range(row_keys.shape[0]):
+        key = row_keys[row]
+        dx = (key_index(key, 0) + 0.5) * voxel_size - center[0]
+        dy = (key_index(key, 1) + 0.5) * voxel_size - center[1]
+        dz = (key_index(key, 2) + 0.5) * voxel_size - center[2]
+        far[row] = (key >= 0) & (dx * dx + dy * dy + dz * dz >= limit)
+    return far
+
+
 def as_center(center) -> np.ndarray:
     """A pruning centre as a (3,) float64 array; a clear error for anything else."""
     array = np.asarray(center, dtype=np.float64).reshape(-1)
@@ -245,6 +262,12 @@ class VoxelHash:
         """(V,) rows of the voxels present, in row order."""
         return np.flatnonzero(self.row_keys[: self.row_span] >= 0)
 
+    def rows_beyond(self, center: np.ndarray, max_range: float) -> np.ndarray:
+        """Rows of the voxels out of range of `center` (3,) metres: centre at max_range metres or farther
+        (the complement of mosmap_common.within_range's upper bound, applied to the voxel centre)."""
+        span = self.row_span
+        return np.flatnonzero(_beyond_mask(self.row_keys[:span], self.voxel_size, as_center(center), max_range))
+
     def voxel_centers(self, rows: np.ndarray) -> np.ndarray:
         """(R,) rows -> (R,3) voxel centres in metres."""
         return (unpack_keys(self.row_keys[rows]) + 0.5) * self.voxel_size
@@ -315,9 +338,20 @@ class VoxelHash:
 
 
 class VoxelHashBacked:
-    """Base of the structures kept in a `VoxelHash` at `self._hash` (the belief, the local map)."""
+    """Base of the structures kept in a `VoxelHash` at `self._hash` and bounded by `self.max_range` metres
+    (the belief, the local map)."""
 
     _hash: VoxelHash
+    max_range: float
+
+    def prune(self, center: np.ndarray) -> None:
+        """Drop every voxel whose centre lies max_range metres or farther from `center` (3,) metres, the
+        sensor position: memory then follows the range, not the length of a drive.
+
+        MapMOS's C++ measures the voxel's minimum corner instead of its centre (and KISS-ICP's own map
+        the voxel's first point): the kept sets differ by at most half a voxel diagonal.
+        """
+        self._hash.remove(self._hash.rows_beyond(center, self.max_range))
 
     @property
     def voxel_size(self) -> float:

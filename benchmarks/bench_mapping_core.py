@@ -81,7 +81,7 @@ def bench_odometry(scans, config: OdometryConfig, passes: int) -> tuple[dict, li
 def bench_local_map(results, config: OdometryConfig, passes: int) -> tuple[dict, list[tuple[np.ndarray, np.ndarray]]]:
     add_prune, read = [], []
     for _ in range(passes):
-        local_map = LocalMap(config.voxel_size, config.max_points_per_voxel, config.max_range)
+        local_map = LocalMap.from_config(config)
         maps, add_prune_pass, read_pass = [], [], []
         for index, result in enumerate(results):
             seconds_read, map_state = timed(local_map.points_and_timestamps)
@@ -152,7 +152,7 @@ def bench_belief(results, maps, map_share: float, passes: int, prefill: int = 0)
 
 def warm_up_jit(scan: np.ndarray) -> None:
     """Load (or compile, the first time) the numba kernels so the first scan is not timed with them."""
-    belief, local_map = VolumetricBelief(), LocalMap()
+    belief, local_map = VolumetricBelief(), LocalMap.from_config(OdometryConfig())
     belief.update(scan[:100], np.zeros(100))
     belief.query(scan[:100])
     belief.prune(np.zeros(3))

@@ -3,15 +3,20 @@
 A voxel hash at the odometry voxel size holding at most `max_points_per_voxel` points a voxel, each with
 the index of the scan it came from. A full voxel takes no new points, so the oldest points survive
 (MapMOS's rule; KISS-ICP 1.x also skips points within voxel/sqrt(max points) of one already there, MapMOS
-does not). Pruning is by distance only, no decay in time: a voxel is dropped when its first (oldest) point
-is strictly farther than `max_range` from the given centre, as KISS-ICP measures. MapMOS measures the
-voxel's minimum corner and drops at `>=`; the two differ by at most a voxel diagonal (0.87 m at 0.5 m).
+does not). Pruning is by distance only, no decay in time, by the rule the belief prunes by
+(`belief.voxel_hash.VoxelHashBacked.prune`: a voxel goes when its centre is `max_range` or farther from
+the sensor).
 """
+
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 
-from belief.voxel_hash import VoxelHash, VoxelHashBacked, as_center
+from belief.voxel_hash import VoxelHash, VoxelHashBacked
+
+if TYPE_CHECKING:  # the odometry imports KISS-ICP; the local map needs only the config's fields
+    from mapping.odometry import OdometryConfig
 
 
 @numba.njit(cache=True)
@@ -43,29 +48,16 @@ def _gather_points(counts, slots, slot_scans, rows):
     return points, scans
 
 
-@numba.njit(cache=True)
-def _first_point_far_mask(counts, slots, center, max_range):
-    """(R,) bool: the row holds points and its first point is farther than max_range from center."""
-    far = np.empty(counts.shape[0], np.bool_)
-    limit = max_range * max_range
-    for row in range(counts.shape[0]):
-        dx = slots[row, 0, 0] - center[0]
-        dy = slots[row, 0, 1] - center[1]
-        dz = slots[row, 0, 2] - center[2]
-        far[row] = (counts[row] > 0) & (dx * dx + dy * dy + dz * dz > limit)
-    return far
-
-
 class LocalMap(VoxelHashBacked):
     """Timestamped points of past scans on a voxel hash, bounded per voxel and by range.
 
-    >>> local_map = LocalMap(voxel_size=0.5, max_points_per_voxel=20, max_range=100.0)
+    >>> local_map = LocalMap.from_config(odometry.config)   # MapMOS: 0.5 m, 20 points a voxel, 100 m
     >>> local_map.add(world_points, scan_index)       # (N,3) metres, world frame
     >>> local_map.prune(sensor_position)              # (3,) metres
     >>> local_map.points(), local_map.timestamps()    # (M,3), (M,) scan index of each point
     """
 
-    def __init__(self, voxel_size: float = 0.5, max_points_per_voxel: int = 20, max_range: float = 100.0):
+    def __init__(self, voxel_size: float, max_points_per_voxel: int, max_range: float):
         if max_points_per_voxel < 1:
             raise ValueError(f"max_points_per_voxel must be at least 1, got {max_points_per_voxel}")
         if not max_range > 0:
@@ -80,6 +72,11 @@ class LocalMap(VoxelHashBacked):
                 "scans": ((self.max_points_per_voxel,), np.int64),
             },
         )
+
+    @classmethod
+    def from_config(cls, config: "OdometryConfig") -> "LocalMap":
+        """The local map MapMOS keeps beside KISS-ICP: the odometry's voxel size, points a voxel and max range."""
+        return cls(config.voxel_size, config.max_points_per_voxel, config.max_range)
 
     def __len__(self) -> int:
         """Number of points in the map."""
@@ -96,13 +93,6 @@ class LocalMap(VoxelHashBacked):
         rows = self._hash.find_or_insert(self._hash.keys(points))
         columns = self._hash.columns
         _append_until_full(columns["count"], columns["points"], columns["scans"], rows, points, int(scan_index))
-
-    def prune(self, center: np.ndarray) -> None:
-        """Drop every voxel whose first point is farther than max_range from `center` (3,) metres."""
-        center = as_center(center)
-        span, columns = self._hash.row_span, self._hash.columns
-        far = _first_point_far_mask(columns["count"][:span], columns["points"][:span], center, self.max_range)
-        self._hash.remove(np.flatnonzero(far))
 
     def points_and_timestamps(self) -> tuple[np.ndarray, np.ndarray]:
         """All map points (M,3) metres and the scan index of each (M,), in one pass."""

@@ -18,6 +18,7 @@ from kiss_icp.preprocess import Preprocessor
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from mapping.io.poses import write_kitti_poses, write_tum_poses
+from mosmap_common import within_range
 
 
 class OdometryConfig(BaseModel):
@@ -154,8 +155,7 @@ class Odometry:
                 raise RuntimeError(f"KISS-ICP's deskewing returned {frame.shape[0]} of {points.shape[0]} points")
         else:
             frame = points
-        squared_range = np.einsum("ij,ij->i", frame, frame)
-        kept = np.flatnonzero((squared_range > self.config.min_range**2) & (squared_range < self.config.max_range**2))
+        kept = np.flatnonzero(within_range(frame, self.config.min_range, self.config.max_range))
         if kept.shape[0] == 0:
             raise ValueError(f"no point of the scan lies between {self.config.min_range} and {self.config.max_range} m")
         frame = np.ascontiguousarray(frame[kept])

@@ -9,9 +9,10 @@ class MOSConfig(BaseModel):
     """How points become network input.
 
     voxel_size: 4D voxel edge in space, metres (time has one slice per step).
-    max_range: range crop in metres from the sensor; points farther away are not given to the network
-        and get logit 0 (see `ScanToMapMOS.predict`). None feeds every point (MapMOS's KITTI configs).
-    min_range: points closer than this, metres, are treated like points beyond `max_range`.
+    max_range: range crop in metres from the sensor; points not closer than this are not given to the
+        network and get logit 0 (see `ScanToMapMOS.predict`). None feeds every point (MapMOS's KITTI configs).
+    min_range: points not farther than this, metres, are treated like points beyond `max_range` (the crop
+        keeps min_range < |p| < max_range: `mosmap_common.within_range`).
     device: torch device the network runs on ("cpu", "cuda", "cuda:1", ...); not stored in checkpoints.
     """
 

@@ -9,10 +9,10 @@ Input encoding follows MapMOS (PRBonn/MapMOS, src/mapmos/mapmos_net.py and pipel
   newest: feature 1 for the scan, up to 2 for the oldest map point, all 1 when every index is equal;
 - points in one voxel average their features; every point reads its voxel's logit back (slice);
 - MapMOS crops scan and map to `max_range_mos` (50 m) around the sensor *before* predicting, so its
-  output has fewer labels than the scan has points. Here every input point gets a logit: points
-  outside [min_range, max_range] are not seen by the network, do not take part in the age
-  normalisation, and get logit 0 (OUTSIDE_CROP_LOGIT): "no evidence", i.e. static under label = logit > 0
-  and neutral in a log-odds belief.
+  output has fewer labels than the scan has points. Here every input point gets a logit: points not
+  within min_range < |p| < max_range (`mosmap_common.within_range`) are not seen by the network, do not
+  take part in the age normalisation, and get logit 0 (OUTSIDE_CROP_LOGIT): "no evidence", i.e. static
+  under label = logit > 0 and neutral in a log-odds belief.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from mos.checkpoint import load_checkpoint, network_from_state_dict
 from mos.config import MOSConfig
 from mos.network import MinkUNet14
 from mos.sparse import slice_points, voxelize
+from mosmap_common import within_range
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "default.pt"
 OUTSIDE_CROP_LOGIT = 0.0
@@ -137,11 +138,7 @@ class ScanToMapMOS:
         return scan_logits, map_logits
 
     def _in_crop(self, points: np.ndarray) -> np.ndarray:
-        ranges = np.linalg.norm(points, axis=1)
-        keep = ranges >= self.config.min_range
-        if self.config.max_range is not None:
-            keep &= ranges <= self.config.max_range
-        return keep
+        return within_range(points, self.config.min_range, self.config.max_range)
 
 
 def _validated(scan_points, map_points, map_timestamps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -34,7 +34,7 @@ class DictBelief:
     def prune(self, center):
         for v in list(self.log_odds):
             c = (np.array(v) + 0.5) * self.voxel_size
-            if np.linalg.norm(c - center) > self.max_range:
+            if np.linalg.norm(c - center) >= self.max_range:
                 del self.log_odds[v]
 
 
@@ -95,11 +95,11 @@ def test_negative_coordinates_use_floor_voxels():
     np.testing.assert_allclose(centers, [[-0.25, -0.25, -0.25]])
 
 
-def test_prune_measures_voxel_centre_and_keeps_exact_range():
+def test_prune_measures_voxel_centre_and_drops_at_exactly_max_range():
     belief = VolumetricBelief(voxel_size=1.0, max_range=10.0)
-    belief.update(np.array([[9.9, 0.2, 0.2], [10.2, 0.2, 0.2]]), np.array([1.0, 1.0]))
-    belief.prune(np.array([-0.5, 0.5, 0.5]))  # centres at exactly 10 m and 11 m
-    np.testing.assert_allclose(belief.voxels()[0], [[9.5, 0.5, 0.5]])
+    belief.update(np.array([[8.9, 0.2, 0.2], [9.9, 0.2, 0.2], [10.2, 0.2, 0.2]]), np.array([1.0, 1.0, 1.0]))
+    belief.prune(np.array([-0.5, 0.5, 0.5]))  # centres at 9 m, exactly 10 m and 11 m
+    np.testing.assert_allclose(belief.voxels()[0], [[8.5, 0.5, 0.5]])
 
 
 def test_memory_is_bounded_by_range_on_a_long_drive():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mapping.local_map import LocalMap
+from mapping.odometry import OdometryConfig
 from tests.ring_sensor import assert_plateau, ring_drive
 
 
@@ -24,8 +25,8 @@ class DictLocalMap:
                 stored.append((tuple(p), scan_index))
 
     def prune(self, center):
-        for v, stored in list(self.voxels.items()):
-            if np.linalg.norm(np.array(stored[0][0]) - center) > self.max_range:
+        for v in list(self.voxels):
+            if np.linalg.norm((np.array(v) + 0.5) * self.voxel_size - center) >= self.max_range:
                 del self.voxels[v]
 
 
@@ -62,12 +63,20 @@ def test_full_voxels_keep_their_oldest_points():
     np.testing.assert_allclose(local_map.points()[2], [0.1, 0.1, 0.1])
 
 
-def test_prune_measures_first_point_not_voxel_centre():
+def test_prune_measures_the_voxel_centre_like_the_belief():
     local_map = LocalMap(voxel_size=1.0, max_points_per_voxel=20, max_range=10.0)
-    local_map.add(np.array([[10.0, 0.0, 0.0], [10.9, 0.0, 0.0]]), scan_index=0)  # one voxel, centre 10.5 m
-    local_map.add(np.array([[11.1, 0.0, 0.0]]), scan_index=0)
+    # voxel [9, 10) x [0, 1) x [0, 1): centre 9.53 m away, first point 10.08 m: kept
+    local_map.add(np.array([[9.99, 0.99, 0.99], [9.1, 0.1, 0.1]]), scan_index=0)
+    # voxel [10, 11) x [0, 1) x [0, 1): centre 10.52 m away, first point 10.01 m: dropped
+    local_map.add(np.array([[10.01, 0.01, 0.01]]), scan_index=1)
     local_map.prune(np.zeros(3))
-    np.testing.assert_allclose(local_map.points(), [[10.0, 0.0, 0.0], [10.9, 0.0, 0.0]])
+    np.testing.assert_allclose(local_map.points(), [[9.99, 0.99, 0.99], [9.1, 0.1, 0.1]])
+
+
+def test_sized_from_the_odometry_config():
+    config = OdometryConfig(voxel_size=0.25, max_points_per_voxel=7, max_range=50.0)
+    local_map = LocalMap.from_config(config)
+    assert (local_map.voxel_size, local_map.max_points_per_voxel, local_map.max_range) == (0.25, 7, 50.0)
 
 
 def test_memory_is_bounded_by_range_on_a_long_drive():
@@ -84,7 +93,7 @@ def test_memory_is_bounded_by_range_on_a_long_drive():
 
 
 def test_empty_map_and_bad_input():
-    local_map = LocalMap()
+    local_map = LocalMap.from_config(OdometryConfig())
     assert local_map.points().shape == (0, 3) and local_map.timestamps().shape == (0,)
     local_map.add(np.empty((0, 3)), 0)
     with pytest.raises(ValueError, match="not finite"):
@@ -92,7 +101,7 @@ def test_empty_map_and_bad_input():
     with pytest.raises(ValueError, match="center"):
         local_map.prune(np.zeros(2))
     with pytest.raises(ValueError, match="max_points_per_voxel"):
-        LocalMap(max_points_per_voxel=0)
+        LocalMap(0.5, max_points_per_voxel=0, max_range=100.0)
 
 
 def test_voxels_match_kiss_icp_voxel_map_on_boundary_values():

@@ -105,3 +105,11 @@ def test_default_constructor_loads_shipped_weights(tmp_path, monkeypatch):
         model = ScanToMapMOS()
     assert model.config.max_range == 30.0
     assert torch.equal(model.network.conv0p1s1.weight, net.conv0p1s1.weight)
+
+
+def test_crop_is_the_odometrys_strict_range_rule(predictor):
+    """min_range < |p| < max_range: a point at exactly 20 m is outside the 20 m crop, one just inside is fed."""
+    scan, map_points, stamps = scene(2)
+    scan[:2] = [[20.0, 0.0, 0.0], [0.0, 19.99, 0.0]]
+    scan_logits, _ = predictor.predict(scan, map_points, stamps)
+    assert scan_logits[0] == OUTSIDE_CROP_LOGIT and scan_logits[1] != OUTSIDE_CROP_LOGIT
