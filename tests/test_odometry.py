@@ -118,6 +118,22 @@ def relative_motion(poses: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("deskew", [False, True])
+def test_wrapper_gives_the_poses_and_frames_of_a_plain_kiss_icp_loop(simulated_drive, deskew):
+    """Runs on every clone: the layer that reaches into KissICP's internals must stay KISS-ICP 1.3's loop."""
+    config = OdometryConfig(deskew=deskew)
+    odometry, kiss = Odometry(config), KissICP(config.to_kiss_config())
+    for index in range(len(simulated_drive)):
+        scan = simulated_drive[index][:, :3].astype(np.float64)
+        timestamps = simulated_drive.point_times(index).astype(np.float64)
+        result = odometry.register(scan, timestamps)
+        frame, _ = kiss.register_frame(scan, timestamps)
+        np.testing.assert_allclose(result.pose, kiss.last_pose, atol=1e-9)
+        np.testing.assert_allclose(result.points, frame, atol=1e-9)
+        assert result.deskewed == deskew
+    assert len(odometry.poses) == len(simulated_drive)
+
+
+@pytest.mark.parametrize("deskew", [False, True])
 def test_odometry_follows_the_simulated_ground_truth(simulated_drive, deskew):
     odometry = Odometry(OdometryConfig(deskew=deskew))
     for index in range(len(simulated_drive)):
