@@ -1,6 +1,6 @@
 """Speed of the per-scan mapping core on real KITTI scans: odometry, local map, volumetric belief.
 
-For every scan of ../shared/data/kitti_city_22 (HDL-64E, about 120k points) and of a simulated HDL-64E drive
+For every scan of MOSMAP_DATA/kitti_city_22 (HDL-64E, about 120k points) and of a simulated HDL-64E drive
 (`mapping.simulation`, `--sim-scans` scans, longer than the 22 real ones, so the map reaches a typical size):
 - odometry: `mapping.odometry.Odometry.register` against KISS-ICP's own loop (`KissICP.register_frame`,
   what `kiss_icp_pipeline` runs per scan) on the same scans in the same run, in lockstep;
@@ -13,7 +13,7 @@ For every scan of ../shared/data/kitti_city_22 (HDL-64E, about 120k points) and 
 Each figure is the median over scans of each scan's fastest of `--passes` passes (other processes on a
 shared machine only ever slow a pass down); Hz = 1 / median seconds. Prints a JSON object and a table.
 
-    flock /tmp/mosmap-heavy.lock python benchmarks/bench_mapping_core.py
+    python -m benchmarks.bench_mapping_core       # from the repository root
 """
 
 import argparse
@@ -29,8 +29,9 @@ from belief import VolumetricBelief
 from mapping.io.semantic_kitti import read_scan
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig
+from tools import parity
 
-DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_city_22"
+DEFAULT_DATA = parity.DATA / "kitti_city_22"
 
 
 def load_scans(folder: Path) -> list[np.ndarray]:

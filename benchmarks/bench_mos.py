@@ -1,8 +1,8 @@
 """Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
 
-    flock /tmp/mosmap-heavy.lock python benchmarks/bench_mos.py [--me-python /work/me-venv/bin/python]
+    python -m benchmarks.bench_mos [--me-python PYTHON]       # from the repository root
 
-Inputs: real KITTI scans (../shared/data/kitti_city_22), scan 10 as the current scan and scans 0-9,
+Inputs: real KITTI scans (MOSMAP_DATA/kitti_city_22), scan 10 as the current scan and scans 0-9,
 registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from
 an 11-scan `mosmap simulate` drive (HDL-64, true poses). Subsampled to 100k (40k scan) and 300k
 (100k scan) points in all. Both implementations run the same MapMOS network with the same random
@@ -12,7 +12,7 @@ load: inference (points in, logits out) at 100k and 300k, and a training step (f
 backward, Adam step) at 100k. Reports medians over repeats, ME / mosmap ratios (of the medians, and
 the median of the per-round ratios), peak RSS growth over the set-up (VmHWM), and the largest logit
 difference between the two. Prints a JSON and a table; the MinkowskiEngine columns need its venv
-(tools/build_minkowski.sh); without it only mosmap is measured.
+(tools/build_minkowski.sh, MOSMAP_ME_VENV); without it only mosmap is measured.
 
 Threads: leave OMP_WAIT_POLICY unset (or ACTIVE). With PASSIVE, mosmap's many short parallel ops
 wake sleeping threads each time and run 2.2x slower (KITTI 100k inference 0.32 -> 0.76 s, training
@@ -34,8 +34,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data" / "kitti_city_22" / "velodyne"
+from tools import parity
+
+KITTI_CITY = parity.DATA / "kitti_city_22" / "velodyne"
 SIZES = {"100k": 100_000, "300k": 300_000}
 SCAN_POINTS = {"100k": 40_000, "300k": 100_000}  # the rest is local map
 SCAN_ID = 10
@@ -57,7 +58,7 @@ def kitti_drive() -> tuple[list[np.ndarray], list[np.ndarray]]:
     odometry = KissICP(load_config(None))
     frames, poses = [], []
     for i in range(SCAN_ID + 1):
-        raw = np.fromfile(DATA / f"{i:06d}.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        raw = np.fromfile(KITTI_CITY / f"{i:06d}.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
         frames.append(odometry.register_frame(raw, np.zeros(0))[0])
         poses.append(odometry.last_pose.copy())
     return frames, poses
@@ -99,19 +100,6 @@ def write_inputs(frames: list[np.ndarray], poses: list[np.ndarray], out_dir: Pat
     return paths
 
 
-def memory_mb(field: str) -> float:
-    """VmRSS (resident now) or VmHWM (peak resident since the last reset) of this process, MB."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"{field} not in /proc/self/status")
-
-
-def reset_peak_memory() -> None:
-    """Start a new VmHWM peak here (Linux: writing 5 to clear_refs resets it to the current RSS)."""
-    Path("/proc/self/clear_refs").write_text("5")
-
-
 def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) -> None:
     """One workload in this process, driven over stdin: `run` times one step, `finish` reports memory.
 
@@ -122,8 +110,8 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) 
     case = np.load(inputs)
     run, network = (_mosmap_runner if impl == "mosmap" else _minkowski_runner)(case, weights, mode)
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-4, weight_decay=1e-4)
-    reset_peak_memory()
-    baseline = memory_mb("VmRSS")
+    parity.reset_peak_rss()
+    baseline = parity.rss_kib("VmRSS") / 1024
     print(json.dumps({"ready": True}), flush=True)
     for command in sys.stdin:
         if command.strip() == "finish":
@@ -138,7 +126,7 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) 
         print(json.dumps({"time_s": time.perf_counter() - start}), flush=True)
     if mode == "inference":
         np.save(logits_out, logits.detach().numpy())
-    print(json.dumps({"peak_rss_mb": memory_mb("VmHWM"), "setup_rss_mb": baseline}), flush=True)
+    print(json.dumps({"peak_rss_mb": parity.rss_kib("VmHWM") / 1024, "setup_rss_mb": baseline}), flush=True)
 
 
 def _network_inputs(case) -> tuple[torch.Tensor, torch.Tensor]:
@@ -166,8 +154,7 @@ def _mosmap_runner(case, weights: Path, mode: str):
 
 
 def _minkowski_runner(case, weights: Path, mode: str):
-    sys.path.insert(0, str(ROOT / "tools"))
-    from make_minkowski_fixtures import MEMapMOSNet
+    from tools.minkowski_net import MEMapMOSNet
 
     net = MEMapMOSNet()
     net.load_state_dict({k[len("mos.") :]: v.float() for k, v in torch.load(weights)["state_dict"].items()})
@@ -187,8 +174,7 @@ def _minkowski_runner(case, weights: Path, mode: str):
 
 def make_minkowski_weights(path: Path) -> None:
     """Seeded random MapMOS weights in MinkowskiEngine's layout, as a Lightning-like checkpoint."""
-    sys.path.insert(0, str(ROOT / "tools"))
-    from make_minkowski_fixtures import SEED, MEMapMOSNet, randomize
+    from tools.minkowski_net import SEED, MEMapMOSNet, randomize
 
     net = MEMapMOSNet()
     randomize(net, torch.Generator().manual_seed(SEED))
@@ -201,11 +187,17 @@ class Worker:
     def __init__(
         self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path, threads: int
     ):
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(ROOT))
-        cmd = [python, __file__, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        cmd = [python, "-m", __spec__.name, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
         self.name, self.log = impl, log
         self.process = subprocess.Popen(
-            cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log.open("w"), text=True
+            cmd,
+            cwd=parity.ROOT,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=log.open("w"),
+            text=True,
         )
         self.ask(None)
 
@@ -242,7 +234,7 @@ def measure(workers: list[Worker], repeats: int) -> dict[str, dict]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--me-python", default="/work/me-venv/bin/python")
+    parser.add_argument("--me-python", default=str(parity.ME_PYTHON), help="default: $MOSMAP_ME_VENV/bin/python")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch / OpenMP threads per worker")
     parser.add_argument("--json", type=Path, help="also write the results here")
@@ -258,9 +250,9 @@ def main() -> None:
         if with_me:
             me_weights = tmp / "mapmos_random.ckpt"
             subprocess.run(
-                [args.me_python, __file__, "--make-me-weights", str(me_weights)],
+                [args.me_python, "-m", __spec__.name, "--make-me-weights", str(me_weights)],
                 check=True,
-                env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                cwd=parity.ROOT,
             )
             from mos.checkpoint import convert_mapmos_checkpoint
 

@@ -1,6 +1,6 @@
 """Simulation speed: seconds and points per scan for every sensor, and the 100-scan hdl64 drive.
 
-    flock /tmp/mosmap-heavy.lock python benchmarks/bench_simulate.py [--scans 20] [--drive-scans 100]
+    python -m benchmarks.bench_simulate [--scans 20] [--drive-scans 100]      # from the repository root
 
 Per sensor it simulates a short drive and reports the median time between consecutive scans written
 (ray casting, labels, noise, writing) and the median points per scan; then it times a whole

@@ -8,7 +8,7 @@ import trimesh
 
 from mapping.mesh_metrics import accuracy, chamfer_distance
 from mapping.tsdf import TSDFVolume
-from mapping.tsdf_parity import compare_voxels, integrate_case
+from tools.parity import compare_voxels, integrate_case
 
 FIXTURES = sorted((Path(__file__).parent / "fixtures" / "vdbfusion").glob("*.npz"))
 
@@ -203,24 +203,10 @@ def test_input_errors_are_clear():
         volume.integrate(np.full((5, 3), np.nan), np.zeros(3))
     with pytest.raises(ValueError, match="index range"):
         volume.integrate(np.full((1, 3), 1e7), np.zeros(3))
-    with pytest.raises(ValueError, match="backend"):
-        TSDFVolume(0.1, 0.3, backend="cuda")
     with pytest.raises(ValueError, match="positive"):
         TSDFVolume(0.0, 0.3)
     with pytest.raises(ValueError, match="threads"):
         TSDFVolume(0.1, 0.3, threads=0)
-    with pytest.raises(NotImplementedError, match="vdbfusion"):
-        volume.write_vdb_grids("grids.vdb")
-
-
-def test_vdbfusion_backend_explains_where_it_installs():
-    try:
-        import vdbfusion  # noqa: F401
-    except ImportError:
-        with pytest.raises(ImportError, match="Python <= 3.10"):
-            TSDFVolume(0.1, 0.3, backend="vdbfusion")
-    else:
-        pytest.skip("vdbfusion is installed here")
 
 
 def test_pose_origin_and_empty_scan():

@@ -2,12 +2,15 @@
 # Build MinkowskiEngine 0.5.4 (CPU only) from its PyPI sdist into a venv OUTSIDE the repository.
 # MinkowskiEngine is only an oracle for parity fixtures and benchmarks; mosmap never imports it.
 # `pip install MinkowskiEngine` fails with current Python/torch, so this script applies the patches
-# the build needs, one step each. Takes ~12 minutes on 2 cores; run it under the heavy lock:
-#   flock /tmp/mosmap-heavy.lock bash tools/build_minkowski.sh [VENV_DIR]
+# the build needs, one step each. Takes ~12 minutes on 2 cores.
+#   bash tools/build_minkowski.sh [VENV_DIR]
+# VENV_DIR defaults to $MOSMAP_ME_VENV, else ../me-venv beside the checkout (where tools/parity.py
+# looks); the sources build in $MOSMAP_ME_BUILD_DIR (default: a new temporary folder).
 set -euo pipefail
 
-VENV="${1:-/work/me-venv}"
-WORK="${ME_BUILD_DIR:-/tmp/me-build}"
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+VENV="${1:-${MOSMAP_ME_VENV:-$ROOT/../me-venv}}"
+WORK="${MOSMAP_ME_BUILD_DIR:-$(mktemp -d)}"
 export MAX_JOBS="${MAX_JOBS:-2}"
 
 echo "== system BLAS (libopenblas-dev)"

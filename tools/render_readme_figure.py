@@ -1,7 +1,7 @@
 """Render the README's picture: a bird's-eye view of a simulated drive, moving points in red.
 
 Needs matplotlib (not a mosmap dependency): `pip install matplotlib`.
-Usage: python tools/render_readme_figure.py SEMANTIC_KITTI_ROOT docs/simulated_drive.png
+Usage (from the repository root): python -m tools.render_readme_figure SEMANTIC_KITTI_ROOT docs/simulated_drive.png
 """
 
 import sys

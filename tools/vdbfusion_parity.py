@@ -1,94 +1,57 @@
 """Golden fixtures from the real vdbfusion, so CI checks our TSDF kernel against it without installing it.
 
 vdbfusion 0.1.6 installs only on Python <= 3.10 with numpy < 2 and its wheels cannot hand their grids to
-Python, so this script runs under three interpreters (tools/setup_vdbfusion_venv.sh makes the other two):
+Python, so this tool runs under three interpreters (tools/setup_vdbfusion_venv.sh makes the other two;
+tools/parity.py says which environment variables name them). From the repository root:
 
-  python tools/vdbfusion_parity.py fixtures [--out DIR]      project venv: build inputs, drive the others,
-                                                           write DIR/<case>.npz and print parity figures
-  VDB_PY tools/vdbfusion_parity.py reference IN.npz OUT/     Python 3.10 venv: integrate with vdbfusion,
-                                                           write OUT/grids.vdb, OUT/mesh_<m>.npz, OUT/timing.json
-  SYS_PY tools/vdbfusion_parity.py read-vdb GRIDS.vdb OUT.npz  Debian python3 + python3-openvdb: grids -> arrays
+  python -m tools.vdbfusion_parity fixtures [--out DIR]          project venv: build inputs, drive the
+                                                                 others, write DIR/<case>.npz, print parity
+  VDB_PY -m tools.vdbfusion_parity reference IN.npz OUT/         Python 3.10 venv: integrate with vdbfusion,
+                                                                 write OUT/grids.vdb, OUT/mesh_<m>.npz,
+                                                                 OUT/timing.json
+  SYS_PY -m tools.vdbfusion_parity read-vdb GRIDS.vdb OUT.npz    python3 + python3-openvdb: grids -> arrays
 
 Inputs (a case = a list of scans with sensor origins, world metres): three real KITTI odometry 00 scans
-with KISS-ICP poses, with and without space carving, and a simulated drive when `mosmap simulate` exists.
+with KISS-ICP poses, with and without space carving, and a simulated drive.
 Every scene is shifted by an offset that is no multiple of the voxel size, keeping points off grid planes.
 Top-level imports are numpy and the standard library only: each interpreter imports what its part needs.
 """
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-VDB_PYTHON = os.environ.get("VDBFUSION_PYTHON", "/work/vdb-venv/bin/python")
-PYOPENVDB_PYTHON = os.environ.get("PYOPENVDB_PYTHON", "/usr/bin/python3")
+from tools.parity import (
+    DATA,
+    ROOT,
+    case_scans,
+    compare_voxels,
+    integrate_case,
+    kiss_icp_scans,
+    reset_peak_rss,
+    rss_kib,
+    save_case,
+    sequence_scans,
+    vdbfusion_reference,
+)
+
 FIXTURES = ROOT / "tests" / "fixtures" / "vdbfusion"
 SCENE_OFFSET = np.array([0.01234, 0.04321, 0.02718])
-_NO_OFFSET = np.zeros(3)  # read-only default: scans stay where they are
-KITTI_00 = ROOT.parent / "shared" / "data" / "kitti_odometry_00_first6"
-
-
-def save_case(
-    path: Path,
-    scans: list[tuple[np.ndarray, np.ndarray]],
-    voxel_size: float,
-    sdf_trunc: float,
-    space_carving: bool,
-    min_weights: tuple[float, ...],
-    source: str,
-) -> None:
-    """One case as npz: points (N,3) float64 of all scans in order, scan_ends (S,), origins (S,3), settings."""
-    np.savez_compressed(
-        path,
-        points=np.concatenate([p for p, _ in scans]),
-        scan_ends=np.cumsum([len(p) for p, _ in scans]),
-        origins=np.stack([o for _, o in scans]),
-        voxel_size=voxel_size,
-        sdf_trunc=sdf_trunc,
-        space_carving=space_carving,
-        min_weights=np.asarray(min_weights, np.float64),
-        source=source,
-    )
-
-
-def case_scans(case) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(points (n,3), origin (3,)) per scan of a loaded case npz (each array read once)."""
-    points, ends, origins = case["points"], case["scan_ends"], case["origins"]
-    starts = np.concatenate([[0], ends[:-1]])
-    return [(points[a:b], origins[i]) for i, (a, b) in enumerate(zip(starts, ends, strict=True))]
-
-
-def rss_kib(field: str) -> int:
-    """This process's resident memory from /proc/self/status: VmRSS (now) or VmHWM (peak), KiB."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    raise RuntimeError(f"{field} missing from /proc/self/status")
-
-
-def reset_peak_rss() -> None:
-    """Make VmHWM start again from the current RSS (Linux clear_refs), to measure one step's peak."""
-    Path("/proc/self/clear_refs").write_text("5")
+KITTI_00 = DATA / "kitti_odometry_00_first6"
 
 
 def run_reference(case_path: Path, out: Path) -> None:
     """(Python 3.10 venv) Integrate a case with vdbfusion; write grids, meshes, time and peak memory growth."""
-    sys.path.insert(0, str(ROOT))
-    from mapping.tsdf import TSDFVolume
+    import vdbfusion
 
     case = dict(np.load(case_path))
     scans = [(np.ascontiguousarray(p), np.ascontiguousarray(o)) for p, o in case_scans(case)]
     out.mkdir(parents=True, exist_ok=True)
-    volume = TSDFVolume(
-        float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]), backend="vdbfusion"
-    )
+    volume = vdbfusion.VDBVolume(float(case["voxel_size"]), float(case["sdf_trunc"]), bool(case["space_carving"]))
     reset_peak_rss()
     rss_before = rss_kib("VmRSS")
     start = time.perf_counter()
@@ -96,10 +59,11 @@ def run_reference(case_path: Path, out: Path) -> None:
         volume.integrate(points, origin)
     seconds = time.perf_counter() - start
     peak_growth_mib = (rss_kib("VmHWM") - rss_before) / 1024
-    volume.write_vdb_grids(out / "grids.vdb")
+    volume.extract_vdb_grids(str(out / "grids.vdb"))
     for i, m in enumerate(case["min_weights"]):
-        mesh = volume.extract_mesh(float(m))
-        np.savez(out / f"mesh_{i}.npz", vertices=mesh.vertices, faces=mesh.faces)
+        vertices, faces = volume.extract_triangle_mesh(fill_holes=False, min_weight=float(m))
+        faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        np.savez(out / f"mesh_{i}.npz", vertices=np.asarray(vertices), faces=faces)
     (out / "timing.json").write_text(
         json.dumps(
             {"integrate_s": seconds, "points": int(case["scan_ends"][-1]), "peak_rss_growth_mib": peak_growth_mib}
@@ -128,100 +92,15 @@ def read_vdb(grids_path: Path, out: Path) -> None:
     np.savez(out, ijk=ijk[order], tsdf=tsdf[order], weight=weight[order_w])
 
 
-def _run(python: str, *args: str) -> None:
-    if not Path(python).exists():
-        raise FileNotFoundError(f"{python} not found: run tools/setup_vdbfusion_venv.sh first")
-    subprocess.run(
-        [python, str(Path(__file__).resolve()), *args], check=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=ROOT
-    )
-
-
-def run_vdbfusion(case_path: Path, workdir: Path) -> dict:
-    """Integrate a case with vdbfusion in the 3.10 venv; returns its timing.json (integrate_s, points, memory)."""
-    _run(VDB_PYTHON, "reference", str(case_path), str(workdir))
-    return json.loads((workdir / "timing.json").read_text())
-
-
-def vdbfusion_reference(case_path: Path, workdir: Path) -> dict:
-    """vdbfusion's result for a case: ijk, tsdf, weight arrays, meshes (one per min weight) and its timing."""
-    result = run_vdbfusion(case_path, workdir)
-    _run(PYOPENVDB_PYTHON, "read-vdb", str(workdir / "grids.vdb"), str(workdir / "voxels.npz"))
-    result.update(np.load(workdir / "voxels.npz"))
-    result["meshes"] = [dict(np.load(workdir / f"mesh_{i}.npz")) for i in range(len(np.load(case_path)["min_weights"]))]
-    return result
-
-
-def _to_world(points: np.ndarray, pose: np.ndarray, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sensor-frame points (N,3) and a (4,4) world <- sensor pose -> (world points + offset, origin + offset)."""
-    return points @ pose[:3, :3].T + pose[:3, 3] + offset, pose[:3, 3] + offset
-
-
-def kiss_icp_scans(
-    paths: list[Path],
-    keep_range: tuple[float, float] = (0.0, np.inf),
-    stride: int = 1,
-    offset: np.ndarray = _NO_OFFSET,
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Real KITTI .bin scans registered with KISS-ICP (MapMOS's odometry settings), in world metres.
-
-    Registration sees every point; every `stride`-th point within `keep_range` metres is returned.
-    """
-    from kiss_icp.config import load_config
-    from kiss_icp.kiss_icp import KissICP
-
-    config = load_config(None)
-    config.data.deskew, config.data.min_range, config.data.max_range = False, 3.0, 100.0
-    config.mapping.voxel_size = 0.5
-    odometry = KissICP(config)
-    scans = []
-    for path in paths:
-        points = np.fromfile(path, np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
-        odometry.register_frame(points, np.zeros(0))
-        distance = np.linalg.norm(points, axis=1)
-        kept = points[(distance > keep_range[0]) & (distance < keep_range[1])][::stride]
-        scans.append(_to_world(kept, odometry.last_pose, offset))
-    return scans
-
-
-def sequence_scans(
-    root: Path, n_scans: int, stride: int = 1, offset: np.ndarray = _NO_OFFSET
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The first n_scans of a SemanticKITTI sequence (e.g. `mosmap simulate` output), every `stride`-th
-    point, in world metres."""
-    from mapping.io.semantic_kitti import SemanticKittiSequence
-
-    sequence = SemanticKittiSequence(root)
-    poses = sequence.poses
-    return [
-        _to_world(sequence.scan(i)[::stride, :3].astype(np.float64), poses[i], offset)
-        for i in range(min(n_scans, len(sequence)))
-    ]
-
-
 def simulated_scans(workdir: Path, n_scans: int, stride: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """A drive from `mosmap simulate` (hdl64), every `stride`-th point, world metres, shifted by SCENE_OFFSET.
 
     The simulated street has axis-aligned planes at round coordinates; the shift keeps them off grid planes.
     """
+    from mapping.simulation import simulate
+
     root = workdir / "sim"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "mapping.cli",
-            "simulate",
-            str(root),
-            "--sensor",
-            "hdl64",
-            "--scans",
-            str(n_scans),
-            "--seed",
-            str(seed),
-        ],
-        check=True,
-        cwd=ROOT,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
-    )
+    simulate(root, "hdl64", n_scans, seed)
     return sequence_scans(root, n_scans, stride, SCENE_OFFSET)
 
 
@@ -250,11 +129,9 @@ def cases(workdir: Path) -> dict[str, Path]:
 
 def write_fixtures(out: Path) -> None:
     """Build the cases, run vdbfusion on each, store inputs + its voxels + meshes, print our parity."""
-    sys.path.insert(0, str(ROOT))
     import trimesh
 
     from mapping.mesh_metrics import chamfer_distance
-    from mapping.tsdf_parity import compare_voxels, integrate_case
 
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -286,7 +163,7 @@ def main() -> None:
     grids.add_argument("out", type=Path)
     args = parser.parse_args()
     if args.command == "fixtures":
-        write_fixtures(args.out)
+        write_fixtures(args.out.resolve())
     elif args.command == "reference":
         run_reference(args.inputs, args.out)
     else:

@@ -4,20 +4,19 @@
 `integrate(points, origin)` walks a 3D-DDA along each ray over [depth - trunc, depth + trunc] (from
 the sensor when space carving), sets sdf = signed distance from the point to each voxel centre (sign
 from its projection on the ray), and updates voxels with sdf > -trunc by a running weighted mean of
-min(trunc, sdf). The default backend is our numba kernel on a hash of 8^3 voxel blocks (memory grows
-with the observed surface, never with the scene's bounding box); `backend="vdbfusion"` runs the real
-vdbfusion package where it is importable (Python <= 3.10 with numpy < 2).
+min(trunc, sdf). The voxels live in a hash of 8^3 voxel blocks (numba kernels, `mapping.tsdf.kernels`),
+so memory grows with the observed surface, never with the scene's bounding box. The real vdbfusion
+(Python <= 3.10, numpy < 2) is only the reference of the parity fixtures: tools/vdbfusion_parity.py.
 """
-
-import os
 
 import numpy as np
 import trimesh
 
 from belief.voxel_hash import AXIS_OFFSET, unpack_keys
-from mosmap_common import atomic_path
 
-BACKENDS = ("numba", "vdbfusion")
+# Measured with benchmarks/bench_tsdf.py on 2 cores (see the README): one thread integrates KITTI-sized
+# scans faster than two, because the two-thread path records and then fuses every update.
+DEFAULT_THREADS = 1
 _MAX_LOAD = 0.5
 _INITIAL_SLOTS = 1 << 13
 # Pools start large and grow 4x: zeroed pages cost no memory until written (np.zeros maps them
@@ -58,35 +57,22 @@ class TSDFVolume:
     """A truncated signed distance field built from LiDAR rays, meshed with marching cubes.
 
     voxel_size and sdf_trunc in metres (stored as float32, as VDBFusion does); space_carving also
-    updates the free space between the sensor and each point. backend: "numba" (default) or
-    "vdbfusion" (the reference library, same calls). threads (numba backend): how many threads
-    integrate, None for numba's thread count (all cores unless NUMBA_NUM_THREADS says otherwise); the
-    result is identical bit for bit for any count. On 2 free cores 2 threads integrate a 100-scan
-    hdl64 drive about 1.3x faster than 1; where another process keeps a core busy, threads=1 is faster.
+    updates the free space between the sensor and each point. threads: how many threads integrate
+    (default DEFAULT_THREADS, the faster on KITTI-sized scans as measured; None: numba's thread count,
+    all cores unless NUMBA_NUM_THREADS says otherwise); the result is identical bit for bit for any count.
     """
 
     def __init__(
-        self,
-        voxel_size: float,
-        sdf_trunc: float,
-        space_carving: bool = False,
-        backend: str = "numba",
-        threads: int | None = None,
+        self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, threads: int | None = DEFAULT_THREADS
     ):
         if not voxel_size > 0 or not sdf_trunc > 0:
             raise ValueError(f"voxel_size and sdf_trunc must be positive, got {voxel_size} and {sdf_trunc}")
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be at least 1 (or None: all of numba's), got {threads}")
         self.voxel_size = float(np.float32(voxel_size))
         self.sdf_trunc = float(np.float32(sdf_trunc))
         self.space_carving = bool(space_carving)
-        self.backend = backend
-        if backend == "numba":
-            self._impl = _NumbaBackend(self, threads)
-        else:
-            self._impl = _VDBFusionBackend(self)
+        self._impl = _BlockHash(self, threads)
 
     def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float = 1.0) -> None:
         """Fuse one scan: points (N,3) float64 world metres, origin (3,) sensor position in metres.
@@ -113,26 +99,19 @@ class TSDFVolume:
         a cube is meshed only when all 8 corner voxels are observed with weight >= min_weight."""
         return self._impl.extract_mesh(float(min_weight))
 
-    def write_vdb_grids(self, path: str | os.PathLike) -> None:
-        """vdbfusion backend: write its tsdf and weight grids to an OpenVDB file, atomically (vdbfusion's
-        wheels give Python no other way to its voxels; read the file with pyopenvdb)."""
-        if self.backend != "vdbfusion":
-            raise NotImplementedError("write_vdb_grids needs backend='vdbfusion'; use voxels() with numba")
-        self._impl.write_grids(path)
-
     @property
     def n_blocks(self) -> int:
-        """Allocated 8^3 voxel blocks (numba backend): the memory footprint is n_blocks * 4 KiB."""
+        """Allocated 8^3 voxel blocks: the memory footprint is n_blocks * 4 KiB."""
         return self._impl.n_blocks
 
     def __repr__(self) -> str:
         return (
             f"TSDFVolume(voxel_size={self.voxel_size:g}, sdf_trunc={self.sdf_trunc:g}, "
-            f"space_carving={self.space_carving}, backend={self.backend!r})"
+            f"space_carving={self.space_carving})"
         )
 
 
-class _NumbaBackend:
+class _BlockHash:
     """P partitions, each an open-addressing hash of block keys -> rows of a (rows, 512, 2) float32 pool
     of (tsdf, weight) pairs, stacked as (P, slots) and (P, rows, 512, 2) arrays; P = threads."""
 
@@ -269,39 +248,3 @@ class _NumbaBackend:
         from mapping.tsdf.mesh import mesh_from_blocks
 
         return mesh_from_blocks(*self._blocks(), self._volume.voxel_size, min_weight)
-
-
-class _VDBFusionBackend:
-    """The real vdbfusion.VDBVolume behind the same calls (Python <= 3.10, numpy < 2)."""
-
-    def __init__(self, volume: TSDFVolume):
-        try:
-            import vdbfusion
-        except ImportError as err:
-            raise ImportError(
-                "backend='vdbfusion' needs the vdbfusion package, which installs only on Python <= 3.10 with "
-                "numpy < 2 (see tools/setup_vdbfusion_venv.sh); use backend='numba' otherwise"
-            ) from err
-        self._volume = volume
-        self._vdb = vdbfusion.VDBVolume(volume.voxel_size, volume.sdf_trunc, volume.space_carving)
-        self.n_blocks = 0
-
-    def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float) -> None:
-        if weight == 1.0:
-            self._vdb.integrate(points, origin)
-        else:
-            self._vdb.integrate(points, origin, weight=weight)
-
-    def write_grids(self, path: str | os.PathLike) -> None:
-        with atomic_path(path) as tmp:
-            self._vdb.extract_vdb_grids(str(tmp))
-
-    def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        raise NotImplementedError(
-            "vdbfusion's wheels do not expose their grids to Python: write them with "
-            "TSDFVolume.write_vdb_grids(path) and read them with pyopenvdb (tools/vdbfusion_parity.py read-vdb)"
-        )
-
-    def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
-        vertices, faces = self._vdb.extract_triangle_mesh(fill_holes=False, min_weight=min_weight)
-        return trimesh.Trimesh(np.asarray(vertices), np.asarray(faces, dtype=np.int64).reshape(-1, 3), process=False)
