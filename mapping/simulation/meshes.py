@@ -81,9 +81,6 @@ class Mesh:
     def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "Mesh":
         return Mesh(self.vertices @ np.asarray(rotation).T + translation, self.triangles, self.materials)
 
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.vertices.min(axis=0), self.vertices.max(axis=0)
-
 
 def boxes(
     centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray | float = 0.0, material: str | np.ndarray = "concrete"

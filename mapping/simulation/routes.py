@@ -81,14 +81,6 @@ class Path:
         """(M,) absolute curvature, 1/metres."""
         return np.abs(np.gradient(self.heading, self.s))
 
-    def shifted(self, lateral: np.ndarray) -> "Path":
-        """This path moved sideways by `lateral` (M,) metres, positive to the left: lane changes, parking."""
-        normal = np.stack([-np.sin(self.heading), np.cos(self.heading)], axis=1)
-        return Path.from_points(self.xy + normal * np.asarray(lateral)[:, None])
-
-    def reversed(self) -> "Path":
-        return Path.from_points(self.xy[::-1])
-
 
 def _densify(points: np.ndarray) -> np.ndarray:
     out = [points[:1]]
