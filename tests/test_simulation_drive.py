@@ -246,3 +246,47 @@ def test_interrupted_simulation_keeps_the_earlier_drive(tmp_path):
     after = {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
     assert after == before
     assert [p.name for p in (tmp_path / "sequences").iterdir()] == ["00"], "no half-written drive left behind"
+
+
+def test_interrupted_simulation_into_a_new_folder_leaves_nothing(tmp_path):
+    from mapping.simulation import simulate
+
+    def crash(done: int, _total: int) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate(tmp_path / "new" / "drive", "livox-mid40", 2, seed=0, progress=crash)
+    assert list(tmp_path.iterdir()) == [], "the folders it made are gone"
+
+
+def error_line(result) -> str:
+    """The one line a failed command printed."""
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1, result.output
+    return lines[0]
+
+
+def test_cli_bad_arguments_give_one_line_and_leave_nothing(tmp_path):
+    runner = CliRunner()
+    negative = runner.invoke(app, ["simulate", str(tmp_path / "out"), "--seed", "-1", "--scans", "1"])
+    assert negative.exit_code == 2 and error_line(negative) == "error: seed must be 0 or more, got -1"
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("keep me")
+    for target in (a_file, a_file / "sub"):
+        result = runner.invoke(app, ["simulate", str(target), "--scans", "1"])
+        assert result.exit_code == 2 and error_line(result).startswith(f"error: {target}: ")
+        assert "not a folder" in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"] and a_file.read_text() == "keep me"
+
+
+def test_cli_help_shows_flags_without_a_value_and_the_usage_names_out():
+    help_text = CliRunner().invoke(app, ["simulate", "--help"]).output
+    assert "[OPTIONS] OUT" in help_text.splitlines()[0] and "{" not in help_text.splitlines()[0]
+    assert "<bool>" not in help_text
+    overwrite = next(line for line in help_text.splitlines() if "--overwrite" in line)
+    assert overwrite.split()[:2] == ["--overwrite", "Replace"]
+
+
+def test_cli_counts_one_scan_in_the_singular(tmp_path):
+    result = CliRunner().invoke(app, ["simulate", str(tmp_path), "--sensor", "livox-mid40", "--scans", "1"])
+    assert result.exit_code == 0 and result.output.strip().endswith(f"wrote 1 scan to {tmp_path}/sequences/00")

@@ -19,11 +19,12 @@ and `out/poses/00.txt` (a copy of poses.txt where kiss-icp's KITTI loader looks 
 The world frame is the LiDAR frame of pose 0. Same seed, same bytes.
 """
 
+import contextlib
 import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -202,23 +203,56 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Simulate a labelled drive into the SemanticKITTI root `out`; returns the sequence folder."""
+    """Simulate a labelled drive into the SemanticKITTI root `out`; returns the sequence folder.
+
+    Bad arguments raise ValueError before anything is written (`check_arguments`); a failure while
+    simulating leaves no folder behind that it created.
+    """
+    check_arguments(out, sensor, scans, seed, overwrite)
+    out = Path(out)
+    model = SENSORS[sensor]
+    folder = out / "sequences" / "00"
+    with _removed_on_failure(out, folder.parent, folder, out / "poses"):
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".00.partial-", dir=folder.parent))
+        try:
+            _write_drive(staging, model, scans, seed, progress)
+            _move_into(staging, folder)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        write_text_atomic(out / "poses" / "00.txt", (folder / "poses.txt").read_text())
+    return folder
+
+
+def check_arguments(out: str | os.PathLike, sensor: str, scans: int, seed: int, overwrite: bool = False) -> None:
+    """ValueError with a one-line reason for arguments `simulate` cannot use: an unknown sensor, scans < 1,
+    a negative seed (numpy's seeds are non-negative), or an `out` that is, or lies under, a file; and
+    FileExistsError where `out` holds a sequence simulate did not write and `overwrite` is off."""
     if sensor not in SENSORS:
         raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
     if scans < 1:
         raise ValueError(f"scans must be at least 1, got {scans}")
-    model = SENSORS[sensor]
-    folder = Path(out) / "sequences" / "00"
-    _check_target(folder, overwrite)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".00.partial-", dir=folder.parent))
+    if seed < 0:
+        raise ValueError(f"seed must be 0 or more, got {seed}")
+    out = Path(out)
+    existing = next(p for p in (out, *out.parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(f"{out}: " + ("a file" if existing == out else f"{existing} is a file") + ", not a folder")
+    _check_target(out / "sequences" / "00", overwrite)
+
+
+@contextlib.contextmanager
+def _removed_on_failure(out: Path, *inside: Path) -> Iterator[None]:
+    """If the block raises, remove the folders that did not exist before it (`out`, any missing parents of
+    it, the `inside` folders) and are empty by then: a failed run leaves the tree as it found it."""
+    new = [p for p in reversed((out, *out.parents)) if not p.exists()] + [p for p in inside if not p.exists()]
     try:
-        _write_drive(staging, model, scans, seed, progress)
-        _move_into(staging, folder)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    write_text_atomic(Path(out) / "poses" / "00.txt", (folder / "poses.txt").read_text())
-    return folder
+        yield
+    except BaseException:
+        for folder in reversed(new):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
 
 
 def _write_drive(
