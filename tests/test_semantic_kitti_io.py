@@ -203,3 +203,38 @@ def test_failed_write_leaves_the_old_file(tmp_path):
         write_scan(tmp_path / "a.bin", np.ones((3, 5)))
     assert read_scan(tmp_path / "a.bin").shape == (3, 4)
     assert [p.name for p in tmp_path.iterdir()] == ["a.bin"]
+
+
+def test_a_sequence_folder_opens_directly_with_or_without_labels(tmp_path):
+    folder, scans, labels, _ = make_sequence(tmp_path, np.random.default_rng(6), count=2)
+    direct = SemanticKittiSequence(folder)
+    assert direct.folder == folder and len(direct) == 2
+    np.testing.assert_array_equal(direct.scan(1), scans[1])
+    np.testing.assert_array_equal(direct.labels(1), labels[1])
+    unlabelled = tmp_path / "drive"
+    write_scan(unlabelled / "velodyne" / "000000.bin", scans[0])
+    sequence = SemanticKittiSequence(unlabelled)
+    np.testing.assert_array_equal(sequence[0], scans[0])
+    with pytest.raises(DataError, match=r"drive/labels/000000\.label: label file not found"):
+        sequence.labels(0)
+
+
+def test_scan_index_out_of_range_names_the_count(tmp_path):
+    make_sequence(tmp_path, np.random.default_rng(7), count=3)
+    sequence = SemanticKittiSequence(tmp_path)
+    np.testing.assert_array_equal(sequence.scan(-1), sequence.scan(2))
+    for index in (3, -4):
+        with pytest.raises(IndexError, match=rf"scan {index} out of range: .*velodyne holds 3 scans"):
+            sequence.scan(index)
+    with pytest.raises(IndexError, match="holds 3 scans"):
+        sequence.labels(3)
+    assert len(list(sequence)) == 3, "iteration stops at the end"
+
+
+def test_empty_scan_warns_and_reads_as_no_points(tmp_path):
+    path = tmp_path / "velodyne" / "000000.bin"
+    path.parent.mkdir()
+    path.write_bytes(b"")
+    with pytest.warns(UserWarning, match=r"000000\.bin: empty scan \(0 points\)"):
+        scan = SemanticKittiSequence(tmp_path).scan(0)
+    assert scan.shape == (0, 4)

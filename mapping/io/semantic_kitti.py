@@ -1,6 +1,6 @@
 """SemanticKITTI sequences: scans, labels, calibration, times and poses.
 
-Layout of a sequence folder `<root>/sequences/<seq>/`:
+Layout of a sequence folder (`<root>/sequences/<seq>/`, or any folder laid out the same way):
     velodyne/NNNNNN.bin   float32 (N,4): x y z intensity, metres, LiDAR frame
     labels/NNNNNN.label   uint32 (N,): semantic class in the low 16 bits, instance id in the high 16
     calib.txt             `KEY: v1 ... v12` lines; Tr maps LiDAR -> left camera
@@ -77,9 +77,11 @@ def read_scan(path: str | os.PathLike, nonfinite: str = "drop") -> np.ndarray:
     """Read a KITTI .bin scan as float32 (N,4) x y z intensity.
 
     Rows with NaN/inf coordinates are dropped with a warning giving their count (`nonfinite="drop"`)
-    or make a DataError (`nonfinite="error"`).
+    or make a DataError (`nonfinite="error"`). An empty file is a scan without points, with a warning.
     """
     points = _raw_scan(path)
+    if len(points) == 0:
+        warnings.warn(f"{path}: empty scan (0 points)", stacklevel=2)
     return points[_finite_rows(points, path, nonfinite)]
 
 
@@ -195,20 +197,26 @@ def lidar_to_camera_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray
 
 
 class SemanticKittiSequence:
-    """One sequence of a SemanticKITTI root: `SemanticKittiSequence(root, "00")[i]` is scan i's (N,4) points.
+    """One SemanticKITTI sequence: `SemanticKittiSequence(path)[i]` is scan i's (N,4) points.
 
-    Points with NaN/inf coordinates are handled per `nonfinite` ("drop" or "error"); `labels(i)` drops
-    the same rows, so scan and labels always match.
+    `path` is a sequence folder itself (`path/velodyne/*.bin`, labels optional in `path/labels/`, as
+    KITTI's downloads and ../shared/data are laid out) or a SemanticKITTI root, whose
+    `path/sequences/00` is opened; `sequence="07"` opens `path/sequences/07`. Points with NaN/inf
+    coordinates are handled per `nonfinite` ("drop" or "error"); `labels(i)` drops the same rows, so
+    scan and labels always match.
     """
 
-    def __init__(self, root: str | os.PathLike, sequence: str = "00", nonfinite: str = "drop") -> None:
-        self.root = Path(root)
-        self.sequence = str(sequence).zfill(2)
-        self.folder = self.root / "sequences" / self.sequence
+    def __init__(self, path: str | os.PathLike, sequence: str | None = None, nonfinite: str = "drop") -> None:
+        path = Path(path)
+        if sequence is None and (path / "velodyne").is_dir():
+            self.folder = path
+        else:
+            self.folder = path / "sequences" / str(sequence or "00").zfill(2)
         self.velodyne_dir = self.folder / "velodyne"
         self.labels_dir = self.folder / "labels"
         if not self.velodyne_dir.is_dir():
-            raise DataError(f"{self.velodyne_dir}: scan folder not found (expected <root>/sequences/<seq>/velodyne)")
+            expected = "<sequence>/velodyne or <root>/sequences/<seq>/velodyne"
+            raise DataError(f"{self.velodyne_dir}: scan folder not found (expected {expected})")
         if nonfinite not in NONFINITE_POLICIES:
             raise ValueError(f"nonfinite must be one of {NONFINITE_POLICIES}, got {nonfinite!r}")
         self.nonfinite = nonfinite
@@ -220,18 +228,24 @@ class SemanticKittiSequence:
     def __getitem__(self, index: int) -> np.ndarray:
         return self.scan(index)
 
+    def scan_file(self, index: int) -> Path:
+        """Path of scan `index`'s .bin (negative indices count from the end); IndexError naming the count."""
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"scan {index} out of range: {self.velodyne_dir} holds {len(self)} scans")
+        return self.scan_files[index]
+
     def label_file(self, index: int) -> Path:
         """Path of scan `index`'s labels/NNNNNN.label (which may not exist)."""
-        return self.labels_dir / (self.scan_files[index].stem + ".label")
+        return self.labels_dir / (self.scan_file(index).stem + ".label")
 
     def scan(self, index: int) -> np.ndarray:
         """Scan `index` as float32 (N,4) x y z intensity, LiDAR frame."""
-        return read_scan(self.scan_files[index], self.nonfinite)
+        return read_scan(self.scan_file(index), self.nonfinite)
 
     def labels(self, index: int) -> np.ndarray:
         """Labels of scan `index` as uint32 (N,), checked against the scan's point count."""
-        raw = _raw_scan(self.scan_files[index])
-        labels = read_labels(self.label_file(index), len(raw), self.scan_files[index])
+        raw = _raw_scan(self.scan_file(index))
+        labels = read_labels(self.label_file(index), len(raw), self.scan_file(index))
         return self._rows_kept(index, raw, labels)
 
     def point_times(self, index: int) -> np.ndarray | None:
@@ -239,23 +253,23 @@ class SemanticKittiSequence:
 
         Read from timestamps/NNNNNN.npy (written by `mosmap simulate`); None where the sequence has none.
         """
-        path = self.folder / "timestamps" / (self.scan_files[index].stem + ".npy")
+        path = self.folder / "timestamps" / (self.scan_file(index).stem + ".npy")
         if not path.is_file():
             return None
         try:
             times = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as error:
             raise DataError(f"{path}: not a readable .npy array ({error})") from None
-        raw = _raw_scan(self.scan_files[index])
+        raw = _raw_scan(self.scan_file(index))
         if times.ndim != 1 or len(times) != len(raw):
-            raise DataError(f"{path}: {times.size} timestamps but {self.scan_files[index]} has {len(raw)} points")
+            raise DataError(f"{path}: {times.size} timestamps but {self.scan_file(index)} has {len(raw)} points")
         return self._rows_kept(index, raw, times)
 
     def _rows_kept(self, index: int, raw: np.ndarray, values: np.ndarray) -> np.ndarray:
         """`values`, one per point of scan `index`'s file (`raw`), restricted to the rows `scan(index)` keeps."""
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # scan(index) reports the dropped rows once
-            return values[_finite_rows(raw, self.scan_files[index], self.nonfinite)]
+            return values[_finite_rows(raw, self.scan_file(index), self.nonfinite)]
 
     @property
     def calibration(self) -> dict[str, np.ndarray]:
