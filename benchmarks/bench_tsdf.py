@@ -98,7 +98,7 @@ def main() -> None:
             statistics.median(r[0] for r in runs),
             statistics.median(r[1] for r in runs),
         )
-    vdb_s = contenders.get("vdbfusion", (float("nan"),))[0]
+    vdb_s = contenders["vdbfusion"][0] if vdb_runs else None
     result = {
         "source": source,
         "scans": len(scans),
@@ -113,7 +113,7 @@ def main() -> None:
                 "integrate_s_median": s,
                 "points_per_s": n_points / s,
                 "peak_rss_growth_mib": mib,
-                "speedup_vs_vdbfusion": vdb_s / s,
+                "speedup_vs_vdbfusion": vdb_s / s if vdb_s else None,
             }
             for name, (s, mib) in contenders.items()
         },
@@ -129,9 +129,10 @@ def main() -> None:
     )
     for name in contenders:
         r = result[name]
+        ratio = f"{r['speedup_vs_vdbfusion']:11.2f}x" if vdb_runs else f"{'-':>12s}"
         print(
             f"{name:16s} {r['integrate_s_median']:11.3f} {r['points_per_s'] / 1e6:10.2f} "
-            f"{r['peak_rss_growth_mib']:20.0f} {r['speedup_vs_vdbfusion']:11.2f}x"
+            f"{r['peak_rss_growth_mib']:20.0f} {ratio}"
         )
     if agreement:
         print(

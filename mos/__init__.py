@@ -1,7 +1,7 @@
 """Scan2Map moving object segmentation (MapMOS) in pure PyTorch, on CPU or GPU.
 
     >>> from mos import ScanToMapMOS
-    >>> model = ScanToMapMOS.from_checkpoint("mapmos.pt")        # or ScanToMapMOS() for shipped weights
+    >>> model = ScanToMapMOS.from_checkpoint("mapmos.pt")        # ScanToMapMOS(): default.pt, once it ships
     >>> scan_logits, map_logits = model.predict(scan, local_map, map_scan_indices)
     >>> moving = scan_logits > 0
 
