@@ -17,7 +17,7 @@ from kiss_icp.kiss_icp import KissICP
 from kiss_icp.preprocess import Preprocessor
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from mapping.poses import write_kitti_poses, write_tum_poses
+from mapping.io.poses import write_kitti_poses, write_tum_poses
 
 
 class OdometryConfig(BaseModel):
@@ -157,9 +157,7 @@ class Odometry:
         squared_range = np.einsum("ij,ij->i", frame, frame)
         kept = np.flatnonzero((squared_range > self.config.min_range**2) & (squared_range < self.config.max_range**2))
         if kept.shape[0] == 0:
-            raise ValueError(
-                f"no point of the scan lies between {self.config.min_range} and {self.config.max_range} m"
-            )
+            raise ValueError(f"no point of the scan lies between {self.config.min_range} and {self.config.max_range} m")
         frame = np.ascontiguousarray(frame[kept])
 
         # KissICP.register_frame's steps, keeping the downsampled frame it adds to its map.

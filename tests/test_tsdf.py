@@ -89,7 +89,7 @@ def test_result_is_identical_for_any_thread_count():
     reference = volumes[0].voxels()
     assert len(reference[0]) > 10_000
     for volume in volumes[1:]:
-        for got, want in zip(volume.voxels(), reference):
+        for got, want in zip(volume.voxels(), reference, strict=True):
             np.testing.assert_array_equal(got, want)
 
 
@@ -101,14 +101,14 @@ def test_growing_tables_and_pools_mid_scan_changes_nothing(monkeypatch, threads)
     reference = TSDFVolume(0.1, 0.3)
     for points, origin in scans:
         reference.integrate(points, origin)
-    monkeypatch.setattr("mapping.tsdf._INITIAL_SLOTS", 16)
-    monkeypatch.setattr("mapping.tsdf._INITIAL_BLOCKS", 4)
-    monkeypatch.setattr("mapping.tsdf._MAX_RECORDS", 5000)
+    monkeypatch.setattr("mapping.tsdf.volume._INITIAL_SLOTS", 16)
+    monkeypatch.setattr("mapping.tsdf.volume._INITIAL_BLOCKS", 4)
+    monkeypatch.setattr("mapping.tsdf.volume._MAX_RECORDS", 5000)
     grown = TSDFVolume(0.1, 0.3, threads=threads)
     for points, origin in scans:
         grown.integrate(points, origin)
     assert grown.n_blocks == reference.n_blocks > 1000
-    for got, want in zip(grown.voxels(), reference.voxels()):
+    for got, want in zip(grown.voxels(), reference.voxels(), strict=True):
         np.testing.assert_array_equal(got, want)
 
 
@@ -231,6 +231,6 @@ def test_pose_origin_and_empty_scan():
     a.integrate(points, pose)
     b.integrate(points, pose[:3, 3])
     b.integrate(np.zeros((0, 3)), pose[:3, 3])
-    for x, y in zip(a.voxels(), b.voxels()):
+    for x, y in zip(a.voxels(), b.voxels(), strict=True):
         np.testing.assert_array_equal(x, y)
     assert len(TSDFVolume(0.1, 0.3).extract_mesh().faces) == 0
