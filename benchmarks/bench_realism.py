@@ -68,7 +68,11 @@ def folder_statistics(velodyne: Path, labels: Path | None, beams: int, columns: 
 def summarise(rows: list[dict]) -> dict[str, float]:
     """Median of each statistic over scans, plus the spread of the moving share."""
     names = {name for row in rows for name in row}
-    out = {name: float(np.nanmedian([row.get(name, np.nan) for row in rows])) for name in names if any(np.isfinite(row.get(name, np.nan)) for row in rows)}
+    out = {
+        name: float(np.nanmedian([row.get(name, np.nan) for row in rows]))
+        for name in names
+        if any(np.isfinite(row.get(name, np.nan)) for row in rows)
+    }
     shares = np.array([row["moving_share"] for row in rows if "moving_share" in row])
     if len(shares):
         out["moving_share_p90"] = float(np.percentile(shares, 90))
@@ -111,7 +115,15 @@ def main() -> None:
                 root = args.data / name
                 if (root / "velodyne").is_dir():
                     labels = root / "labels" if (root / "labels").is_dir() else None
-                    real[name] = summarise(folder_statistics(root / "velodyne", labels, beams, columns, args.real_every if name != "kitti_odometry_00_first6" else 1))
+                    real[name] = summarise(
+                        folder_statistics(
+                            root / "velodyne",
+                            labels,
+                            beams,
+                            columns,
+                            args.real_every if name != "kitti_odometry_00_first6" else 1,
+                        )
+                    )
             result[sensor] = {"sim": summarise(sim_rows), "real": real, "seeds": args.seeds, "scans": args.scans}
     print(json.dumps(result, indent=2))
     for sensor, block in result.items():

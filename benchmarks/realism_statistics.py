@@ -100,7 +100,9 @@ def car_like(cluster: np.ndarray) -> bool:
     """A cluster whose box has a car's dimensions and whose centre is 7-13 m away."""
     distance = np.hypot(*cluster[:, :2].mean(axis=0))
     dims = box_dimensions(cluster)
-    return CAR_RANGE[0] <= distance <= CAR_RANGE[1] and all(low <= d <= high for d, (low, high) in zip(dims, CAR_BOX, strict=True))
+    return CAR_RANGE[0] <= distance <= CAR_RANGE[1] and all(
+        low <= d <= high for d, (low, high) in zip(dims, CAR_BOX, strict=True)
+    )
 
 
 def rings_of(xyz: np.ndarray, beams: int) -> np.ndarray:
@@ -140,7 +142,14 @@ def range_image_statistics(xyz: np.ndarray, beams: int, columns: int) -> dict[st
     distance = np.linalg.norm(xyz, axis=1)
     elevation = np.degrees(np.arcsin(np.clip(xyz[:, 2] / np.maximum(distance, 1e-9), -1, 1)))
     far = distance > 15
-    centres = np.array([np.median(elevation[(ring == k) & far]) if ((ring == k) & far).sum() > 20 else np.median(elevation[ring == k]) for k in range(ring.max() + 1)])
+    centres = np.array(
+        [
+            np.median(elevation[(ring == k) & far])
+            if ((ring == k) & far).sum() > 20
+            else np.median(elevation[ring == k])
+            for k in range(ring.max() + 1)
+        ]
+    )
     spread = [elevation[ring == k].std() for k in range(ring.max() + 1)]
     return {
         "empty_pixels": float(empty.mean()),
@@ -175,7 +184,9 @@ def scan_statistics(points: np.ndarray, beams: int, columns: int, rng: np.random
         "elevation_top_deg": float(np.percentile(elevation, 99.9)),
         "elevation_bottom_deg": float(np.percentile(elevation, 0.1)),
         "road_intensity": float(np.median(intensity[ground])),
-        "road_intensity_far_to_near": float(np.median(intensity[road_far]) / max(np.median(intensity[road_near]), 1e-6)) if road_far.sum() > 50 and road_near.any() else float("nan"),
+        "road_intensity_far_to_near": float(np.median(intensity[road_far]) / max(np.median(intensity[road_near]), 1e-6))
+        if road_far.sum() > 50 and road_near.any()
+        else float("nan"),
         "bright_share": float((intensity > 0.8).mean()),
     }
     if beams:
@@ -188,4 +199,7 @@ def moving_statistics(points: np.ndarray, labels: np.ndarray) -> dict[str, float
     semantic = labels & 0xFFFF
     moving = (semantic >= 251) & (semantic <= 259)
     near = np.linalg.norm(points[:, :3], axis=1) < 8
-    return {"moving_share": float(moving.mean()), "moving_within_8m": float((moving & near).sum() / max(moving.sum(), 1))}
+    return {
+        "moving_share": float(moving.mean()),
+        "moving_within_8m": float((moving & near).sum() / max(moving.sum(), 1)),
+    }

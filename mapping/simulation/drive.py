@@ -226,7 +226,8 @@ def _write_drive(
 ) -> None:
     """Simulate and write every file of the sequence folder."""
     world = build_world(model, scans, seed)
-    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid)
+    calibration = model.calibrate(np.random.default_rng(np.random.SeedSequence([seed, 2])))
+    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid, calibration)
     noise_seeds = np.random.SeedSequence([seed, 1]).spawn(scans)
     for k in range(scans):
         sweep = caster.cast(world.ego, k * model.period, k, np.random.default_rng(noise_seeds[k]))

@@ -1,7 +1,9 @@
 """Triangle meshes built from primitives (boxes, cylinders, blobs), each triangle tagged with a material.
 
 Everything is plain numpy: vertices (V,3) float64 metres, triangles (T,3) int64, materials (T,) int32.
-Materials index `MATERIALS`, whose reflectivity drives the simulated intensity and dropout.
+Materials index `MATERIALS`, whose reflectivity (albedo at 905 nm) drives the simulated intensity and
+dropout; `SPECULAR`, `TRANSMISSION`, `POROUS` and `RETROREFLECTIVE` name the materials that return light
+otherwise (see `mapping.simulation.optics`).
 """
 
 from dataclasses import dataclass, field
@@ -18,6 +20,7 @@ MATERIALS = {
     "facade": 0.35,
     "facade_light": 0.60,
     "glass": 0.05,
+    "window": 0.05,
     "roof": 0.25,
     "wood": 0.30,
     "foliage": 0.55,
@@ -26,10 +29,19 @@ MATERIALS = {
     "sign": 0.95,
     "concrete": 0.40,
     "paint": 0.50,
+    "paint_dark": 0.04,
+    "paint_mid": 0.18,
+    "plate": 0.90,
+    "marking": 0.70,
     "tyre": 0.06,
     "skin": 0.40,
     "cloth": 0.30,
 }
+SPECULAR = ("glass", "window", "metal", "paint", "paint_dark", "paint_mid")  # return falls off fast away from normal incidence
+TRANSMISSION = {"glass": 0.85, "window": 0.15}  # share of rays that pass through (vehicle glass, shop and flat
+# windows in front of the building's mass) and return nothing
+POROUS = {"foliage": 0.5}  # mean depth (metres) a ray travels into the volume before a leaf returns it
+RETROREFLECTIVE = ("sign", "plate")  # return light to the sensor at any incidence: intensity near 1
 MATERIAL_ID = {name: index for index, name in enumerate(MATERIALS)}
 REFLECTIVITY = np.array(list(MATERIALS.values()), dtype=np.float32)
 
@@ -162,3 +174,12 @@ def prism(bottom: np.ndarray, top: np.ndarray, material: str) -> Mesh:
         b = (a + 1) % 4
         faces += [[a, b, b + 4], [a, b + 4, a + 4]]
     return Mesh(vertices, np.array(faces), np.full(len(faces), MATERIAL_ID[material], dtype=np.int32))
+
+
+def rounded_box(
+    center: np.ndarray, size: np.ndarray, roundness: float = 0.3, material: str = "paint", subdivisions: int = 3
+) -> Mesh:
+    """A box of full `size` (3,) metres with rounded edges (a superellipsoid): `roundness` 1 is an ellipsoid, near 0 a box."""
+    vertices, triangles = _icosphere(subdivisions)
+    vertices = np.sign(vertices) * np.abs(vertices) ** roundness * (np.asarray(size) / 2) + np.asarray(center)
+    return Mesh(vertices, triangles, np.full(len(triangles), MATERIAL_ID[material], dtype=np.int32))

@@ -1,11 +1,14 @@
 """Casting one sweep: every ray leaves the sensor pose of its own firing time, agents stand where they are then.
 
-Two Open3D RaycastingScenes do the work, each hit by one `cast_rays` call a scan:
-- the static scene (built once a drive) gets all rays of the sweep in world coordinates;
+Three Open3D RaycastingScenes do the work, each hit by one `cast_rays` call a scan:
+- the static scene (built once a drive) gets all rays of the sweep in world coordinates, each from its
+  own laser (lasers sit at their own heights in the sensor head);
 - the agent atlas holds every agent shape (and each pedestrian gait pose) once, far apart; each ray
   that may meet an agent is moved into that agent's body frame at the ray's own time (and onto the
   atlas entry of its gait pose), so agent motion within the sweep is exact per ray, not sliced.
-The nearer hit wins. Hits from the atlas farther than the sensor's range are ignored, which is why
+- the carrier car's body, in the sensor frame, blocks the steepest rays and returns some as static points.
+The nearest hit wins; `mapping.simulation.optics` turns hits into returns (speckle, glass, dropout, noise,
+mixed pixels, intensity). Hits from the atlas farther than the sensor's range are ignored, which is why
 atlas entries sit further apart than any range.
 """
 
@@ -16,21 +19,22 @@ import numpy as np
 from mapping.io.semantic_kitti import STATIC
 from mapping.simulation.agents import MOVING_SPEED, PEDESTRIAN_HEIGHTS, Agent
 from mapping.simulation.geometry import rotation_matrices
-from mapping.simulation.meshes import MATERIAL_ID, REFLECTIVITY, Mesh
-from mapping.simulation.sensors import Sensor
+from mapping.simulation import optics
+from mapping.simulation.meshes import MATERIAL_ID, Mesh
+from mapping.simulation.sensors import Calibration, Sensor
 from mapping.simulation.shapes import (
     GAIT_POSES,
     MAX_SWING,
     STRIDE,
     VEHICLES,
     cyclist_mesh,
+    ego_body_mesh,
     pedestrian_mesh,
     vehicle_mesh,
 )
 from mapping.simulation.streets import StreetGrid
 from mapping.simulation.trajectory import Trajectory
 
-MARKING_REFLECTIVITY = 0.7  # road paint
 ATLAS_SPACING = 700.0
 
 
@@ -95,79 +99,111 @@ class Sweep:
 
 
 class SweepCaster:
-    """Casts sweeps of one sensor in one static scene with a set of agents."""
+    """Casts sweeps of one unit (`calibration`) of one sensor in one static scene with a set of agents."""
 
     def __init__(
-        self, sensor: Sensor, static_mesh: Mesh, agents: list[Agent], atlas: AgentAtlas, grid: StreetGrid | None = None
+        self,
+        sensor: Sensor,
+        static_mesh: Mesh,
+        agents: list[Agent],
+        atlas: AgentAtlas,
+        grid: StreetGrid | None = None,
+        calibration: Calibration | None = None,
     ) -> None:
         self.sensor = sensor
+        self.calibration = calibration
         self.grid = grid
-        self.asphalt = np.asarray(static_mesh.materials == MATERIAL_ID["asphalt"])
+        self.static_materials = np.asarray(static_mesh.materials)
         self.static_scene = _scene(static_mesh)
-        self.static_reflectivity = REFLECTIVITY[static_mesh.materials]
         self.atlas = atlas
-        self.atlas_reflectivity = REFLECTIVITY[atlas.mesh.materials]
         self.agents = agents
+        body = ego_body_mesh(sensor)
+        self.ego_scene = _scene(body)
+        self.ego_materials = np.asarray(body.materials)
 
     def cast(self, ego: Trajectory, sweep_start: float, scan_index: int, rng: np.random.Generator) -> Sweep:
-        """Sweep `scan_index`, starting at `sweep_start` seconds, from the ego trajectory; `rng` draws noise
-        and dropout."""
+        """Sweep `scan_index`, starting at `sweep_start` seconds, from the ego trajectory; `rng` draws jitter,
+        noise, speckle and dropout. Points come ring by ring (laser by laser, each in firing order), as
+        spinning LiDARs write them."""
         sensor = self.sensor
-        group_times, local_dirs = sensor.firing(scan_index, rng)
-        beams = local_dirs.shape[1]
+        group_times, local_dirs = sensor.firing(scan_index, rng, self.calibration)
+        groups, beams = local_dirs.shape[:2]
+        emitters = np.broadcast_to(sensor.emitters(), local_dirs.shape)
         pose = ego.sample(sweep_start + group_times)
         rotation = rotation_matrices(pose["yaw"], pose["pitch"], pose["roll"])
         origins = pose["position"]
         world_dirs = np.einsum("gij,gbj->gbi", rotation, local_dirs)
-        ray_origins = np.repeat(origins, beams, axis=0)
+        world_origins = origins[:, None, :] + np.einsum("gij,gbj->gbi", rotation, emitters)
+        ray_origins = world_origins.reshape(-1, 3)
         flat_dirs = world_dirs.reshape(-1, 3)
 
         t_hit, primitive, normal = _cast(self.static_scene, ray_origins, flat_dirs)
-        static_hit = np.minimum(primitive, len(self.static_reflectivity) - 1)
-        reflectivity = self.static_reflectivity[static_hit]
+        material = self.static_materials[np.minimum(primitive, len(self.static_materials) - 1)]
         if self.grid is not None:
-            road = np.isfinite(t_hit) & self.asphalt[static_hit]
+            road = np.isfinite(t_hit) & (material == MATERIAL_ID["asphalt"])
             where = ray_origins[road] + flat_dirs[road] * t_hit[road, None]
-            reflectivity[np.nonzero(road)[0][self.grid.on_marking(where[:, 0], where[:, 1])]] = MARKING_REFLECTIVITY
+            material[np.nonzero(road)[0][self.grid.on_marking(where[:, 0], where[:, 1])]] = MATERIAL_ID["marking"]
         labels = np.full(len(t_hit), STATIC, dtype=np.uint32)
         centre = local_dirs.mean(axis=1)
         centre /= np.linalg.norm(centre, axis=1, keepdims=True)
         spread = np.arccos(np.clip(np.einsum("gbi,gi->gb", local_dirs, centre).min(axis=1), -1, 1))
         fan = (np.einsum("gij,gj->gi", rotation, centre), spread)
-        self._cast_agents(sweep_start + group_times, origins, world_dirs, fan, t_hit, normal, reflectivity, labels)
-
+        self._cast_agents(sweep_start + group_times, origins, world_origins, world_dirs, fan, t_hit, normal, material, labels)
         local = local_dirs.reshape(-1, 3)
+        self._cast_ego_body(emitters.reshape(-1, 3), local, rotation, t_hit, normal, material, labels)
+
         cos_incidence = np.abs(np.einsum("ij,ij->i", normal, flat_dirs))
-        hit = np.isfinite(t_hit) & (t_hit >= sensor.min_range) & (t_hit <= sensor.max_range)
-        signal = (
-            reflectivity * np.maximum(cos_incidence, 0.05) * (0.5 * sensor.max_range / np.maximum(t_hit, 1e-3)) ** 2
-        )
-        keep_probability = (1 - sensor.dropout) * np.clip(signal / 0.05, 0, 1)
-        keep = hit & (rng.random(len(t_hit)) < keep_probability)
-        ranges = t_hit[keep] + rng.normal(0, sensor.range_noise, int(keep.sum()))
-        intensity = np.clip(
-            reflectivity[keep] * (0.3 + 0.7 * cos_incidence[keep]) + rng.normal(0, 0.02, len(ranges)), 0, 1
-        )
+        t_hit, passes = optics.penetrate(t_hit, material, rng)
+        static_pairs = (labels.reshape(groups, beams)[:-1] == STATIC) & (labels.reshape(groups, beams)[1:] == STATIC)
+        t_hit = optics.mix_edges(t_hit.reshape(groups, beams), static_pairs, rng).reshape(-1)
+        hit = np.isfinite(t_hit) & (t_hit >= sensor.min_range) & (t_hit <= sensor.max_range) & ~passes
+        keep = hit & (rng.random(len(t_hit)) < optics.keep_probability(sensor, t_hit, material, cos_incidence))
+        keep = np.nonzero(keep.reshape(groups, beams).T.reshape(-1))[0]
+        keep = (keep % groups) * beams + keep // groups
+        ranges = t_hit[keep] + optics.range_noise(sensor, t_hit[keep], cos_incidence[keep], rng)
+        values = optics.intensity(sensor, t_hit[keep], material[keep], cos_incidence[keep], rng)
+        points = emitters.reshape(-1, 3)[keep] + local[keep] * ranges[:, None]
         times = np.repeat(group_times, beams)[keep]
-        return Sweep(
-            (local[keep] * ranges[:, None]).astype(np.float32),
-            intensity.astype(np.float32),
-            labels[keep],
-            times.astype(np.float32),
-        )
+        return Sweep(points.astype(np.float32), values.astype(np.float32), labels[keep], times.astype(np.float32))
+
+    def _cast_ego_body(
+        self,
+        emitters: np.ndarray,
+        local_dirs: np.ndarray,
+        rotation: np.ndarray,
+        t_hit: np.ndarray,
+        normal: np.ndarray,
+        material: np.ndarray,
+        labels: np.ndarray,
+    ) -> None:
+        """Rays (R,) from the lasers `emitters` (R,3) along `local_dirs` (R,3), sensor frame, that meet the carrier
+        car first: its body blocks them and returns them as static points (labels 9, in place). `rotation` (G,3,3)
+        turns the body normals into the world frame, as the other normals are."""
+        down = np.nonzero(local_dirs[:, 2] < 0)[0]
+        ego_t, primitive, ego_normal = _cast(self.ego_scene, emitters[down], local_dirs[down])
+        first = np.isfinite(ego_t) & ~(ego_t >= t_hit[down])
+        rays = down[first]
+        t_hit[rays] = ego_t[first]
+        beams = len(t_hit) // len(rotation)
+        normal[rays] = np.einsum("kij,kj->ki", rotation[rays // beams], ego_normal[first])
+        material[rays] = self.ego_materials[primitive[first]]
+        labels[rays] = STATIC
 
     def _cast_agents(
         self,
         times: np.ndarray,
         origins: np.ndarray,
+        ray_origins: np.ndarray,
         world_dirs: np.ndarray,
         fan: tuple[np.ndarray, np.ndarray],
         t_hit: np.ndarray,
         normal: np.ndarray,
-        reflectivity: np.ndarray,
+        material: np.ndarray,
         labels: np.ndarray,
     ) -> None:
         """Cast the rays that may meet an agent in the atlas and keep hits nearer than the static ones (in place).
+
+        `origins` (G,3) is the sensor's position at each group's time, `ray_origins` (G,B,3) each laser's.
 
         `fan` is each ray group's central world direction (G,3) and angular half-width (G,) radians: groups
         whose fan misses an agent's bounding cone are skipped before single rays are tested.
@@ -202,7 +238,7 @@ class SweepCaster:
             body = rotation_matrices(state["yaw"][group], state["pitch"][group], state["roll"][group])
             entry = self.atlas.entries_for(agent, state["speed"][group], state["distance"][group])
             local_origin = (
-                np.einsum("kji,kj->ki", body, origins[group] - state["position"][group]) + self.atlas.offsets[entry]
+                np.einsum("kji,kj->ki", body, ray_origins[group, beam] - state["position"][group]) + self.atlas.offsets[entry]
             )
             local_dir = np.einsum("kji,kj->ki", body, world_dirs[group, beam])
             ray_ids.append(group * beams + beam)
@@ -224,7 +260,7 @@ class SweepCaster:
         rays = ray_ids[first]
         t_hit[rays] = agent_t[first]
         normal[rays] = np.einsum("kij,kj->ki", np.concatenate(bodies)[first], agent_normal[first])
-        reflectivity[rays] = self.atlas_reflectivity[primitive[first]]
+        material[rays] = self.atlas.mesh.materials[primitive[first]]
         classes = np.array([[a.static_class, a.moving_class] for a in self.agents], dtype=np.uint32)
         agent = agent_ids[first]
         labels[rays] = classes[agent, moving[first].astype(np.int64)] | ((agent.astype(np.uint32) + 1) << 16)

@@ -9,7 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.simulation.geometry import rotation_matrices
-from mapping.simulation.meshes import Mesh, blob, boxes, cylinder, prism, sphere
+from mapping.simulation.meshes import Mesh, blob, boxes, cylinder, prism, rounded_box, sphere
+from mapping.simulation.sensors import Sensor
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ VEHICLES = {
 }
 CAR_SHAPES = ("sedan", "hatchback", "suv")
 CROWN_CLEARANCE = 3.4
+EGO_CABIN_HEIGHT = 0.5  # metres from the carrier car's belt line to its roof
 GAIT_POSES = 9  # leg swings a pedestrian mesh comes in, from -MAX_SWING to +MAX_SWING
 MAX_SWING = 0.45  # radians: leg swing of a brisk walk
 STRIDE = 1.4  # metres a gait cycle
@@ -150,3 +152,20 @@ def tree_mesh(rng: np.random.Generator, height: float, crown_radius: float) -> M
 
 def bush_mesh(rng: np.random.Generator, radius: float) -> Mesh:
     return blob([0, 0, radius * 0.6], [radius, radius * rng.uniform(0.7, 1.3), radius * 0.75], rng, 0.25, 1)
+
+
+def ego_body_mesh(sensor: Sensor) -> Mesh:
+    """The carrier car in the sensor frame: a rounded lower body up to the bonnet and a shorter, narrower
+    cabin up to the roof `ego_body[2]` metres below the sensor origin. The cabin blocks the steepest rays
+    ahead and behind (the blind zone is longer than wide); the bonnet and boot return a few points."""
+    length, width, roof_depth, centre_x = sensor.ego_body
+    ground = -sensor.mount_height
+    belt = -roof_depth - EGO_CABIN_HEIGHT
+    lower = rounded_box([centre_x, 0.0, (ground + belt) / 2], [length, width, belt - ground], 0.25, "paint_dark")
+    cabin = rounded_box(
+        [centre_x - 0.05 * length, 0.0, belt - 0.1 + (EGO_CABIN_HEIGHT + 0.1) / 2],
+        [0.5 * length, width - 0.2, EGO_CABIN_HEIGHT + 0.1],
+        0.35,
+        "paint_dark",
+    )
+    return Mesh.concatenate([lower, cabin])

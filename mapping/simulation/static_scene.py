@@ -235,9 +235,9 @@ def _facade(
         add(0.0, z0 + 3.1, (width, 0.3, 0.2), 0.12, "concrete")
         for u in bay_centres:
             if floor == 0:
-                add(u, z0 + 1.5, (width / bays * 0.8, 0.06, 2.4), 0.02, "glass")
+                add(u, z0 + 1.5, (width / bays * 0.8, 0.06, 2.4), 0.02, "window")
                 continue
-            add(u, z0 + 1.7, (1.2, 0.06, 1.5), 0.02, "glass")
+            add(u, z0 + 1.7, (1.2, 0.06, 1.5), 0.02, "window")
             add(u, z0 + 0.9, (1.4, 0.25, 0.1), 0.15, "concrete")
             if balconies and floor % 2 == 1:
                 add(u, z0 + 0.15, (2.0, 1.1, 0.15), 1.1, "concrete")
