@@ -1,8 +1,8 @@
 """Realism: statistics of simulated hdl64 and os1-128 drives against the real KITTI and Ouster scans.
 
-    flock /tmp/mosmap-heavy.lock python benchmarks/bench_realism.py [--seeds 3] [--scans 10] [--data ../shared/data]
+    python benchmarks/bench_realism.py [--seeds 3] [--scans 30] [--data ../shared/data]
 
-For each sensor it simulates `--seeds` drives of `--scans` scans, computes the statistics of
+For each sensor it simulates `--seeds` drives of `--scans` scans, computes, on every `--sim-every`-th scan, the statistics of
 `realism_statistics.scan_statistics` on every scan (and the moving share from the labels), and the
 same on the matching real folders (every `--real-every`-th scan). A simulated value passes when it lies
 inside the range of the real folders' medians or within 25 % of the nearest one; the moving share
@@ -96,7 +96,8 @@ def verdict(name: str, value: float, real: list[float]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--scans", type=int, default=10, help="scans a simulated drive")
+    parser.add_argument("--scans", type=int, default=30, help="scans a simulated drive")
+    parser.add_argument("--sim-every", type=int, default=3, help="use every n-th simulated scan")
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     parser.add_argument("--real-every", type=int, default=3, help="use every n-th real scan")
     parser.add_argument("--sensors", nargs="+", default=list(REAL))
@@ -109,7 +110,7 @@ def main() -> None:
             sim_rows = []
             for seed in range(args.seeds):
                 folder = simulate(Path(tmp) / f"{sensor}-{seed}", sensor, args.scans, seed)
-                sim_rows += folder_statistics(folder / "velodyne", folder / "labels", beams, columns, 1)
+                sim_rows += folder_statistics(folder / "velodyne", folder / "labels", beams, columns, args.sim_every)
             real = {}
             for name in REAL[sensor]:
                 root = args.data / name

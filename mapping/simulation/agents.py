@@ -224,10 +224,10 @@ class AgentFactory:
     def add_ego_lane_companions(self) -> None:
         """A lead car ahead of the ego and a car following it, both in the ego lane, stopping when the ego stops."""
         for sign in (1, -1):
-            if self.rng.random() > 0.8:
+            if self.rng.random() > 0.55:
                 continue
             lag = float(self.rng.uniform(1.0, 2.5))
-            gap = float(self.rng.uniform(9.0, 16.0))
+            gap = float(self.rng.uniform(12.0, 30.0))
             kind, shape = self.vehicle_kind() if sign < 0 else ("car", CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))])
             s = self.ego.s_at(self.times + sign * lag) + sign * gap
             self.add(
@@ -249,7 +249,7 @@ class AgentFactory:
         for _ in range(count):
             cyclist = self.rng.random() < 0.2
             path = lanes["cyclist" if cyclist else "vehicle"]
-            meet = self.rng.uniform(0, self.duration)
+            meet = self.rng.uniform(-5.0, self.duration + 5.0)
             cruise = self.rng.uniform(4.0, 7.0) if cyclist else self.rng.uniform(7.0, 13.0)
             s_meet = path.length - self.ego.s_at(meet) + self.rng.uniform(-20, 40)
             s_start = float(np.clip(s_meet - cruise * meet, 0, path.length - 50))
@@ -339,7 +339,7 @@ class AgentFactory:
         """People walking along the ego's sidewalks (some standing first, some pausing) and crossing at junctions."""
         for _ in range(walkers):
             t = self.rng.uniform(0, self.duration)
-            s = self.ego.s_at(t) + self.rng.uniform(-10, 60)
+            s = self.ego.s_at(t) + self.rng.uniform(-30, 90)
             x, y, heading = self.ego.path.at(np.array([s]))
             axis = 0 if abs(np.cos(heading[0])) > 0.7 else 1
             street = min(self.grid.streets(axis), key=lambda st: abs(st.offset - (y[0] if axis == 0 else x[0])))

@@ -125,10 +125,10 @@ def build_world(sensor: Sensor, scans: int, seed: int) -> World:
     scene = StaticSceneBuilder(layout_rng, grid, terrain, route_xy).build((low[0], high[0], low[1], high[1]))
     factory = AgentFactory(agent_rng, grid, terrain, motion, duration)
     factory.add_ego_lane_companions()
-    factory.add_oncoming(3 + int(duration / 2.5))
+    factory.add_oncoming(3 + int(duration / 3))
     factory.add_cross_traffic(2)
     factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
-    factory.add_pedestrians(4 + int(duration / 1.5), 2)
+    factory.add_pedestrians(2 + int(duration / 3), 2)
     return World(
         sensor, scans, grid, terrain, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents
     )

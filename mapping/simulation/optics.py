@@ -45,7 +45,7 @@ def mix_edges(t: np.ndarray, same_surface_kind: np.ndarray, rng: np.random.Gener
     t = t.copy()
     a, b = t[:-1], t[1:]
     both = same_surface_kind & np.isfinite(a) & np.isfinite(b)
-    edge = both & (np.abs(np.where(both, a - b, 0.0)) > MIXED_JUMP)
+    edge = both & (np.abs(np.where(both, a, 0.0) - np.where(both, b, 0.0)) > MIXED_JUMP)
     edge &= rng.random(edge.shape) < MIXED_SHARE
     group, beam = np.nonzero(edge)
     far_is_next = b[group, beam] > a[group, beam]
