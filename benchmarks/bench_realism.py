@@ -2,8 +2,8 @@
 
     python benchmarks/bench_realism.py [--seeds 3] [--scans 30] [--data ../shared/data]
 
-For each sensor it simulates `--seeds` drives of `--scans` scans, computes, on every `--sim-every`-th scan, the statistics of
-`realism_statistics.scan_statistics` on every scan (and the moving share from the labels), and the
+For each sensor it simulates `--seeds` drives of `--scans` scans, computes the statistics of
+`realism_statistics.scan_statistics` on every `--sim-every`-th scan (and the moving share from the labels), and the
 same on the matching real folders (every `--real-every`-th scan). A simulated value passes when it lies
 inside the range of the real folders' medians or within 25 % of the nearest one; the moving share
 passes when its median over scans is 1-5 %. Prints a JSON object, then a table.

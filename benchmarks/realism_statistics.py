@@ -46,7 +46,8 @@ def ground_plane(xyz: np.ndarray, rng: np.random.Generator, hypotheses: int = 20
 
 
 def ground_roughness(ground_xyz: np.ndarray) -> float:
-    """Median over 2 x 2 m cells (>= 20 points, within 30 m) of the std of heights about each cell's own plane, metres."""
+    """Median over 2 x 2 m cells (>= 20 points, within 30 m) of the std of heights about each cell's own plane,
+    metres."""
     near = ground_xyz[np.hypot(ground_xyz[:, 0], ground_xyz[:, 1]) < 30]
     cell = np.floor(near[:, :2] / CELL).astype(np.int64)
     _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
@@ -71,7 +72,8 @@ def isolated_share(xyz: np.ndarray, ground: np.ndarray) -> float:
 
 
 def clusters(xyz: np.ndarray, ground: np.ndarray) -> list[np.ndarray]:
-    """Non-ground points within 40 m grouped by 26-connected occupied 0.25 m voxels; clusters of >= 20 points, as (M,3) arrays."""
+    """Non-ground points within 40 m grouped by 26-connected occupied 0.25 m voxels; clusters of >= 20 points,
+    each as an (M,3) array."""
     keep = ~ground & (np.hypot(xyz[:, 0], xyz[:, 1]) < CLUSTER_RANGE) & (xyz[:, 2] < 4.0)
     pts = xyz[keep]
     if not len(pts):
@@ -130,7 +132,8 @@ def rings_of(xyz: np.ndarray, beams: int) -> np.ndarray:
 
 
 def range_image_statistics(xyz: np.ndarray, beams: int, columns: int) -> dict[str, float]:
-    """Empty share of the (ring, azimuth column) image, mean length of empty runs along a ring, ring geometry (degrees)."""
+    """Empty share of the (ring, azimuth column) image, mean length of empty runs along a ring, ring geometry
+    (degrees)."""
     ring = rings_of(xyz, beams)
     azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
     column = np.clip(((azimuth + np.pi) / (2 * np.pi) * columns).astype(np.int64), 0, columns - 1)
@@ -160,7 +163,8 @@ def range_image_statistics(xyz: np.ndarray, beams: int, columns: int) -> dict[st
 
 
 def scan_statistics(points: np.ndarray, beams: int, columns: int, rng: np.random.Generator) -> dict[str, float]:
-    """All statistics of one scan (see the module docstring); fractions in [0, 1], lengths in metres, angles in degrees."""
+    """All statistics of one scan (see the module docstring); fractions in [0, 1], lengths in metres, angles in
+    degrees."""
     points = np.asarray(points, dtype=np.float64)
     points = points[np.linalg.norm(points[:, :3], axis=1) > 0.1]
     xyz, intensity = points[:, :3], points[:, 3]

@@ -29,7 +29,7 @@ MATERIALS = {
     "sign": 0.95,
     "concrete": 0.40,
     "paint": 0.50,
-    "paint_dark": 0.04,
+    "paint_dark": 0.03,
     "paint_mid": 0.18,
     "plate": 0.90,
     "marking": 0.70,
@@ -37,13 +37,19 @@ MATERIALS = {
     "skin": 0.40,
     "cloth": 0.30,
 }
-SPECULAR = ("glass", "window", "metal", "paint", "paint_dark", "paint_mid")  # return falls off fast away from normal incidence
+SPECULAR = (
+    "glass",
+    "window",
+    "metal",
+    "paint",
+    "paint_dark",
+    "paint_mid",
+)  # return falls off fast away from normal incidence
 TRANSMISSION = {"glass": 0.85, "window": 0.15}  # share of rays that pass through (vehicle glass, shop and flat
 # windows in front of the building's mass) and return nothing
 POROUS = {"foliage": 0.5}  # mean depth (metres) a ray travels into the volume before a leaf returns it
 RETROREFLECTIVE = ("sign", "plate")  # return light to the sensor at any incidence: intensity near 1
 MATERIAL_ID = {name: index for index, name in enumerate(MATERIALS)}
-REFLECTIVITY = np.array(list(MATERIALS.values()), dtype=np.float32)
 
 _BOX_CORNERS = (
     np.array(
@@ -179,7 +185,8 @@ def prism(bottom: np.ndarray, top: np.ndarray, material: str) -> Mesh:
 def rounded_box(
     center: np.ndarray, size: np.ndarray, roundness: float = 0.3, material: str = "paint", subdivisions: int = 3
 ) -> Mesh:
-    """A box of full `size` (3,) metres with rounded edges (a superellipsoid): `roundness` 1 is an ellipsoid, near 0 a box."""
+    """A box of full `size` (3,) metres with rounded edges (a superellipsoid): `roundness` 1 is an ellipsoid,
+    near 0 a box."""
     vertices, triangles = _icosphere(subdivisions)
     vertices = np.sign(vertices) * np.abs(vertices) ** roundness * (np.asarray(size) / 2) + np.asarray(center)
     return Mesh(vertices, triangles, np.full(len(triangles), MATERIAL_ID[material], dtype=np.int32))

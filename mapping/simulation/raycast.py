@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.io.semantic_kitti import STATIC
+from mapping.simulation import optics
 from mapping.simulation.agents import MOVING_SPEED, PEDESTRIAN_HEIGHTS, Agent
 from mapping.simulation.geometry import rotation_matrices
-from mapping.simulation import optics
 from mapping.simulation.meshes import MATERIAL_ID, Mesh
 from mapping.simulation.sensors import Calibration, Sensor
 from mapping.simulation.shapes import (
@@ -148,14 +148,16 @@ class SweepCaster:
         centre /= np.linalg.norm(centre, axis=1, keepdims=True)
         spread = np.arccos(np.clip(np.einsum("gbi,gi->gb", local_dirs, centre).min(axis=1), -1, 1))
         fan = (np.einsum("gij,gj->gi", rotation, centre), spread)
-        self._cast_agents(sweep_start + group_times, origins, world_origins, world_dirs, fan, t_hit, normal, material, labels)
+        near_agent = self._cast_agents(
+            sweep_start + group_times, origins, world_origins, world_dirs, fan, t_hit, normal, material, labels
+        )
         local = local_dirs.reshape(-1, 3)
         self._cast_ego_body(emitters.reshape(-1, 3), local, rotation, t_hit, normal, material, labels)
 
         cos_incidence = np.abs(np.einsum("ij,ij->i", normal, flat_dirs))
         t_hit, passes = optics.penetrate(t_hit, material, rng)
-        static_pairs = (labels.reshape(groups, beams)[:-1] == STATIC) & (labels.reshape(groups, beams)[1:] == STATIC)
-        t_hit = optics.mix_edges(t_hit.reshape(groups, beams), static_pairs, rng).reshape(-1)
+        mixable = ((labels == STATIC) & ~near_agent).reshape(groups, beams)
+        t_hit = optics.mix_edges(t_hit.reshape(groups, beams), mixable[:-1] & mixable[1:], rng).reshape(-1)
         hit = np.isfinite(t_hit) & (t_hit >= sensor.min_range) & (t_hit <= sensor.max_range) & ~passes
         keep = hit & (rng.random(len(t_hit)) < optics.keep_probability(sensor, t_hit, material, cos_incidence))
         keep = np.nonzero(keep.reshape(groups, beams).T.reshape(-1))[0]
@@ -200,8 +202,10 @@ class SweepCaster:
         normal: np.ndarray,
         material: np.ndarray,
         labels: np.ndarray,
-    ) -> None:
+    ) -> np.ndarray:
         """Cast the rays that may meet an agent in the atlas and keep hits nearer than the static ones (in place).
+        Returns a mask (R,) of the rays that passed within an agent's bounding sphere (their edges stay unmixed:
+        a mixed pixel there would float inside the agent's box with a static label).
 
         `origins` (G,3) is the sensor's position at each group's time, `ray_origins` (G,B,3) each laser's.
 
@@ -238,7 +242,8 @@ class SweepCaster:
             body = rotation_matrices(state["yaw"][group], state["pitch"][group], state["roll"][group])
             entry = self.atlas.entries_for(agent, state["speed"][group], state["distance"][group])
             local_origin = (
-                np.einsum("kji,kj->ki", body, ray_origins[group, beam] - state["position"][group]) + self.atlas.offsets[entry]
+                np.einsum("kji,kj->ki", body, ray_origins[group, beam] - state["position"][group])
+                + self.atlas.offsets[entry]
             )
             local_dir = np.einsum("kji,kj->ki", body, world_dirs[group, beam])
             ray_ids.append(group * beams + beam)
@@ -247,8 +252,9 @@ class SweepCaster:
             bodies.append(body)
             agent_ids.append(np.full(len(group), agent.id))
             moving.append(state["speed"][group] > MOVING_SPEED)
+        near_agent = np.zeros(len(t_hit), dtype=bool)
         if not ray_ids:
-            return
+            return near_agent
         ray_ids, agent_ids, moving = np.concatenate(ray_ids), np.concatenate(agent_ids), np.concatenate(moving)
         agent_t, primitive, agent_normal = _cast(
             self.atlas.scene, np.concatenate(atlas_origins), np.concatenate(atlas_dirs)
@@ -264,3 +270,5 @@ class SweepCaster:
         classes = np.array([[a.static_class, a.moving_class] for a in self.agents], dtype=np.uint32)
         agent = agent_ids[first]
         labels[rays] = classes[agent, moving[first].astype(np.int64)] | ((agent.astype(np.uint32) + 1) << 16)
+        near_agent[ray_ids] = True
+        return near_agent

@@ -123,13 +123,16 @@ def _unit(azimuth: np.ndarray, elevation: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Calibration:
-    """One unit's per-laser angle errors: elevation (B,) and azimuth (B,) radians, and the per-shot jitter std (radians)."""
+    """One unit's per-laser angle errors: elevation (B,) and azimuth (B,) radians, and the per-shot jitter std
+    (radians)."""
 
     elevation_error: np.ndarray
     azimuth_error: np.ndarray
     jitter: float
 
-    def angles(self, azimuth: np.ndarray, elevation: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def angles(
+        self, azimuth: np.ndarray, elevation: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(G,B) azimuth and elevation with the unit's errors and a fresh jitter added."""
         shape = azimuth.shape
         return (
@@ -167,7 +170,7 @@ SENSORS: dict[str, Sensor] = {
         noise_per_metre=0.0002,
         divergence=0.002,
         near_field=3.0,
-        ego_body=(4.7, 1.8, 0.3, -0.25),
+        ego_body=(4.5, 1.8, 0.3, -0.25),
     ),
     "vlp32": Sensor(
         "vlp32",

@@ -35,7 +35,7 @@ VEHICLES = {
 }
 CAR_SHAPES = ("sedan", "hatchback", "suv")
 CROWN_CLEARANCE = 3.4
-EGO_CABIN_HEIGHT = 0.5  # metres from the carrier car's belt line to its roof
+EGO_CABIN_HEIGHT = 0.62  # metres from the carrier car's belt line to its roof
 GAIT_POSES = 9  # leg swings a pedestrian mesh comes in, from -MAX_SWING to +MAX_SWING
 MAX_SWING = 0.45  # radians: leg swing of a brisk walk
 STRIDE = 1.4  # metres a gait cycle
@@ -163,8 +163,8 @@ def ego_body_mesh(sensor: Sensor) -> Mesh:
     belt = -roof_depth - EGO_CABIN_HEIGHT
     lower = rounded_box([centre_x, 0.0, (ground + belt) / 2], [length, width, belt - ground], 0.25, "paint_dark")
     cabin = rounded_box(
-        [centre_x - 0.05 * length, 0.0, belt - 0.1 + (EGO_CABIN_HEIGHT + 0.1) / 2],
-        [0.5 * length, width - 0.2, EGO_CABIN_HEIGHT + 0.1],
+        [centre_x, 0.0, belt - 0.1 + (EGO_CABIN_HEIGHT + 0.1) / 2],
+        [0.55 * length, width - 0.2, EGO_CABIN_HEIGHT + 0.1],
         0.35,
         "paint_dark",
     )
