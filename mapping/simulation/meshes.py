@@ -30,6 +30,7 @@ MATERIALS = {
     "concrete": 0.40,
     "paint": 0.50,
     "paint_dark": 0.03,
+    "ego_paint": 0.03,
     "paint_mid": 0.18,
     "plate": 0.90,
     "marking": 0.70,
@@ -45,8 +46,9 @@ SPECULAR = (
     "paint_dark",
     "paint_mid",
 )  # return falls off fast away from normal incidence
-TRANSMISSION = {"glass": 0.85, "window": 0.15}  # share of rays that pass through (vehicle glass, shop and flat
-# windows in front of the building's mass) and return nothing
+TRANSMISSION = {"glass": 0.85, "window": 0.15, "ego_paint": 0.99}  # share of rays that return nothing: they pass
+# through vehicle glass or windows in front of a building's mass, or are mirrored away by the carrier car's own
+# roof and bonnet, which the sensor sees from just above at grazing angles
 POROUS = {"foliage": 0.5}  # mean depth (metres) a ray travels into the volume before a leaf returns it
 RETROREFLECTIVE = ("sign", "plate")  # return light to the sensor at any incidence: intensity near 1
 MATERIAL_ID = {name: index for index, name in enumerate(MATERIALS)}

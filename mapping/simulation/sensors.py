@@ -169,7 +169,7 @@ SENSORS: dict[str, Sensor] = {
         jitter_deg=0.02,
         noise_per_metre=0.0002,
         divergence=0.002,
-        near_field=3.0,
+        near_field=1.2,
         ego_body=(4.5, 1.8, 0.3, -0.25),
     ),
     "vlp32": Sensor(
@@ -188,7 +188,7 @@ SENSORS: dict[str, Sensor] = {
         jitter_deg=0.02,
         noise_per_metre=0.0002,
         divergence=0.003,
-        near_field=2.0,
+        near_field=1.2,
         ego_body=(4.6, 1.8, 0.35, -0.3),
     ),
     "os1-128": Sensor(
@@ -207,7 +207,7 @@ SENSORS: dict[str, Sensor] = {
         jitter_deg=0.01,
         noise_per_metre=0.0002,
         divergence=0.0015,
-        near_field=3.0,
+        near_field=1.2,
         ego_body=(4.6, 1.8, 0.35, -0.3),
         intensity_model="reflectivity",
     ),

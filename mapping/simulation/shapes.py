@@ -161,11 +161,11 @@ def ego_body_mesh(sensor: Sensor) -> Mesh:
     length, width, roof_depth, centre_x = sensor.ego_body
     ground = -sensor.mount_height
     belt = -roof_depth - EGO_CABIN_HEIGHT
-    lower = rounded_box([centre_x, 0.0, (ground + belt) / 2], [length, width, belt - ground], 0.25, "paint_dark")
+    lower = rounded_box([centre_x, 0.0, (ground + belt) / 2], [length, width, belt - ground], 0.25, "ego_paint")
     cabin = rounded_box(
         [centre_x, 0.0, belt - 0.1 + (EGO_CABIN_HEIGHT + 0.1) / 2],
         [0.55 * length, width - 0.2, EGO_CABIN_HEIGHT + 0.1],
         0.35,
-        "paint_dark",
+        "ego_paint",
     )
     return Mesh.concatenate([lower, cabin])
