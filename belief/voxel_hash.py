@@ -1,7 +1,9 @@
 """A growable voxel hash: int64 voxel keys -> dense rows of per-voxel data (numba, open addressing).
 
 Keys pack the integer voxel coordinates `floor(p / voxel_size)` into 21 bits an axis (about +-1048k voxels,
-+-262 km at 0.25 m). Slots use linear probing with tombstones; a row is the index into the per-voxel
++-262 km at 0.25 m): `pack_key`, `pack_coords`, `key_index`, `unpack_keys` and the Fibonacci hash `hash_key`
+are the one definition of that packing, which the TSDF's block table (`mapping.tsdf.kernels`) shares.
+Slots use linear probing with tombstones; a row is the index into the per-voxel
 columns (numpy arrays whose first axis is the row) that the owner declares. Removed rows go on a free
 stack and are zeroed, so a recycled row always starts from zero; the slot table and the columns are
 rebuilt smaller when many voxels were removed, so memory follows the live voxel count, not the history.
@@ -18,9 +20,31 @@ AXIS_MASK = (1 << AXIS_BITS) - 1
 EMPTY = -1
 TOMBSTONE = -2
 MAX_LOAD = 0.5
-_HASH_MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)
+HASH_MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)  # 2^64 / golden ratio: Fibonacci hashing
 _MIN_SLOT_BITS = 10
 _MIN_ROWS = 1024
+
+
+@numba.njit(cache=True, inline="always")
+def pack_key(ix, iy, iz) -> np.int64:
+    """Integer voxel coordinates (each within +-2^20) -> one non-negative int64 key, x in the highest bits."""
+    return (
+        ((np.int64(ix) + AXIS_OFFSET) << (2 * AXIS_BITS))
+        | ((np.int64(iy) + AXIS_OFFSET) << AXIS_BITS)
+        | (np.int64(iz) + AXIS_OFFSET)
+    )
+
+
+def pack_coords(ijk: np.ndarray) -> np.ndarray:
+    """(N,3) integer voxel coordinates -> (N,) int64 keys: `pack_key` over numpy arrays."""
+    ijk = np.asarray(ijk, np.int64) + AXIS_OFFSET
+    return (ijk[:, 0] << (2 * AXIS_BITS)) | (ijk[:, 1] << AXIS_BITS) | ijk[:, 2]
+
+
+@numba.njit(cache=True, inline="always")
+def hash_key(key: np.int64) -> np.uint64:
+    """Fibonacci hash of a key: its high bits are well mixed (take them with a right shift)."""
+    return np.uint64(key) * HASH_MULTIPLIER
 
 
 @numba.njit(cache=True)
@@ -31,13 +55,10 @@ def _pack_keys(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, int]:
     n = points.shape[0]
     keys = np.empty(n, np.int64)
     for i in range(n):
-        packed = np.int64(0)
-        for axis in range(3):
-            v = points[i, axis] / voxel_size
-            if not (np.abs(v) < AXIS_OFFSET - 1):
-                return keys, i
-            packed = (packed << AXIS_BITS) | (np.int64(np.floor(v)) + AXIS_OFFSET)
-        keys[i] = packed
+        vx, vy, vz = points[i, 0] / voxel_size, points[i, 1] / voxel_size, points[i, 2] / voxel_size
+        if not (np.abs(vx) < AXIS_OFFSET - 1 and np.abs(vy) < AXIS_OFFSET - 1 and np.abs(vz) < AXIS_OFFSET - 1):
+            return keys, i
+        keys[i] = pack_key(np.floor(vx), np.floor(vy), np.floor(vz))
     return keys, -1
 
 
@@ -59,7 +80,7 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True, inline="always")
 def _home_slot(key: np.int64, shift: np.uint64) -> np.int64:
-    return np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> shift)
+    return np.int64(hash_key(key) >> shift)
 
 
 @numba.njit(cache=True)
@@ -152,6 +173,23 @@ def _fill_slots(slot_keys, slot_rows, shift, row_keys):
         slot_rows[s] = row
 
 
+@numba.njit(cache=True)
+def _beyond_mask(row_keys, voxel_size, center, max_range):
+    """(R,) bool: the row is live and its voxel centre is max_range or farther from center.
+
+    Branch-free so that the compiler vectorises it: this pass over every voxel is most of a prune.
+    """
+    far = np.empty(row_keys.shape[0], np.bool_)
+    limit = max_range * max_range
+    for row in range(row_keys.shape[0]):
+        key = row_keys[row]
+        dx = (key_index(key, 0) + 0.5) * voxel_size - center[0]
+        dy = (key_index(key, 1) + 0.5) * voxel_size - center[1]
+        dz = (key_index(key, 2) + 0.5) * voxel_size - center[2]
+        far[row] = (key >= 0) & (dx * dx + dy * dy + dz * dz >= limit)
+    return far
+
+
 def as_center(center) -> np.ndarray:
     """A pruning centre as a (3,) float64 array; a clear error for anything else."""
     array = np.asarray(center, dtype=np.float64).reshape(-1)
@@ -224,6 +262,12 @@ class VoxelHash:
         """(V,) rows of the voxels present, in row order."""
         return np.flatnonzero(self.row_keys[: self.row_span] >= 0)
 
+    def rows_beyond(self, center: np.ndarray, max_range: float) -> np.ndarray:
+        """Rows of the voxels out of range of `center` (3,) metres: centre at max_range metres or farther
+        (the complement of mosmap_common.within_range's upper bound, applied to the voxel centre)."""
+        span = self.row_span
+        return np.flatnonzero(_beyond_mask(self.row_keys[:span], self.voxel_size, as_center(center), max_range))
+
     def voxel_centers(self, rows: np.ndarray) -> np.ndarray:
         """(R,) rows -> (R,3) voxel centres in metres."""
         return (unpack_keys(self.row_keys[rows]) + 0.5) * self.voxel_size
@@ -294,9 +338,20 @@ class VoxelHash:
 
 
 class VoxelHashBacked:
-    """Base of the structures kept in a `VoxelHash` at `self._hash` (the belief, the local map)."""
+    """Base of the structures kept in a `VoxelHash` at `self._hash` and bounded by `self.max_range` metres
+    (the belief, the local map)."""
 
     _hash: VoxelHash
+    max_range: float
+
+    def prune(self, center: np.ndarray) -> None:
+        """Drop every voxel whose centre lies max_range metres or farther from `center` (3,) metres, the
+        sensor position: memory then follows the range, not the length of a drive.
+
+        MapMOS's C++ measures the voxel's minimum corner instead of its centre (and KISS-ICP's own map
+        the voxel's first point): the kept sets differ by at most half a voxel diagonal.
+        """
+        self._hash.remove(self._hash.rows_beyond(center, self.max_range))
 
     @property
     def voxel_size(self) -> float:

@@ -1,6 +1,6 @@
 """Realism: statistics of simulated hdl64 and os1-128 drives against the real KITTI and Ouster scans.
 
-    python benchmarks/bench_realism.py [--seeds 3] [--scans 30] [--data ../shared/data]
+    python -m benchmarks.bench_realism [--seeds 3] [--scans 30] [--data ../shared/data]
 
 For each sensor it simulates `--seeds` drives of `--scans` scans, computes the statistics of
 `realism_statistics.scan_statistics` on every `--sim-every`-th scan (and the moving share from the labels), and the
@@ -11,17 +11,13 @@ passes when its median over scans is 1-5 %. Prints a JSON object, then a table.
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from realism_statistics import moving_statistics, scan_statistics  # noqa: E402
-
-from mapping.simulation import SENSORS, simulate  # noqa: E402
+from benchmarks.realism_statistics import moving_statistics, scan_statistics
+from mapping.simulation import SENSORS, simulate
 
 REAL = {"hdl64": ("kitti_city_22", "kitti_odometry_00_first6", "kitti_traffic_78"), "os1-128": ("ouster_os1_128_3",)}
 TOLERANCE = 0.25

@@ -3,11 +3,10 @@ bird's-eye view (40 m around the sensor, coloured by height) and a range image (
 by range; empty pixels white), rings taken from the point order as `benchmarks/realism_statistics.py` does.
 
 Needs matplotlib (not a mosmap dependency): `pip install matplotlib`.
-Usage: python tools/render_realism_figure.py SIM_ROOT REAL_VELODYNE_BIN docs/realism_hdl64.png
+Usage: python -m tools.render_realism_figure SIM_ROOT REAL_VELODYNE_BIN docs/realism_hdl64.png
 """
 
 import sys
-from pathlib import Path
 
 import matplotlib
 
@@ -15,9 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from realism_statistics import rings_of  # noqa: E402
-
+from benchmarks.realism_statistics import rings_of  # noqa: E402
 from mapping.io.semantic_kitti import SemanticKittiSequence  # noqa: E402
 from mapping.simulation import SENSORS  # noqa: E402
 
