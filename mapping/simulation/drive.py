@@ -126,10 +126,10 @@ def build_world(sensor: Sensor, scans: int, seed: int) -> World:
     scene = StaticSceneBuilder(layout_rng, grid, terrain, route_xy).build((low[0], high[0], low[1], high[1]))
     factory = AgentFactory(agent_rng, grid, terrain, motion, duration)
     factory.add_ego_lane_companions()
-    factory.add_oncoming(3 + int(duration / 2.5))
+    factory.add_oncoming(3 + int(duration / 3))
     factory.add_cross_traffic(2)
     factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
-    factory.add_pedestrians(4 + int(duration / 1.5), 2)
+    factory.add_pedestrians(2 + int(duration / 3), 2)
     return World(
         sensor, scans, grid, terrain, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents
     )
@@ -260,7 +260,8 @@ def _write_drive(
 ) -> None:
     """Simulate and write every file of the sequence folder."""
     world = build_world(model, scans, seed)
-    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid)
+    calibration = model.calibrate(np.random.default_rng(np.random.SeedSequence([seed, 2])))
+    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid, calibration)
     noise_seeds = np.random.SeedSequence([seed, 1]).spawn(scans)
     for k in range(scans):
         sweep = caster.cast(world.ego, k * model.period, k, np.random.default_rng(noise_seeds[k]))
