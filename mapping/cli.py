@@ -49,6 +49,109 @@ def simulate(
     typer.echo(f"wrote {scans} scans to {folder}")
 
 
+def _sequences(paths: list[Path], names: str | None) -> list:
+    """SemanticKittiSequence of every path: a sequence folder (DIR/velodyne) or a root (its sequences/NN)."""
+    from mapping.semantic_kitti import DataError, SemanticKittiSequence
+
+    wanted = None if names is None else {n.strip().zfill(2) for n in names.split(",") if n.strip()}
+    found = []
+    for path in paths:
+        if (path / "velodyne").is_dir() and path.parent.name == "sequences":
+            found.append(SemanticKittiSequence(path.parent.parent, path.name))
+        elif (path / "sequences").is_dir():
+            found += [SemanticKittiSequence(path, d.name) for d in sorted((path / "sequences").iterdir())
+                      if (d / "velodyne").is_dir() and (wanted is None or d.name in wanted)]
+        else:
+            raise DataError(f"{path}: neither a SemanticKITTI root (ROOT/sequences/NN) nor a sequence folder (DIR/velodyne)")
+    return found
+
+
+@app.command()
+def train(
+    data: list[Path] = typer.Argument(..., help="Training drives: SemanticKITTI roots (ROOT/sequences/NN) or sequence folders."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for best.pt, last.pt, train_state.pt, config.yaml, history.jsonl."),
+    val: list[Path] = typer.Option(..., "--val", help="Validation drives (same forms; repeat the option for several)."),
+    sequences: str | None = typer.Option(None, "--sequences", help="Comma-separated sequences to take from training roots (default: all)."),
+    val_sequences: str | None = typer.Option(None, "--val-sequences", help="Comma-separated sequences to take from validation roots."),
+    config_file: Path | None = typer.Option(None, "--config", help="YAML with TrainConfig fields; the options below override it."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/train_state.pt."),
+    init_weights: Path | None = typer.Option(None, "--init-weights", help="Start from these mosmap weights (fresh optimiser)."),
+    cache: Path | None = typer.Option(None, "--cache", help="Replayed-drive cache folder (default OUT/cache)."),
+    max_hours: float | None = typer.Option(None, "--max-hours", help="Stop after this many hours (checkpoints first)."),
+    max_steps: int | None = typer.Option(None, "--max-steps", help="Stop after this many optimiser steps."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Number of epochs."),
+    epoch_samples: int | None = typer.Option(None, "--epoch-samples", help="Samples an epoch (default: all)."),
+    batch_size: int | None = typer.Option(None, "--batch-size", help="Samples a step."),
+    lr: float | None = typer.Option(None, "--lr", help="Adam learning rate."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of sample order and augmentation."),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="torch threads (default: torch's; 1 where other jobs share the cores)."),
+) -> None:
+    """Train the Scan2Map MOS network on labelled drives (simulated or SemanticKITTI)."""
+    import torch
+    import yaml
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from mapping.atomic import write_text_atomic
+    from mapping.semantic_kitti import DataError
+    from mapping.training_data import load_replayed
+    from mos.train import STATE, TrainConfig
+    from mos.train import train as run_training
+
+    try:
+        base = yaml.safe_load(config_file.read_text()) if config_file else {}
+        overrides = {"max_hours": max_hours, "max_steps": max_steps, "epochs": epochs, "epoch_samples": epoch_samples,
+                     "batch_size": batch_size, "lr": lr, "seed": seed}
+        config = TrainConfig(**{**(base or {}), **{k: v for k, v in overrides.items() if v is not None}})
+        train_sequences, val_sequences_found = _sequences(data, sequences), _sequences(val, val_sequences)
+    except (OSError, yaml.YAMLError, ValueError) as error:
+        typer.echo(f"error: {error}", err=True)
+        raise typer.Exit(1) from None
+    if not train_sequences or not val_sequences_found:
+        typer.echo("error: no training or no validation sequence found", err=True)
+        raise typer.Exit(1)
+    if resume and not (out / STATE).is_file():
+        typer.echo(f"error: {out / STATE}: nothing to resume", err=True)
+        raise typer.Exit(1)
+    if threads is not None:
+        torch.set_num_threads(threads)
+    cache_dir = cache or out / "cache"
+    document = {"train": [str(s.folder) for s in train_sequences], "val": [str(s.folder) for s in val_sequences_found],
+                "config": config.model_dump()}
+    write_text_atomic(out / "config.yaml", yaml.safe_dump(document, sort_keys=False))
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("{task.fields[info]}"))
+    with Progress(*columns) as bar:
+        replayed = {}
+        for role, found in (("train", train_sequences), ("val", val_sequences_found)):
+            for sequence in found:
+                task = bar.add_task(f"replay {sequence.folder}", total=len(sequence), info="")
+                try:
+                    replayed.setdefault(role, []).append(load_replayed(
+                        sequence, cache_dir, progress=lambda done, _n, task=task: bar.update(task, completed=done)))
+                except DataError as error:
+                    typer.echo(f"error: {error}", err=True)
+                    raise typer.Exit(1) from None
+                bar.remove_task(task)
+        task = bar.add_task("train", total=config.max_steps, info="")
+        shown = {"val": "", "loss": None}
+
+        def show(update: dict) -> None:
+            if "val" in update:
+                v = update["val"]
+                shown["val"] = f"val IoU scan {v['scan']['iou']:.1f} map {v['map']['iou']:.1f}"
+                return
+            if update["loss"] == update["loss"]:
+                shown["loss"] = update["loss"] if shown["loss"] is None else 0.98 * shown["loss"] + 0.02 * update["loss"]
+            loss = "-" if shown["loss"] is None else f"{shown['loss']:.4f}"
+            bar.update(task, completed=update["step"], info=f"epoch {update['epoch']} loss {loss} "
+                       f"{update['samples_per_s']:.1f} samples/s {shown['val']}")
+
+        provenance = {"source": "mosmap train", "train": document["train"], "val": document["val"]}
+        record = run_training(replayed["train"], replayed["val"], out, config, resume=resume,
+                              init_weights=init_weights, provenance=provenance, on_step=show)
+    typer.echo(f"wrote {out / 'best.pt'} and {out / 'last.pt'}; last epoch: {record.get('validation')}")
+
+
 @app.command("convert-mapmos")
 def convert_mapmos(
     mapmos_checkpoint: Path = typer.Argument(..., help="MapMOS Lightning checkpoint (.ckpt)"),

@@ -128,11 +128,16 @@ class ScanToMapMOS:
         return scan_logits, map_logits
 
     def _in_crop(self, points: np.ndarray) -> np.ndarray:
-        ranges = np.linalg.norm(points, axis=1)
-        keep = ranges >= self.config.min_range
-        if self.config.max_range is not None:
-            keep &= ranges <= self.config.max_range
-        return keep
+        return in_range_crop(points, self.config)
+
+
+def in_range_crop(points: np.ndarray, config: MOSConfig) -> np.ndarray:
+    """(N,) bool: which (N,3) sensor-frame points the network sees under `config`'s range crop."""
+    ranges = np.linalg.norm(points, axis=1)
+    keep = ranges >= config.min_range
+    if config.max_range is not None:
+        keep &= ranges <= config.max_range
+    return keep
 
 
 def _validated(scan_points, map_points, map_timestamps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

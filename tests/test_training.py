@@ -1,0 +1,132 @@
+"""MOS training: replayed samples match the pipeline's local map, the cache, and `mosmap train` end to end."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+from typer.testing import CliRunner
+
+import mapping.training_data as training_data
+from mapping.cli import app
+from mapping.local_map import LocalMap
+from mapping.odometry import Odometry, OdometryConfig, transform
+from mapping.semantic_kitti import SemanticKittiSequence, is_moving, read_labels, write_labels
+from mapping.simulation import simulate
+from mos import ScanToMapMOS
+from mos.train import IGNORE, MOVING, TrainConfig, augment, train
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory):
+    root = tmp_path_factory.mktemp("drives")
+    simulate(root / "a", "vlp32", 10, seed=3)
+    simulate(root / "b", "vlp32", 6, seed=4)
+    return root
+
+
+@pytest.fixture(scope="module")
+def replayed(drives, tmp_path_factory):
+    return training_data.load_replayed(SemanticKittiSequence(drives / "a"), tmp_path_factory.mktemp("cache"))
+
+
+def _same_points(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether every point of a has one of b within 1 mm and back (float32 vs float64 copies)."""
+    if len(a) == 0 or len(b) == 0:
+        return len(a) == len(b)
+    return max(cKDTree(b).query(a)[0].max(), cKDTree(a).query(b)[0].max()) < 1e-3
+
+
+def test_samples_hold_the_local_map_as_the_pipeline_has_it_before_each_scan(drives, replayed):
+    sequence = SemanticKittiSequence(drives / "a")
+    odometry, config = Odometry(), OdometryConfig()
+    local_map = LocalMap(config.voxel_size, config.max_points_per_voxel, config.max_range)
+    for index in range(len(sequence)):
+        scan = sequence.scan(index)
+        result = odometry.register(scan[:, :3])
+        sample = replayed.sample(index)
+        before, stamps = local_map.points_and_timestamps()
+        expected = transform(before, np.linalg.inv(result.pose))
+        assert len(sample.map_xyz) == len(expected)
+        assert _same_points(sample.map_xyz, expected)
+        assert sorted(sample.map_scan.tolist()) == sorted(stamps.tolist())
+        assert np.allclose(sample.scan_xyz, result.points, atol=1e-4)
+        labels = read_labels(sequence.label_file(index))[result.kept]
+        assert ((sample.scan_targets == MOVING) == is_moving(labels)).all()
+        local_map.add(result.map_points, index)
+        local_map.prune(result.position)
+
+
+def test_map_targets_are_the_labels_of_the_points_they_came_from(replayed):
+    sample = replayed.sample(len(replayed) - 1)
+    assert (sample.map_targets == MOVING).any() and (sample.map_targets != MOVING).any()
+    moving_scan = [replayed.sample(i) for i in range(len(replayed) - 1)]
+    moving_share = np.mean(np.concatenate([s.scan_targets == MOVING for s in moving_scan]))
+    assert 0.2 * moving_share < np.mean(sample.map_targets == MOVING) < 5 * moving_share
+
+
+def test_cache_is_reused_and_rebuilt_when_a_label_file_changes(drives, tmp_path, monkeypatch):
+    sequence = SemanticKittiSequence(drives / "b")
+    first = training_data.load_replayed(sequence, tmp_path)
+    calls = []
+    real_replay = training_data.replay
+    monkeypatch.setattr(training_data, "replay", lambda *a, **k: calls.append(1) or real_replay(*a, **k))
+    again = training_data.load_replayed(sequence, tmp_path)
+    assert calls == [] and np.array_equal(first.map_xyz, again.map_xyz)
+    label_file = sequence.label_file(2)
+    labels = read_labels(label_file)
+    labels[:5] = 0
+    write_labels(label_file, labels)
+    rebuilt = training_data.load_replayed(sequence, tmp_path)
+    assert calls == [1] and (rebuilt.sample(2).scan_targets[:5] == IGNORE).sum() > 0
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+
+
+def test_augmentation_keeps_labels_with_their_points(replayed):
+    sample = replayed.sample(5)
+    out = augment(sample, np.random.default_rng(0), TrainConfig().augment)
+    assert len(out.scan_xyz) == len(out.scan_targets) > 0 and len(out.map_xyz) == len(out.map_targets)
+    assert len(out.scan_xyz) < len(sample.scan_xyz)
+    half = np.ptp(out.scan_xyz[:, :2], axis=0).max() / 2
+    assert half < 1.2 * 1.5 * 25  # a box crop of about +-15 m, scaled and rotated
+
+
+def _weights(path):
+    return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+
+
+def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_path):
+    config = TrainConfig(lr=3e-3, batch_size=1, epoch_samples=6, epochs=50, max_steps=14, val_samples=1, seed=5)
+    losses = []
+    train([replayed], [replayed], tmp_path / "full", config, on_step=lambda u: "loss" in u and losses.append(u["loss"]))
+    steps = [x for x in losses if x == x]
+    assert len(steps) >= 10 and np.mean(steps[-4:]) < np.mean(steps[:4])
+    model = ScanToMapMOS.from_checkpoint(tmp_path / "full" / "best.pt")
+    sample = replayed.sample(4)
+    scan_logits, map_logits = model.predict(sample.scan_xyz, sample.map_xyz, sample.map_scan)
+    assert scan_logits.shape == (len(sample.scan_xyz),) and map_logits.shape == (len(sample.map_xyz),)
+
+    short = config.model_copy(update={"max_steps": 2, "epoch_samples": 3})
+    train([replayed], [replayed], tmp_path / "split", short)
+    train([replayed], [replayed], tmp_path / "split", short.model_copy(update={"max_steps": 4}), resume=True)
+    train([replayed], [replayed], tmp_path / "straight", short.model_copy(update={"max_steps": 4}))
+    split, straight = _weights(tmp_path / "split" / "last.pt"), _weights(tmp_path / "straight" / "last.pt")
+    assert all(torch.equal(split[k], straight[k]) for k in straight)
+    state = torch.load(tmp_path / "split" / "train_state.pt", weights_only=False)
+    assert state["counters"]["step"] == 4 and state["counters"]["epoch"] == 1
+
+
+def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "run"
+    args = ["train", str(drives / "a"), "--val", str(drives / "b"), "--out", str(out), "--max-steps", "2",
+            "--batch-size", "1", "--epoch-samples", "2"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert {"best.pt", "last.pt", "train_state.pt", "config.yaml", "history.jsonl"} <= {p.name for p in out.iterdir()}
+    resumed = runner.invoke(app, [*args[:-6], "--max-steps", "3", "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    assert torch.load(out / "train_state.pt", weights_only=False)["counters"]["step"] == 3
+    missing = runner.invoke(app, [*args, "--resume", "--out", str(tmp_path / "none")])
+    assert missing.exit_code == 1 and "nothing to resume" in missing.output
+    bad = runner.invoke(app, ["train", str(tmp_path), "--val", str(drives / "b"), "--out", str(out)])
+    assert bad.exit_code == 1 and "neither a SemanticKITTI root" in bad.output

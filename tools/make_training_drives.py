@@ -1,0 +1,68 @@
+"""Simulate the drives the shipped MOS model trains and validates on: all five sensors, many seeds.
+
+    python tools/make_training_drives.py DATA_DIR [--set train|val|all] [--scale 1.0]
+
+Writes one SemanticKITTI root a drive, DATA_DIR/{train,val}/<sensor>-s<seed>-n<scans>/sequences/00;
+drives already there are kept (rerun to continue an interrupted run). Validation seeds never occur
+in training. `--scale` multiplies the number of drives of each sensor (at least one each).
+Prints the list of drives as JSON (what mos/weights/default.json records).
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+from rich.progress import Progress
+
+from mapping.simulation import simulate
+
+# (sensor, drives, scans): long hdl64 drives give the map histories of slow, long real drives.
+TRAIN_PLAN = [
+    ("hdl64", 8, 150),
+    ("hdl64", 3, 320),
+    ("vlp32", 3, 150),
+    ("os1-128", 3, 150),
+    ("livox-mid40", 2, 150),
+    ("livox-avia", 2, 150),
+]
+VAL_PLAN = [("hdl64", 2, 80), ("vlp32", 1, 60), ("os1-128", 1, 60), ("livox-mid40", 1, 60), ("livox-avia", 1, 60)]
+TRAIN_SEED_BASE, VAL_SEED_BASE = 1000, 900000
+
+
+def drives(plan: list[tuple[str, int, int]], seed_base: int, scale: float) -> list[tuple[str, int, int]]:
+    """(sensor, seed, scans) of every drive of `plan`, seeds counted up from `seed_base`."""
+    out, seed = [], seed_base
+    for sensor, count, scans in plan:
+        for _ in range(max(1, round(count * scale))):
+            out.append((sensor, seed, scans))
+            seed += 1
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("data_dir", type=Path)
+    parser.add_argument("--set", choices=("train", "val", "all"), default="all")
+    parser.add_argument("--scale", type=float, default=1.0)
+    args = parser.parse_args()
+    plan = []
+    if args.set in ("train", "all"):
+        plan += [("train", *d) for d in drives(TRAIN_PLAN, TRAIN_SEED_BASE, args.scale)]
+    if args.set in ("val", "all"):
+        plan += [("val", *d) for d in drives(VAL_PLAN, VAL_SEED_BASE, args.scale)]
+    written = []
+    with Progress() as bar:
+        overall = bar.add_task("drives", total=len(plan))
+        for role, sensor, seed, scans in plan:
+            root = args.data_dir / role / f"{sensor}-s{seed}-n{scans}"
+            if not (root / "sequences" / "00" / "agents.json").is_file():
+                task = bar.add_task(root.name, total=scans)
+                simulate(root, sensor, scans, seed, progress=lambda done, _n, task=task: bar.update(task, completed=done))
+                bar.remove_task(task)
+            written.append({"set": role, "sensor": sensor, "seed": seed, "scans": scans, "root": str(root)})
+            bar.advance(overall)
+    print(json.dumps(written, indent=1))
+
+
+if __name__ == "__main__":
+    main()
