@@ -2,19 +2,18 @@
 
 A binary Bayes filter with prior 0.5 (log-odds 0), unclamped: each update adds, to every voxel hit,
 the mean logit of the points that fell in it during that update (a voxel counts once per update, however
-many points hit it). Unknown voxels read 0 (static). Voxels whose centre lies strictly farther than
-`max_range` from the pruning centre are dropped, which bounds memory by range rather than by the length
-of a drive (MapMOS measures the voxel's minimum corner and drops at `>=`: at most a voxel diagonal apart).
+many points hit it). Unknown voxels read 0 (static). `prune` drops the voxels out of range of the
+sensor (`VoxelHashBacked.prune`: centre at `max_range` or farther), which bounds memory by range rather
+than by the length of a drive.
 """
 
 import os
-import tempfile
-from pathlib import Path
 
 import numba
 import numpy as np
 
-from belief.voxel_hash import VoxelHash, VoxelHashBacked, as_center, key_index
+from belief.voxel_hash import VoxelHash, VoxelHashBacked
+from mosmap_common import DataError, atomic_path
 
 _FORMAT = "mosmap-volumetric-belief-v1"
 
@@ -46,30 +45,13 @@ def _gather_or_zero(values, rows):
     return out
 
 
-@numba.njit(cache=True)
-def _far_mask(row_keys, voxel_size, center, max_range):
-    """(R,) bool: the row is live and its voxel centre is farther than max_range from center (strictly).
-
-    Branch-free so that the compiler vectorises it: this pass over every voxel is most of `prune`.
-    """
-    far = np.empty(row_keys.shape[0], np.bool_)
-    limit = max_range * max_range
-    for row in range(row_keys.shape[0]):
-        key = row_keys[row]
-        dx = (key_index(key, 0) + 0.5) * voxel_size - center[0]
-        dy = (key_index(key, 1) + 0.5) * voxel_size - center[1]
-        dz = (key_index(key, 2) + 0.5) * voxel_size - center[2]
-        far[row] = (key >= 0) & (dx * dx + dy * dy + dz * dz > limit)
-    return far
-
-
 class VolumetricBelief(VoxelHashBacked):
     """Voxel hash of log-odds that points are moving, fused with a binary Bayes filter.
 
     >>> belief = VolumetricBelief(voxel_size=0.25, max_range=150.0)
     >>> belief.update(points, logits)            # (N,3) world metres, (N,) network logits
     >>> moving = belief.query(points) > 0        # (N,) log-odds, 0 for unknown voxels
-    >>> belief.prune(sensor_position)            # drop voxels whose centre is > max_range away
+    >>> belief.prune(sensor_position)            # drop voxels whose centre is >= max_range away
     """
 
     def __init__(self, voxel_size: float = 0.25, max_range: float = 150.0):
@@ -102,57 +84,40 @@ class VolumetricBelief(VoxelHashBacked):
         rows = self._hash.find(self._hash.keys(points))
         return _gather_or_zero(self._hash.columns["log_odds"], rows)
 
-    def prune(self, center: np.ndarray) -> None:
-        """Drop every voxel whose centre is farther than max_range from `center` (3,) metres."""
-        center = as_center(center)
-        far = _far_mask(self._hash.row_keys[: self._hash.row_span], self.voxel_size, center, self.max_range)
-        self._hash.remove(np.flatnonzero(far))
-
     def voxels(self) -> tuple[np.ndarray, np.ndarray]:
         """Every voxel: centres (V,3) metres and log-odds (V,)."""
         rows = self._hash.live_rows()
         return self._hash.voxel_centers(rows), self._hash.columns["log_odds"][rows].copy()
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the belief to an .npz file atomically (temp file beside it, then rename)."""
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
+        """Write the belief to an .npz file atomically (voxel keys and log-odds, with the settings)."""
         rows = self._hash.live_rows()
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.tmp-", suffix=".npz", dir=target.parent)
-        umask = os.umask(0o022)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # mkstemp's 0600 would outlive the rename
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(
-                    f,
-                    format=np.array(_FORMAT),
-                    voxel_size=np.float64(self.voxel_size),
-                    max_range=np.float64(self.max_range),
-                    keys=self._hash.row_keys[rows],
-                    log_odds=self._hash.columns["log_odds"][rows],
-                )
-            os.replace(tmp, target)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(path) as tmp, tmp.open("wb") as handle:
+            np.savez(
+                handle,
+                format=np.array(_FORMAT),
+                voxel_size=np.float64(self.voxel_size),
+                max_range=np.float64(self.max_range),
+                keys=self._hash.row_keys[rows],
+                log_odds=self._hash.columns["log_odds"][rows],
+            )
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "VolumetricBelief":
-        """Read a belief written by `save`; a clear error if the file is not one."""
+        """Read a belief written by `save`; a DataError naming the file if it is not one."""
         try:
             with np.load(path, allow_pickle=False) as data:
                 fields = {name: data[name] for name in data.files}
         except (OSError, ValueError) as error:
-            raise ValueError(f"{path}: not a readable .npz belief file ({error})") from error
+            raise DataError(f"{path}: not a readable .npz belief file ({error})") from None
         missing = {"format", "voxel_size", "max_range", "keys", "log_odds"} - set(fields)
         if missing or str(fields.get("format")) != _FORMAT:
-            raise ValueError(f"{path}: not a {_FORMAT} file (missing {sorted(missing)} or wrong format tag)")
+            raise DataError(f"{path}: not a {_FORMAT} file (missing {sorted(missing)} or wrong format tag)")
         keys, log_odds = fields["keys"], fields["log_odds"]
         if keys.dtype != np.int64 or keys.shape != log_odds.shape or keys.ndim != 1 or (keys < 0).any():
-            raise ValueError(f"{path}: keys and log_odds must be two equal-length 1-D arrays of valid keys")
+            raise DataError(f"{path}: keys and log_odds must be two equal-length 1-D arrays of valid keys")
         if np.unique(keys).shape[0] != keys.shape[0]:
-            raise ValueError(f"{path}: duplicate voxel keys")
+            raise DataError(f"{path}: duplicate voxel keys")
         belief = cls(float(fields["voxel_size"]), float(fields["max_range"]))
         rows = belief._hash.find_or_insert(keys)
         belief._hash.columns["log_odds"][rows] = log_odds

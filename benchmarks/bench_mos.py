@@ -1,8 +1,8 @@
 """Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
 
-    flock /tmp/mosmap-heavy.lock python benchmarks/bench_mos.py [--me-python /work/me-venv/bin/python]
+    python -m benchmarks.bench_mos [--me-python PYTHON]       # from the repository root
 
-Inputs: real KITTI scans (../shared/data/kitti_city_22), scan 10 as the current scan and scans 0-9,
+Inputs: real KITTI scans (MOSMAP_DATA/kitti_city_22), scan 10 as the current scan and scans 0-9,
 registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from
 an 11-scan `mosmap simulate` drive (HDL-64, true poses). Subsampled to 100k (40k scan) and 300k
 (100k scan) points in all. Both implementations run the same MapMOS network with the same random
@@ -12,7 +12,7 @@ load: inference (points in, logits out) at 100k and 300k, and a training step (f
 backward, Adam step) at 100k. Reports medians over repeats, ME / mosmap ratios (of the medians, and
 the median of the per-round ratios), peak RSS growth over the set-up (VmHWM), and the largest logit
 difference between the two. Prints a JSON and a table; the MinkowskiEngine columns need its venv
-(tools/build_minkowski.sh); without it only mosmap is measured.
+(tools/build_minkowski.sh, MOSMAP_ME_VENV); without it only mosmap is measured.
 
 Threads: leave OMP_WAIT_POLICY unset (or ACTIVE). With PASSIVE, mosmap's many short parallel ops
 wake sleeping threads each time and run 2.2x slower (KITTI 100k inference 0.32 -> 0.76 s, training
@@ -34,8 +34,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data" / "kitti_city_22" / "velodyne"
+from tools import parity
+
+KITTI_CITY = parity.DATA / "kitti_city_22" / "velodyne"
 SIZES = {"100k": 100_000, "300k": 300_000}
 SCAN_POINTS = {"100k": 40_000, "300k": 100_000}  # the rest is local map
 SCAN_ID = 10
@@ -57,7 +58,7 @@ def kitti_drive() -> tuple[list[np.ndarray], list[np.ndarray]]:
     odometry = KissICP(load_config(None))
     frames, poses = [], []
     for i in range(SCAN_ID + 1):
-        raw = np.fromfile(DATA / f"{i:06d}.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        raw = np.fromfile(KITTI_CITY / f"{i:06d}.bin", np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
         frames.append(odometry.register_frame(raw, np.zeros(0))[0])
         poses.append(odometry.last_pose.copy())
     return frames, poses
@@ -65,7 +66,7 @@ def kitti_drive() -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 def simulated_drive(out_dir: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """SCAN_ID + 1 scans of `mosmap simulate` (HDL-64 street with traffic) and their true poses."""
-    from mapping.semantic_kitti import SemanticKittiSequence
+    from mapping.io.semantic_kitti import SemanticKittiSequence
     from mapping.simulation import simulate
 
     sequence = SemanticKittiSequence(simulate(out_dir / "sim", "hdl64", SCAN_ID + 1, seed=0).parents[1])
@@ -77,7 +78,7 @@ def write_inputs(frames: list[np.ndarray], poses: list[np.ndarray], out_dir: Pat
     """Last frame as the scan, the earlier ones moved into its frame as the map; one npz per size."""
     to_current = np.linalg.inv(poses[-1])
     map_points, map_ids = [], []
-    for i, (frame, pose) in enumerate(zip(frames[:-1], poses[:-1])):
+    for i, (frame, pose) in enumerate(zip(frames[:-1], poses[:-1], strict=True)):
         relative = to_current @ pose
         map_points.append(frame @ relative[:3, :3].T + relative[:3, 3])
         map_ids.append(np.full(len(frame), i, dtype=np.float64))
@@ -99,19 +100,6 @@ def write_inputs(frames: list[np.ndarray], poses: list[np.ndarray], out_dir: Pat
     return paths
 
 
-def memory_mb(field: str) -> float:
-    """VmRSS (resident now) or VmHWM (peak resident since the last reset) of this process, MB."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"{field} not in /proc/self/status")
-
-
-def reset_peak_memory() -> None:
-    """Start a new VmHWM peak here (Linux: writing 5 to clear_refs resets it to the current RSS)."""
-    Path("/proc/self/clear_refs").write_text("5")
-
-
 def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) -> None:
     """One workload in this process, driven over stdin: `run` times one step, `finish` reports memory.
 
@@ -122,8 +110,8 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) 
     case = np.load(inputs)
     run, network = (_mosmap_runner if impl == "mosmap" else _minkowski_runner)(case, weights, mode)
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-4, weight_decay=1e-4)
-    reset_peak_memory()
-    baseline = memory_mb("VmRSS")
+    parity.reset_peak_rss()
+    baseline = parity.rss_kib("VmRSS") / 1024
     print(json.dumps({"ready": True}), flush=True)
     for command in sys.stdin:
         if command.strip() == "finish":
@@ -138,7 +126,7 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) 
         print(json.dumps({"time_s": time.perf_counter() - start}), flush=True)
     if mode == "inference":
         np.save(logits_out, logits.detach().numpy())
-    print(json.dumps({"peak_rss_mb": memory_mb("VmHWM"), "setup_rss_mb": baseline}), flush=True)
+    print(json.dumps({"peak_rss_mb": parity.rss_kib("VmHWM") / 1024, "setup_rss_mb": baseline}), flush=True)
 
 
 def _network_inputs(case) -> tuple[torch.Tensor, torch.Tensor]:
@@ -166,11 +154,10 @@ def _mosmap_runner(case, weights: Path, mode: str):
 
 
 def _minkowski_runner(case, weights: Path, mode: str):
-    sys.path.insert(0, str(ROOT / "tools"))
-    from make_minkowski_fixtures import MEMapMOSNet
+    from tools.minkowski_net import MEMapMOSNet
 
     net = MEMapMOSNet()
-    net.load_state_dict({k[len("mos."):]: v.float() for k, v in torch.load(weights)["state_dict"].items()})
+    net.load_state_dict({k[len("mos.") :]: v.float() for k, v in torch.load(weights)["state_dict"].items()})
     points, indices = _network_inputs(case)
     coordinates = torch.cat([torch.zeros(len(points), 1), points], 1)
     if mode == "inference":
@@ -187,8 +174,7 @@ def _minkowski_runner(case, weights: Path, mode: str):
 
 def make_minkowski_weights(path: Path) -> None:
     """Seeded random MapMOS weights in MinkowskiEngine's layout, as a Lightning-like checkpoint."""
-    sys.path.insert(0, str(ROOT / "tools"))
-    from make_minkowski_fixtures import SEED, MEMapMOSNet, randomize
+    from tools.minkowski_net import SEED, MEMapMOSNet, randomize
 
     net = MEMapMOSNet()
     randomize(net, torch.Generator().manual_seed(SEED))
@@ -198,13 +184,21 @@ def make_minkowski_weights(path: Path) -> None:
 class Worker:
     """A `worker` subprocess (mosmap in this venv, MinkowskiEngine in its own) answering one JSON line a command."""
 
-    def __init__(self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path,
-                 threads: int):
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(ROOT))
-        cmd = [python, __file__, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
+    def __init__(
+        self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path, threads: int
+    ):
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        cmd = [python, "-m", __spec__.name, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
         self.name, self.log = impl, log
-        self.process = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                        stderr=log.open("w"), text=True)
+        self.process = subprocess.Popen(
+            cmd,
+            cwd=parity.ROOT,
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=log.open("w"),
+            text=True,
+        )
         self.ask(None)
 
     def ask(self, command: str | None) -> dict:
@@ -240,7 +234,7 @@ def measure(workers: list[Worker], repeats: int) -> dict[str, dict]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--me-python", default="/work/me-venv/bin/python")
+    parser.add_argument("--me-python", default=str(parity.ME_PYTHON), help="default: $MOSMAP_ME_VENV/bin/python")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch / OpenMP threads per worker")
     parser.add_argument("--json", type=Path, help="also write the results here")
@@ -255,8 +249,11 @@ def main() -> None:
         ours_weights = tmp / "mosmap.pt"
         if with_me:
             me_weights = tmp / "mapmos_random.ckpt"
-            subprocess.run([args.me_python, __file__, "--make-me-weights", str(me_weights)], check=True,
-                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
+            subprocess.run(
+                [args.me_python, "-m", __spec__.name, "--make-me-weights", str(me_weights)],
+                check=True,
+                cwd=parity.ROOT,
+            )
             from mos.checkpoint import convert_mapmos_checkpoint
 
             convert_mapmos_checkpoint(me_weights, ours_weights)
@@ -273,14 +270,22 @@ def main() -> None:
             impls = [("mosmap", sys.executable, ours_weights)]
             impls += [("minkowski", args.me_python, me_weights)] if with_me else []
             workers = [
-                Worker(python, impl, mode, inputs[data][size], weights, tmp / f"{impl}_{data}_{size}.npy",
-                       tmp / f"{impl}.log", args.threads)
+                Worker(
+                    python,
+                    impl,
+                    mode,
+                    inputs[data][size],
+                    weights,
+                    tmp / f"{impl}_{data}_{size}.npy",
+                    tmp / f"{impl}.log",
+                    args.threads,
+                )
                 for impl, python, weights in impls
             ]
             row.update(measure(workers, args.repeats))
             if with_me:
                 row["speedup"] = row["minkowski"]["median_s"] / row["mosmap"]["median_s"]
-                paired = [m / o for m, o in zip(row["minkowski"]["times_s"], row["mosmap"]["times_s"])]
+                paired = [m / o for m, o in zip(row["minkowski"]["times_s"], row["mosmap"]["times_s"], strict=True)]
                 row["speedup_paired_median"] = statistics.median(paired)
                 if mode == "inference":
                     ours_logits, me_logits = (np.load(tmp / f"{i}_{data}_{size}.npy") for i in ("mosmap", "minkowski"))
@@ -303,13 +308,13 @@ def main() -> None:
 def print_table(results: list[dict]) -> None:
     columns = ["data", "workload", "points", "mosmap s", "RSS+ MB", "ME s", "RSS+ MB", "ME/ours", "max |dlogit|"]
     widths = [5, 10, 7, 9, 8, 7, 8, 7, 12]
-    print(" ".join(f"{c:>{w}}" for c, w in zip(columns, widths)))
+    print(" ".join(f"{c:>{w}}" for c, w in zip(columns, widths, strict=True)))
     for r in results:
         ours, me = r["mosmap"], r.get("minkowski")
         cells = [r["data"], r["workload"], r["points"], f"{ours['median_s']:.3f}", f"{ours['workload_rss_mb']:.0f}"]
         cells += [f"{me['median_s']:.3f}", f"{me['workload_rss_mb']:.0f}", f"{r['speedup']:.2f}x"] if me else ["-"] * 3
         cells.append(f"{r['max_abs_logit_diff']:.1e}" if "max_abs_logit_diff" in r else "-")
-        print(" ".join(f"{c:>{w}}" for c, w in zip(cells, widths)))
+        print(" ".join(f"{c:>{w}}" for c, w in zip(cells, widths, strict=True)))
 
 
 if __name__ == "__main__":

@@ -1,10 +1,34 @@
-"""The `mosmap` command line. Commands import their heavy dependencies lazily to keep start-up fast."""
+"""The `mosmap` command line. Commands import their heavy dependencies lazily to keep start-up fast.
+
+Help is click's plain layout (typer's rich one prints a `<bool>` placeholder beside flags, which take no
+value), and commands are `Command`s, whose usage lines name arguments as the README does (`OUT`).
+Bad input ends in one line on stderr that names the file or the argument, and exit status 1 or 2.
+"""
 
 from pathlib import Path
 
 import typer
+from typer.core import TyperCommand
 
-app = typer.Typer(help="Turn recorded LiDAR drives into clean static maps and meshes.", no_args_is_help=True)
+app = typer.Typer(
+    help="Turn recorded LiDAR drives into clean static maps and meshes.", no_args_is_help=True, rich_markup_mode=None
+)
+
+
+class Command(TyperCommand):
+    """A command whose usage line reads `mosmap simulate [OPTIONS] OUT`, not typer's `{out}`."""
+
+    def collect_usage_pieces(self, ctx: typer.Context) -> list[str]:
+        arguments = [p for p in self.get_params(ctx) if p.param_type_name == "argument"]
+        names = [(p.metavar or p.name.upper()) + ("..." if p.nargs != 1 else "") for p in arguments]
+        return ([self.options_metavar] if self.options_metavar else []) + names
+
+
+def fail(error: Exception | str, status: int = 1) -> None:
+    """End the command with `error: MESSAGE` on stderr (the message names the file) and exit `status`
+    (2 for unusable arguments, as click's own usage errors)."""
+    typer.echo(f"error: {error}", err=True)
+    raise typer.Exit(status)
 
 
 @app.callback()
@@ -12,7 +36,7 @@ def main() -> None:
     """mosmap: KISS-ICP registration, Scan2Map moving object segmentation, volumetric belief, TSDF meshes."""
 
 
-@app.command()
+@app.command(cls=Command)
 def version() -> None:
     """Print the installed mosmap version."""
     from importlib.metadata import version as dist_version
@@ -23,59 +47,93 @@ def version() -> None:
 SENSOR_NAMES = ("hdl64", "vlp32", "os1-128", "livox-mid40", "livox-avia")
 
 
-@app.command()
+@app.command(cls=Command)
 def simulate(
-    out: Path = typer.Argument(..., help="SemanticKITTI root to write (OUT/sequences/00/...)."),
+    out: Path = typer.Argument(..., metavar="OUT", help="SemanticKITTI root to write (OUT/sequences/00/...)."),
     sensor: str = typer.Option("hdl64", "--sensor", "-s", help=f"LiDAR model: {', '.join(SENSOR_NAMES)}."),
     scans: int = typer.Option(100, "--scans", "-n", help="Number of scans (sweeps) to simulate."),
-    seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same bytes."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a sequence in OUT that simulate did not write (an earlier simulated drive is always replaced)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (0 or more); the same seed gives the same bytes."),
+    overwrite: bool = typer.Option(
+        False,
+        "--overwrite",
+        help="Replace a sequence in OUT that simulate did not write (an earlier simulated drive is always replaced).",
+    ),
 ) -> None:
     """Simulate a labelled drive through a procedural street scene with moving and parked agents."""
-    if sensor not in SENSOR_NAMES:
-        raise typer.BadParameter(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSOR_NAMES)}", param_hint="--sensor")
-    if scans < 1:
-        raise typer.BadParameter(f"must be at least 1, got {scans}", param_hint="--scans")
+    from mapping.simulation.drive import check_arguments
+
+    try:
+        check_arguments(out, sensor, scans, seed, overwrite)
+    except FileExistsError as error:
+        fail(f"{error} (pass --overwrite to replace it)", status=2)
+    except ValueError as error:
+        fail(error, status=2)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from mapping.simulation import simulate as run_simulation
 
-    with Progress(TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()) as bar:
+    with Progress(
+        TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
+    ) as bar:
         task = bar.add_task(f"{sensor} seed {seed}", total=scans)
         try:
-            folder = run_simulation(out, sensor, scans, seed, progress=lambda done, _total: bar.update(task, completed=done), overwrite=overwrite)
-        except FileExistsError as error:
-            raise typer.BadParameter(f"{error} (pass --overwrite to replace it)", param_hint="OUT") from None
-    typer.echo(f"wrote {scans} scans to {folder}")
+            folder = run_simulation(
+                out,
+                sensor,
+                scans,
+                seed,
+                progress=lambda done, _total: bar.update(task, completed=done),
+                overwrite=overwrite,
+            )
+        except OSError as error:
+            fail(error)
+    typer.echo(f"wrote {scans} scan{'' if scans == 1 else 's'} to {folder}")
 
 
 def _sequences(paths: list[Path], names: str | None) -> list:
     """SemanticKittiSequence of every path: a sequence folder (DIR/velodyne) or a root (its sequences/NN)."""
-    from mapping.semantic_kitti import DataError, SemanticKittiSequence
+    from mapping.io.semantic_kitti import DataError, SemanticKittiSequence
 
     wanted = None if names is None else {n.strip().zfill(2) for n in names.split(",") if n.strip()}
     found = []
     for path in paths:
-        if (path / "velodyne").is_dir() and path.parent.name == "sequences":
-            found.append(SemanticKittiSequence(path.parent.parent, path.name))
+        if (path / "velodyne").is_dir():
+            found.append(SemanticKittiSequence(path))
         elif (path / "sequences").is_dir():
-            found += [SemanticKittiSequence(path, d.name) for d in sorted((path / "sequences").iterdir())
-                      if (d / "velodyne").is_dir() and (wanted is None or d.name in wanted)]
+            found += [
+                SemanticKittiSequence(path, d.name)
+                for d in sorted((path / "sequences").iterdir())
+                if (d / "velodyne").is_dir() and (wanted is None or d.name in wanted)
+            ]
         else:
-            raise DataError(f"{path}: neither a SemanticKITTI root (ROOT/sequences/NN) nor a sequence folder (DIR/velodyne)")
+            raise DataError(
+                f"{path}: neither a SemanticKITTI root (ROOT/sequences/NN) nor a sequence folder (DIR/velodyne)"
+            )
     return found
 
 
-@app.command()
+@app.command(cls=Command)
 def train(
-    data: list[Path] = typer.Argument(..., help="Training drives: SemanticKITTI roots (ROOT/sequences/NN) or sequence folders."),
-    out: Path = typer.Option(..., "--out", "-o", help="Folder for best.pt, last.pt, train_state.pt, config.yaml, history.jsonl."),
+    data: list[Path] = typer.Argument(
+        ..., help="Training drives: SemanticKITTI roots (ROOT/sequences/NN) or sequence folders."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Folder for best.pt, last.pt, train_state.pt, config.yaml, history.jsonl."
+    ),
     val: list[Path] = typer.Option(..., "--val", help="Validation drives (same forms; repeat the option for several)."),
-    sequences: str | None = typer.Option(None, "--sequences", help="Comma-separated sequences to take from training roots (default: all)."),
-    val_sequences: str | None = typer.Option(None, "--val-sequences", help="Comma-separated sequences to take from validation roots."),
-    config_file: Path | None = typer.Option(None, "--config", help="YAML with TrainConfig fields; the options below override it."),
+    sequences: str | None = typer.Option(
+        None, "--sequences", help="Comma-separated sequences to take from training roots (default: all)."
+    ),
+    val_sequences: str | None = typer.Option(
+        None, "--val-sequences", help="Comma-separated sequences to take from validation roots."
+    ),
+    config_file: Path | None = typer.Option(
+        None, "--config", help="YAML with TrainConfig fields; the options below override it."
+    ),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/train_state.pt."),
-    init_weights: Path | None = typer.Option(None, "--init-weights", help="Start from these mosmap weights (fresh optimiser)."),
+    init_weights: Path | None = typer.Option(
+        None, "--init-weights", help="Start from these mosmap weights (fresh optimiser)."
+    ),
     cache: Path | None = typer.Option(None, "--cache", help="Replayed-drive cache folder (default OUT/cache)."),
     max_hours: float | None = typer.Option(None, "--max-hours", help="Stop after this many hours (checkpoints first)."),
     max_steps: int | None = typer.Option(None, "--max-steps", help="Stop after this many optimiser steps."),
@@ -84,53 +142,68 @@ def train(
     batch_size: int | None = typer.Option(None, "--batch-size", help="Samples a step."),
     lr: float | None = typer.Option(None, "--lr", help="Adam learning rate."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of sample order and augmentation."),
-    threads: int | None = typer.Option(None, "--threads", min=1, help="torch threads (default: torch's; 1 where other jobs share the cores)."),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="torch threads (default: torch's; 1 where other jobs share the cores)."
+    ),
 ) -> None:
     """Train the Scan2Map MOS network on labelled drives (simulated or SemanticKITTI)."""
     import torch
     import yaml
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from mapping.atomic import write_text_atomic
-    from mapping.semantic_kitti import DataError
     from mapping.training_data import load_replayed
     from mos.train import STATE, TrainConfig
     from mos.train import train as run_training
+    from mosmap_common import DataError, write_text_atomic
 
     try:
         base = yaml.safe_load(config_file.read_text()) if config_file else {}
-        overrides = {"max_hours": max_hours, "max_steps": max_steps, "epochs": epochs, "epoch_samples": epoch_samples,
-                     "batch_size": batch_size, "lr": lr, "seed": seed}
+        overrides = {
+            "max_hours": max_hours,
+            "max_steps": max_steps,
+            "epochs": epochs,
+            "epoch_samples": epoch_samples,
+            "batch_size": batch_size,
+            "lr": lr,
+            "seed": seed,
+        }
         config = TrainConfig(**{**(base or {}), **{k: v for k, v in overrides.items() if v is not None}})
         train_sequences, val_sequences_found = _sequences(data, sequences), _sequences(val, val_sequences)
     except (OSError, yaml.YAMLError, ValueError) as error:
-        typer.echo(f"error: {error}", err=True)
-        raise typer.Exit(1) from None
+        fail(error)
     if not train_sequences or not val_sequences_found:
-        typer.echo("error: no training or no validation sequence found", err=True)
-        raise typer.Exit(1)
+        fail("no training or no validation sequence found")
     if resume and not (out / STATE).is_file():
-        typer.echo(f"error: {out / STATE}: nothing to resume", err=True)
-        raise typer.Exit(1)
+        fail(f"{out / STATE}: nothing to resume")
     if threads is not None:
         torch.set_num_threads(threads)
     cache_dir = cache or out / "cache"
-    document = {"train": [str(s.folder) for s in train_sequences], "val": [str(s.folder) for s in val_sequences_found],
-                "config": config.model_dump()}
+    document = {
+        "train": [str(s.folder) for s in train_sequences],
+        "val": [str(s.folder) for s in val_sequences_found],
+        "config": config.model_dump(),
+    }
     write_text_atomic(out / "config.yaml", yaml.safe_dump(document, sort_keys=False))
-    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TextColumn("{task.fields[info]}"))
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[info]}"),
+    )
     with Progress(*columns) as bar:
         replayed = {}
         for role, found in (("train", train_sequences), ("val", val_sequences_found)):
             for sequence in found:
                 task = bar.add_task(f"replay {sequence.folder}", total=len(sequence), info="")
                 try:
-                    replayed.setdefault(role, []).append(load_replayed(
-                        sequence, cache_dir, progress=lambda done, _n, task=task: bar.update(task, completed=done)))
+                    replayed.setdefault(role, []).append(
+                        load_replayed(
+                            sequence, cache_dir, progress=lambda done, _n, task=task: bar.update(task, completed=done)
+                        )
+                    )
                 except DataError as error:
-                    typer.echo(f"error: {error}", err=True)
-                    raise typer.Exit(1) from None
+                    fail(error)
                 bar.remove_task(task)
         task = bar.add_task("train", total=config.max_steps, info="")
         shown = {"val": "", "loss": None}
@@ -141,33 +214,51 @@ def train(
                 shown["val"] = f"val IoU scan {v['scan']['iou']:.1f} map {v['map']['iou']:.1f}"
                 return
             if update["loss"] == update["loss"]:
-                shown["loss"] = update["loss"] if shown["loss"] is None else 0.98 * shown["loss"] + 0.02 * update["loss"]
+                shown["loss"] = (
+                    update["loss"] if shown["loss"] is None else 0.98 * shown["loss"] + 0.02 * update["loss"]
+                )
             loss = "-" if shown["loss"] is None else f"{shown['loss']:.4f}"
-            bar.update(task, completed=update["step"], info=f"epoch {update['epoch']} loss {loss} "
-                       f"{update['samples_per_s']:.1f} samples/s {shown['val']}")
+            bar.update(
+                task,
+                completed=update["step"],
+                info=f"epoch {update['epoch']} loss {loss} {update['samples_per_s']:.1f} samples/s {shown['val']}",
+            )
 
         provenance = {"source": "mosmap train", "train": document["train"], "val": document["val"]}
-        record = run_training(replayed["train"], replayed["val"], out, config, resume=resume,
-                              init_weights=init_weights, provenance=provenance, on_step=show)
+        record = run_training(
+            replayed["train"],
+            replayed["val"],
+            out,
+            config,
+            resume=resume,
+            init_weights=init_weights,
+            provenance=provenance,
+            on_step=show,
+        )
     typer.echo(f"wrote {out / 'best.pt'} and {out / 'last.pt'}; last epoch: {record.get('validation')}")
 
 
-@app.command("convert-mapmos")
+@app.command("convert-mapmos", cls=Command)
 def convert_mapmos(
-    mapmos_checkpoint: Path = typer.Argument(..., help="MapMOS Lightning checkpoint (.ckpt)"),
-    output: Path = typer.Argument(..., help="mosmap MOS checkpoint to write (.pt)"),
-    max_range: float = typer.Option(50.0, "--max-range", min=0.1, help="Range crop in metres stored with the weights (MapMOS's default)."),
-    no_crop: bool = typer.Option(False, "--no-crop", help="Store no range crop (MapMOS's KITTI configs); overrides --max-range."),
+    mapmos_checkpoint: Path = typer.Argument(..., metavar="MAPMOS_CKPT", help="MapMOS Lightning checkpoint (.ckpt)"),
+    output: Path = typer.Argument(..., metavar="OUT_PT", help="mosmap MOS checkpoint to write (.pt)"),
+    max_range: float = typer.Option(
+        50.0, "--max-range", min=0.1, help="Range crop in metres stored with the weights (MapMOS's default)."
+    ),
+    no_crop: bool = typer.Option(
+        False, "--no-crop", help="Store no range crop (MapMOS's KITTI configs); overrides --max-range."
+    ),
 ) -> None:
     """Convert MapMOS (MinkowskiEngine) weights into a mosmap checkpoint that runs on CPU or GPU."""
     from mos.checkpoint import CheckpointError, convert_mapmos_checkpoint
     from mos.config import MOSConfig
 
     try:
-        written = convert_mapmos_checkpoint(mapmos_checkpoint, output, MOSConfig(max_range=None if no_crop else max_range))
+        written = convert_mapmos_checkpoint(
+            mapmos_checkpoint, output, MOSConfig(max_range=None if no_crop else max_range)
+        )
     except CheckpointError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from exc
+        fail(exc)
     typer.echo(f"wrote {written}")
 
 

@@ -28,12 +28,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from belief.voxel_hash import VoxelHash
-from mapping.atomic import write_bytes_atomic
-from mapping.errors import DataError
+from mapping.io.semantic_kitti import SemanticKittiSequence, is_ignored, is_moving
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
-from mapping.semantic_kitti import SemanticKittiSequence, is_ignored, is_moving
 from mos.train import IGNORE, MOVING, STATIC, Sample
+from mosmap_common import DataError, write_bytes_atomic
 
 CACHE_VERSION = 1
 MAP_VOTE_VOXEL = 0.5
@@ -109,7 +108,7 @@ def replay(
         raise DataError(f"{sequence.labels_dir}: no labels folder; training needs labelled scans")
     exact_map_labels = (sequence.folder / "agents.json").is_file()
     odometry = Odometry(config)
-    local_map = LocalMap(config.voxel_size, config.max_points_per_voxel, config.max_range)
+    local_map = LocalMap.from_config(config)
     votes = VoxelHash(MAP_VOTE_VOXEL, {"vote": ((), np.int64)})
     n = len(sequence)
     kept_bits, kept_offsets = [], [0]

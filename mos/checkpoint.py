@@ -10,24 +10,23 @@ conversion renames keys and reshapes the 1x1 conv bias.
 from __future__ import annotations
 
 import hashlib
-import os
 import pickle
 import re
-import tempfile
 import types
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import torch
 
 from mos.config import MOSConfig
 from mos.network import MinkUNet14
+from mosmap_common import DataError, atomic_path
 
 FORMAT = "mosmap-mos/1"
 MAPMOS_PREFIX = "mos.MinkUNet."
 
 
-class CheckpointError(ValueError):
+class CheckpointError(DataError):
     """A file that is not a readable checkpoint of the expected kind."""
 
 
@@ -40,18 +39,8 @@ def save_checkpoint(path: str | Path, network: MinkUNet14, config: MOSConfig, pr
         "config": config.stored(),
         "provenance": dict(provenance),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    umask = os.umask(0o022)
-    os.umask(umask)
-    os.fchmod(fd, 0o666 & ~umask)  # mkstemp's 0600 would outlive the rename
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(payload, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -100,7 +89,7 @@ def mapmos_to_mosmap_state_dict(mapmos_state_dict: dict) -> dict:
     for key, value in mapmos_state_dict.items():
         if not key.startswith(MAPMOS_PREFIX):
             raise CheckpointError(f"unexpected key {key!r}: MapMOS network keys start with {MAPMOS_PREFIX!r}")
-        name = key[len(MAPMOS_PREFIX):]
+        name = key[len(MAPMOS_PREFIX) :]
         name = re.sub(r"^(block\d)\.0\.", r"\1.", name)
         name = name.replace(".bn.", ".")
         name = re.sub(r"\.kernel$", ".weight", name)
@@ -127,7 +116,7 @@ def convert_mapmos_checkpoint(source: str | Path, target: str | Path, config: MO
         "source": "MapMOS checkpoint converted by mosmap convert-mapmos",
         "file": Path(source).name,
         "sha256": hashlib.sha256(Path(source).read_bytes()).hexdigest(),
-        "converted_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "converted_at": datetime.now(UTC).isoformat(timespec="seconds"),
     }
     return save_checkpoint(target, network, config or MOSConfig(), provenance)
 

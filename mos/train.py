@@ -27,7 +27,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from mos.checkpoint import load_checkpoint, network_from_state_dict, save_checkpoint
 from mos.config import MOSConfig
 from mos.network import MinkUNet14
-from mos.predictor import MAP_TIME, SCAN_TIME, ScanToMapMOS, in_range_crop, normalized_age, point_logits
+from mos.predictor import MAP_TIME, SCAN_TIME, ScanToMapMOS, normalized_age, point_logits
+from mosmap_common import within_range
 
 MOVING, STATIC, IGNORE = 1, 0, -1
 LAST, BEST, STATE = "last.pt", "best.pt", "train_state.pt"
@@ -144,9 +145,16 @@ def augment(sample: Sample, rng: np.random.Generator, config: AugmentConfig) -> 
 
 def range_cropped(sample: Sample, config: MOSConfig) -> Sample:
     """`sample` without the points the predictor's range crop hides from the network."""
-    scan, map_ = in_range_crop(sample.scan_xyz, config), in_range_crop(sample.map_xyz, config)
-    return replace(sample, scan_xyz=sample.scan_xyz[scan], scan_targets=sample.scan_targets[scan],
-                   map_xyz=sample.map_xyz[map_], map_scan=sample.map_scan[map_], map_targets=sample.map_targets[map_])
+    scan = within_range(sample.scan_xyz, config.min_range, config.max_range)
+    map_ = within_range(sample.map_xyz, config.min_range, config.max_range)
+    return replace(
+        sample,
+        scan_xyz=sample.scan_xyz[scan],
+        scan_targets=sample.scan_targets[scan],
+        map_xyz=sample.map_xyz[map_],
+        map_scan=sample.map_scan[map_],
+        map_targets=sample.map_targets[map_],
+    )
 
 
 def _range_noise(points: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
@@ -214,8 +222,14 @@ class IoUCounts:
         return self._percent(self.tp, self.tp + self.fn)
 
     def as_dict(self) -> dict:
-        return {"iou": self.iou, "precision": self.precision, "recall": self.recall, "tp": self.tp, "fp": self.fp,
-                "fn": self.fn}
+        return {
+            "iou": self.iou,
+            "precision": self.precision,
+            "recall": self.recall,
+            "tp": self.tp,
+            "fp": self.fp,
+            "fn": self.fn,
+        }
 
 
 def evaluate(model: ScanToMapMOS, samples: Sequence[Sample]) -> dict:
@@ -283,13 +297,24 @@ def train(
 
     def save(best: bool, metrics: dict | None) -> None:
         counters = {**state, "wall_s": wall_before + time.monotonic() - started}
-        info = {**(provenance or {}), "step": state["step"], "epoch": state["epoch"], "wall_s": counters["wall_s"],
-                "samples_seen": state["samples"], "train_config": config.model_dump(), "validation": metrics}
+        info = {
+            **(provenance or {}),
+            "step": state["step"],
+            "epoch": state["epoch"],
+            "wall_s": counters["wall_s"],
+            "samples_seen": state["samples"],
+            "train_config": config.model_dump(),
+            "validation": metrics,
+        }
         save_checkpoint(out_dir / LAST, network, config.mos, info)
         if best:
             save_checkpoint(out_dir / BEST, network, config.mos, info)
-        payload = {"network": network.state_dict(), "optimizer": optimizer.state_dict(),
-                   "scheduler": scheduler.state_dict(), "counters": counters}
+        payload = {
+            "network": network.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "counters": counters,
+        }
         tmp = out_dir / (STATE + ".tmp")
         torch.save(payload, tmp)
         tmp.replace(out_dir / STATE)
@@ -320,8 +345,14 @@ def train(
                 losses.append(loss)
             if on_step is not None:
                 elapsed = time.monotonic() - tick
-                on_step({"step": state["step"], "epoch": state["epoch"], "loss": math.nan if loss is None else loss,
-                         "samples_per_s": len(chosen) / max(elapsed, 1e-9)})
+                on_step(
+                    {
+                        "step": state["step"],
+                        "epoch": state["epoch"],
+                        "loss": math.nan if loss is None else loss,
+                        "samples_per_s": len(chosen) / max(elapsed, 1e-9),
+                    }
+                )
             tick = time.monotonic()
             if time.monotonic() - last_checkpoint > config.checkpoint_minutes * 60:
                 save(False, None)
@@ -337,8 +368,14 @@ def train(
         best = not math.isnan(iou) and iou > state["best_iou"]
         if best:
             state["best_iou"] = iou
-        record = {"epoch": state["epoch"], "step": state["step"], "train_loss": float(np.mean(losses)) if losses
-                  else math.nan, "lr": scheduler.get_last_lr()[0], "validation": metrics, "best": best}
+        record = {
+            "epoch": state["epoch"],
+            "step": state["step"],
+            "train_loss": float(np.mean(losses)) if losses else math.nan,
+            "lr": scheduler.get_last_lr()[0],
+            "validation": metrics,
+            "best": best,
+        }
         with open(out_dir / "history.jsonl", "a") as history:
             history.write(json.dumps(record) + "\n")
         save(best, metrics)
@@ -349,8 +386,9 @@ def train(
     return record
 
 
-def _train_step(network: MinkUNet14, optimizer: torch.optim.Optimizer, batch: list[Sample],
-                config: TrainConfig) -> float | None:
+def _train_step(
+    network: MinkUNet14, optimizer: torch.optim.Optimizer, batch: list[Sample], config: TrainConfig
+) -> float | None:
     """One optimiser step on `batch`; None (no step) when the skip rules reject it."""
     if not batch:
         return None

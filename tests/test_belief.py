@@ -1,14 +1,13 @@
 """VolumetricBelief against a brute-force reference: a Python dict of log-odds per voxel."""
 
 import math
-import os
-import stat
 from collections import defaultdict
 
 import numpy as np
 import pytest
 
 from belief import VolumetricBelief
+from mosmap_common import DataError
 from tests.ring_sensor import assert_plateau, ring_drive
 
 
@@ -24,7 +23,7 @@ class DictBelief:
 
     def update(self, points, logits):
         hits = defaultdict(list)
-        for p, logit in zip(points, logits):
+        for p, logit in zip(points, logits, strict=True):
             hits[self.voxel(p)].append(logit)
         for v, values in hits.items():
             self.log_odds[v] = self.log_odds.get(v, 0.0) + sum(values) / len(values)
@@ -35,7 +34,7 @@ class DictBelief:
     def prune(self, center):
         for v in list(self.log_odds):
             c = (np.array(v) + 0.5) * self.voxel_size
-            if np.linalg.norm(c - center) > self.max_range:
+            if np.linalg.norm(c - center) >= self.max_range:
                 del self.log_odds[v]
 
 
@@ -47,7 +46,7 @@ def random_scan(rng, n, center, spread):
 def assert_same(belief: VolumetricBelief, ref: DictBelief):
     centers, log_odds = belief.voxels()
     assert len(belief) == len(ref.log_odds) == centers.shape[0]
-    got = {ref.voxel(c): lo for c, lo in zip(centers, log_odds)}
+    got = {ref.voxel(c): lo for c, lo in zip(centers, log_odds, strict=True)}
     assert got.keys() == ref.log_odds.keys()
     for v, lo in ref.log_odds.items():
         assert got[v] == pytest.approx(lo, abs=1e-9)
@@ -96,11 +95,11 @@ def test_negative_coordinates_use_floor_voxels():
     np.testing.assert_allclose(centers, [[-0.25, -0.25, -0.25]])
 
 
-def test_prune_measures_voxel_centre_and_keeps_exact_range():
+def test_prune_measures_voxel_centre_and_drops_at_exactly_max_range():
     belief = VolumetricBelief(voxel_size=1.0, max_range=10.0)
-    belief.update(np.array([[9.9, 0.2, 0.2], [10.2, 0.2, 0.2]]), np.array([1.0, 1.0]))
-    belief.prune(np.array([-0.5, 0.5, 0.5]))  # centres at exactly 10 m and 11 m
-    np.testing.assert_allclose(belief.voxels()[0], [[9.5, 0.5, 0.5]])
+    belief.update(np.array([[8.9, 0.2, 0.2], [9.9, 0.2, 0.2], [10.2, 0.2, 0.2]]), np.array([1.0, 1.0, 1.0]))
+    belief.prune(np.array([-0.5, 0.5, 0.5]))  # centres at 9 m, exactly 10 m and 11 m
+    np.testing.assert_allclose(belief.voxels()[0], [[8.5, 0.5, 0.5]])
 
 
 def test_memory_is_bounded_by_range_on_a_long_drive():
@@ -130,23 +129,22 @@ def test_save_load_round_trip(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["belief.npz"]
 
 
-def test_save_creates_its_folder_and_a_readable_file(tmp_path):
+def test_save_creates_its_folder_and_keeps_any_file_name(tmp_path):
     belief = VolumetricBelief()
     belief.update(np.zeros((1, 3)), np.ones(1))
-    path = tmp_path / "run" / "belief.npz"
+    path = tmp_path / "run" / "belief.bin"
     belief.save(path)
-    umask = os.umask(0o022)
-    os.umask(umask)
-    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+    assert [p.name for p in path.parent.iterdir()] == ["belief.bin"]
+    assert len(VolumetricBelief.load(path)) == 1
 
 
 def test_load_rejects_other_files(tmp_path):
     path = tmp_path / "other.npz"
     np.savez(path, a=np.zeros(3))
-    with pytest.raises(ValueError, match="other.npz"):
+    with pytest.raises(DataError, match="other.npz: not a mosmap-volumetric-belief-v1 file"):
         VolumetricBelief.load(path)
     (tmp_path / "garbage.npz").write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match="garbage.npz"):
+    with pytest.raises(DataError, match="garbage.npz: not a readable .npz belief file"):
         VolumetricBelief.load(tmp_path / "garbage.npz")
 
 

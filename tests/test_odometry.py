@@ -5,9 +5,9 @@ import pytest
 from kiss_icp.kiss_icp import KissICP
 from scipy.spatial import cKDTree
 
+from mapping.io.poses import read_kitti_poses, read_tum_poses
+from mapping.io.semantic_kitti import read_scan
 from mapping.odometry import Odometry, OdometryConfig
-from mapping.poses import read_kitti_poses, read_tum_poses
-from mapping.semantic_kitti import read_scan
 
 N_SCANS = 8
 
@@ -35,7 +35,9 @@ def test_poses_match_kiss_icp_and_motion_is_sensible(kitti_scans):
     # a car in city traffic at 10 Hz: moving, well under 3 m a scan, mostly straight ahead, level
     assert 0.2 < np.median(steps) < 3.0
     assert abs(poses[-1, 0, 3]) > 3 * abs(poses[-1, 1, 3]) and abs(poses[-1, 2, 3]) < 1.0
-    np.testing.assert_allclose(poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1), np.tile(np.eye(3), (N_SCANS, 1, 1)), atol=1e-9)
+    np.testing.assert_allclose(
+        poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1), np.tile(np.eye(3), (N_SCANS, 1, 1)), atol=1e-9
+    )
 
 
 def test_poses_export_as_kitti_and_tum(kitti_scans, tmp_path):
@@ -99,7 +101,7 @@ def test_bad_input_is_rejected_clearly():
 
 def simulate_drive(root, sensor: str, scans: int):
     """A simulated drive with ground-truth poses and per-point timestamps."""
-    from mapping.semantic_kitti import SemanticKittiSequence
+    from mapping.io.semantic_kitti import SemanticKittiSequence
     from mapping.simulation.drive import simulate
 
     simulate(root, sensor, scans=scans, seed=3)
@@ -113,6 +115,22 @@ def simulated_drive(tmp_path_factory):
 
 def relative_motion(poses: np.ndarray) -> np.ndarray:
     return np.linalg.inv(poses[:-1]) @ poses[1:]
+
+
+@pytest.mark.parametrize("deskew", [False, True])
+def test_wrapper_gives_the_poses_and_frames_of_a_plain_kiss_icp_loop(simulated_drive, deskew):
+    """Runs on every clone: the layer that reaches into KissICP's internals must stay KISS-ICP 1.3's loop."""
+    config = OdometryConfig(deskew=deskew)
+    odometry, kiss = Odometry(config), KissICP(config.to_kiss_config())
+    for index in range(len(simulated_drive)):
+        scan = simulated_drive[index][:, :3].astype(np.float64)
+        timestamps = simulated_drive.point_times(index).astype(np.float64)
+        result = odometry.register(scan, timestamps)
+        frame, _ = kiss.register_frame(scan, timestamps)
+        np.testing.assert_allclose(result.pose, kiss.last_pose, atol=1e-9)
+        np.testing.assert_allclose(result.points, frame, atol=1e-9)
+        assert result.deskewed == deskew
+    assert len(odometry.poses) == len(simulated_drive)
 
 
 @pytest.mark.parametrize("deskew", [False, True])
@@ -137,6 +155,8 @@ def test_documented_livox_settings_track_a_simulated_livox_drive(tmp_path):
     odometry = Odometry(OdometryConfig(voxel_size=0.25, max_range=50.0, min_range=1.0, deskew=False))
     for index in range(len(drive)):
         odometry.register(drive[index][:, :3].astype(np.float64))
-    step_error = np.linalg.norm(relative_motion(odometry.poses)[:, :3, 3] - relative_motion(drive.poses)[:, :3, 3], axis=1)
+    step_error = np.linalg.norm(
+        relative_motion(odometry.poses)[:, :3, 3] - relative_motion(drive.poses)[:, :3, 3], axis=1
+    )
     # 0.65 m steps; the Livox frames are not deskewed, so a few centimetres of error a step remain
     assert np.median(step_error) < 0.05 and step_error.max() < 0.15

@@ -59,7 +59,7 @@ def test_default_scan_index_is_one_after_the_newest_map_scan(predictor):
     implicit = predictor.predict(scan, map_points, stamps)
     explicit = predictor.predict(scan, map_points, stamps, scan_index=stamps.max() + 1)
     older = predictor.predict(scan, map_points, stamps, scan_index=stamps.max() + 5)
-    assert all(np.array_equal(a, b) for a, b in zip(implicit, explicit))
+    assert all(np.array_equal(a, b) for a, b in zip(implicit, explicit, strict=True))
     assert not np.array_equal(implicit[1], older[1])
 
 
@@ -105,3 +105,11 @@ def test_default_constructor_loads_shipped_weights(tmp_path, monkeypatch):
         model = ScanToMapMOS()
     assert model.config.max_range == 30.0
     assert torch.equal(model.network.conv0p1s1.weight, net.conv0p1s1.weight)
+
+
+def test_crop_is_the_odometrys_strict_range_rule(predictor):
+    """min_range < |p| < max_range: a point at exactly 20 m is outside the 20 m crop, one just inside is fed."""
+    scan, map_points, stamps = scene(2)
+    scan[:2] = [[20.0, 0.0, 0.0], [0.0, 19.99, 0.0]]
+    scan_logits, _ = predictor.predict(scan, map_points, stamps)
+    assert scan_logits[0] == OUTSIDE_CROP_LOGIT and scan_logits[1] != OUTSIDE_CROP_LOGIT

@@ -8,12 +8,12 @@ from typer.testing import CliRunner
 
 import mapping.training_data as training_data
 from mapping.cli import app
+from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, read_labels, write_labels
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
-from mapping.semantic_kitti import SemanticKittiSequence, is_moving, read_labels, write_labels
 from mapping.simulation import simulate
-from mos import ScanToMapMOS
-from mos.train import IGNORE, MOVING, TrainConfig, augment, train
+from mos import MOSConfig, ScanToMapMOS
+from mos.train import IGNORE, MOVING, AugmentConfig, TrainConfig, augment, train
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def _same_points(a: np.ndarray, b: np.ndarray) -> bool:
 def test_samples_hold_the_local_map_as_the_pipeline_has_it_before_each_scan(drives, replayed):
     sequence = SemanticKittiSequence(drives / "a")
     odometry, config = Odometry(), OdometryConfig()
-    local_map = LocalMap(config.voxel_size, config.max_points_per_voxel, config.max_range)
+    local_map = LocalMap.from_config(config)
     for index in range(len(sequence)):
         scan = sequence.scan(index)
         result = odometry.register(scan[:, :3])
@@ -95,7 +95,10 @@ def _weights(path):
 
 
 def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_path):
-    config = TrainConfig(lr=3e-3, batch_size=1, epoch_samples=6, epochs=50, max_steps=14, val_samples=1, seed=5)
+    small = {"augment": AugmentConfig(crop_mean=6.0, crop_std=0.0), "mos": MOSConfig(max_range=20.0)}
+    config = TrainConfig(
+        lr=3e-3, batch_size=1, epoch_samples=6, epochs=50, max_steps=14, val_samples=1, seed=5, **small
+    )
     losses = []
     train([replayed], [replayed], tmp_path / "full", config, on_step=lambda u: "loss" in u and losses.append(u["loss"]))
     steps = [x for x in losses if x == x]
@@ -118,12 +121,25 @@ def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_pat
 def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path):
     runner = CliRunner()
     out = tmp_path / "run"
-    args = ["train", str(drives / "a"), "--val", str(drives / "b"), "--out", str(out), "--max-steps", "2",
-            "--batch-size", "1", "--epoch-samples", "2"]
+    args = [
+        "train",
+        str(drives / "a"),
+        "--val",
+        str(drives / "b"),
+        "--out",
+        str(out),
+        "--max-steps",
+        "2",
+        "--batch-size",
+        "1",
+        "--epoch-samples",
+        "2",
+    ]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert {"best.pt", "last.pt", "train_state.pt", "config.yaml", "history.jsonl"} <= {p.name for p in out.iterdir()}
-    resumed = runner.invoke(app, [*args[:-6], "--max-steps", "3", "--resume"])
+    assert "crop_mean: 5.0" in (out / "config.yaml").read_text()
+    resumed = runner.invoke(app, [*args[:-2], "--max-steps", "3", "--resume"])
     assert resumed.exit_code == 0, resumed.output
     assert torch.load(out / "train_state.pt", weights_only=False)["counters"]["step"] == 3
     missing = runner.invoke(app, [*args, "--resume", "--out", str(tmp_path / "none")])

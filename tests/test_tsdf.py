@@ -8,7 +8,7 @@ import trimesh
 
 from mapping.mesh_metrics import accuracy, chamfer_distance
 from mapping.tsdf import TSDFVolume
-from mapping.tsdf_parity import compare_voxels, integrate_case
+from tools.parity import compare_voxels, integrate_case
 
 FIXTURES = sorted((Path(__file__).parent / "fixtures" / "vdbfusion").glob("*.npz"))
 
@@ -89,7 +89,7 @@ def test_result_is_identical_for_any_thread_count():
     reference = volumes[0].voxels()
     assert len(reference[0]) > 10_000
     for volume in volumes[1:]:
-        for got, want in zip(volume.voxels(), reference):
+        for got, want in zip(volume.voxels(), reference, strict=True):
             np.testing.assert_array_equal(got, want)
 
 
@@ -101,14 +101,14 @@ def test_growing_tables_and_pools_mid_scan_changes_nothing(monkeypatch, threads)
     reference = TSDFVolume(0.1, 0.3)
     for points, origin in scans:
         reference.integrate(points, origin)
-    monkeypatch.setattr("mapping.tsdf._INITIAL_SLOTS", 16)
-    monkeypatch.setattr("mapping.tsdf._INITIAL_BLOCKS", 4)
-    monkeypatch.setattr("mapping.tsdf._MAX_RECORDS", 5000)
+    monkeypatch.setattr("mapping.tsdf.volume._INITIAL_SLOTS", 16)
+    monkeypatch.setattr("mapping.tsdf.volume._INITIAL_BLOCKS", 4)
+    monkeypatch.setattr("mapping.tsdf.volume._MAX_RECORDS", 5000)
     grown = TSDFVolume(0.1, 0.3, threads=threads)
     for points, origin in scans:
         grown.integrate(points, origin)
     assert grown.n_blocks == reference.n_blocks > 1000
-    for got, want in zip(grown.voxels(), reference.voxels()):
+    for got, want in zip(grown.voxels(), reference.voxels(), strict=True):
         np.testing.assert_array_equal(got, want)
 
 
@@ -203,24 +203,10 @@ def test_input_errors_are_clear():
         volume.integrate(np.full((5, 3), np.nan), np.zeros(3))
     with pytest.raises(ValueError, match="index range"):
         volume.integrate(np.full((1, 3), 1e7), np.zeros(3))
-    with pytest.raises(ValueError, match="backend"):
-        TSDFVolume(0.1, 0.3, backend="cuda")
     with pytest.raises(ValueError, match="positive"):
         TSDFVolume(0.0, 0.3)
     with pytest.raises(ValueError, match="threads"):
         TSDFVolume(0.1, 0.3, threads=0)
-    with pytest.raises(NotImplementedError, match="vdbfusion"):
-        volume.write_vdb_grids("grids.vdb")
-
-
-def test_vdbfusion_backend_explains_where_it_installs():
-    try:
-        import vdbfusion  # noqa: F401
-    except ImportError:
-        with pytest.raises(ImportError, match="Python <= 3.10"):
-            TSDFVolume(0.1, 0.3, backend="vdbfusion")
-    else:
-        pytest.skip("vdbfusion is installed here")
 
 
 def test_pose_origin_and_empty_scan():
@@ -231,6 +217,6 @@ def test_pose_origin_and_empty_scan():
     a.integrate(points, pose)
     b.integrate(points, pose[:3, 3])
     b.integrate(np.zeros((0, 3)), pose[:3, 3])
-    for x, y in zip(a.voxels(), b.voxels()):
+    for x, y in zip(a.voxels(), b.voxels(), strict=True):
         np.testing.assert_array_equal(x, y)
     assert len(TSDFVolume(0.1, 0.3).extract_mesh().faces) == 0

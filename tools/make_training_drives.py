@@ -57,7 +57,9 @@ def main() -> None:
             root = args.data_dir / role / f"{sensor}-s{seed}-n{scans}"
             if not (root / "sequences" / "00" / "agents.json").is_file():
                 task = bar.add_task(root.name, total=scans)
-                simulate(root, sensor, scans, seed, progress=lambda done, _n, task=task: bar.update(task, completed=done))
+                simulate(
+                    root, sensor, scans, seed, progress=lambda done, _n, task=task: bar.update(task, completed=done)
+                )
                 bar.remove_task(task)
             written.append({"set": role, "sensor": sensor, "seed": seed, "scans": scans, "root": str(root)})
             bar.advance(overall)

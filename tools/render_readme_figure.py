@@ -1,7 +1,7 @@
 """Render the README's picture: a bird's-eye view of a simulated drive, moving points in red.
 
 Needs matplotlib (not a mosmap dependency): `pip install matplotlib`.
-Usage: python tools/render_readme_figure.py SEMANTIC_KITTI_ROOT docs/simulated_drive.png
+Usage (from the repository root): python -m tools.render_readme_figure SEMANTIC_KITTI_ROOT docs/simulated_drive.png
 """
 
 import sys
@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mapping.semantic_kitti import SemanticKittiSequence, is_moving, semantic_class
+from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, semantic_class
 
 PARKED_CLASSES = (10, 11, 18, 20, 30, 31)
 

@@ -19,19 +19,19 @@ and `out/poses/00.txt` (a copy of poses.txt where kiss-icp's KITTI loader looks 
 The world frame is the LiDAR frame of pose 0. Same seed, same bytes.
 """
 
+import contextlib
 import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from mapping.atomic import atomic_path, write_text_atomic
-from mapping.mesh_io import mesh_from_arrays, save_mesh
-from mapping.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
+from mapping.io.mesh_io import mesh_from_arrays, save_mesh
+from mapping.io.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
 from mapping.simulation.agents import MOVING_SPEED, SAMPLE_DT, Agent, AgentFactory, EgoMotion
 from mapping.simulation.geometry import poses_from
 from mapping.simulation.meshes import Mesh
@@ -42,6 +42,7 @@ from mapping.simulation.sensors import SENSORS, Sensor
 from mapping.simulation.static_scene import NEAR_ROUTE, StaticSceneBuilder
 from mapping.simulation.streets import EGO_STREET_OFFSET, LANE_WIDTH, StreetGrid, Terrain
 from mapping.simulation.trajectory import SpeedPlan, Stop, Trajectory, plan_motion
+from mosmap_common import atomic_path, write_text_atomic
 
 # KITTI odometry sequence 00's calibration (LiDAR -> left camera, and the camera projections).
 KITTI_TR = np.array(
@@ -75,7 +76,9 @@ def ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, peri
     then speed changes, slow-downs in turns and stops before some junctions."""
     start_speed = float(rng.uniform(6.0, 10.0))
     length = EGO_BACKWARD + 14.0 * (duration + 12.0) + 100.0
-    waypoints = grid_route(grid, rng, np.array([-EGO_BACKWARD, EGO_STREET_OFFSET]), np.array([1.0, 0.0]), length, 0.45, EGO_BACKWARD + 45.0)
+    waypoints = grid_route(
+        grid, rng, np.array([-EGO_BACKWARD, EGO_STREET_OFFSET]), np.array([1.0, 0.0]), length, 0.45, EGO_BACKWARD + 45.0
+    )
     path = RoutePath.from_polyline(lane_corners(waypoints, LANE_WIDTH / 2))
     free_from = EGO_BACKWARD + 45.0
     cruise = np.full(len(path.s), start_speed)
@@ -84,14 +87,21 @@ def ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, peri
         span = rng.uniform(40, 120)
         cruise[(path.s >= position) & (path.s < position + span)] = rng.uniform(6.0, 13.9)
         position += span
-    candidates = [s_junction - 14.0 for _, s_junction, _ in junctions_along(path, grid) if s_junction - 14.0 > free_from]
+    candidates = [
+        s_junction - 14.0 for _, s_junction, _ in junctions_along(path, grid) if s_junction - 14.0 > free_from
+    ]
     chosen = [s_stop for s_stop in candidates if rng.random() < 0.4]
     reachable = [s_stop for s_stop in candidates if s_stop < free_from + 6.0 * duration]
     if reachable and not any(s_stop < free_from + 6.0 * duration for s_stop in chosen):
         chosen.append(reachable[0])
     stops = [Stop(s_stop, float(rng.uniform(1.0, 4.0))) for s_stop in sorted(chosen)]
     times = np.arange(0.0, duration + 10.0, EGO_DT)
-    s, _ = plan_motion(path, SpeedPlan(cruise, accel=1.5, decel=2.5, start_speed=start_speed, stops=tuple(stops)), times, EGO_BACKWARD - start_speed * period)
+    s, _ = plan_motion(
+        path,
+        SpeedPlan(cruise, accel=1.5, decel=2.5, start_speed=start_speed, stops=tuple(stops)),
+        times,
+        EGO_BACKWARD - start_speed * period,
+    )
     return EgoMotion(path, times, s, start_speed, waypoints)
 
 
@@ -120,7 +130,9 @@ def build_world(sensor: Sensor, scans: int, seed: int) -> World:
     factory.add_cross_traffic(2)
     factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
     factory.add_pedestrians(4 + int(duration / 1.5), 2)
-    return World(sensor, scans, grid, terrain, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents)
+    return World(
+        sensor, scans, grid, terrain, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents
+    )
 
 
 def _agents_document(world: World, seed: int) -> dict:
@@ -131,7 +143,10 @@ def _agents_document(world: World, seed: int) -> dict:
         "sensor": sensor,
         "scans": world.scans,
         "scan_period": world.sensor.period,
-        "frame": "world = LiDAR frame of pose 0; agent pose = Rz(yaw) Ry(pitch) Rx(roll) about the ground point under the box centre",
+        "frame": (
+            "world = LiDAR frame of pose 0; "
+            "agent pose = Rz(yaw) Ry(pitch) Rx(roll) about the ground point under the box centre"
+        ),
         "sample_dt": SAMPLE_DT,
         "moving_speed": MOVING_SPEED,
         "agents": [agent.to_json() for agent in world.agents],
@@ -156,11 +171,16 @@ def _check_target(folder: Path, overwrite: bool) -> None:
     (real data, say) is refused unless `overwrite`."""
     old = _scan_files(folder)
     if old and not (overwrite or _is_simulated(folder)):
-        raise FileExistsError(f"{folder} already holds a sequence that simulate did not write ({len(old)} scan files); choose another folder or overwrite it")
+        raise FileExistsError(
+            f"{folder} already holds a sequence that simulate did not write ({len(old)} scan files); "
+            "choose another folder or overwrite it"
+        )
 
 
 def _scan_files(folder: Path) -> list[Path]:
-    return [p for sub, suffix in SCAN_FOLDERS.items() if (folder / sub).is_dir() for p in (folder / sub).glob(f"*{suffix}")]
+    return [
+        p for sub, suffix in SCAN_FOLDERS.items() if (folder / sub).is_dir() for p in (folder / sub).glob(f"*{suffix}")
+    ]
 
 
 def _move_into(staging: Path, folder: Path) -> None:
@@ -175,27 +195,69 @@ def _move_into(staging: Path, folder: Path) -> None:
             os.replace(path, target)
 
 
-def simulate(out: str | os.PathLike, sensor: str = "hdl64", scans: int = 100, seed: int = 0, progress: Callable[[int, int], None] | None = None, overwrite: bool = False) -> Path:
-    """Simulate a labelled drive into the SemanticKITTI root `out`; returns the sequence folder."""
+def simulate(
+    out: str | os.PathLike,
+    sensor: str = "hdl64",
+    scans: int = 100,
+    seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Simulate a labelled drive into the SemanticKITTI root `out`; returns the sequence folder.
+
+    Bad arguments raise ValueError before anything is written (`check_arguments`); a failure while
+    simulating leaves no folder behind that it created.
+    """
+    check_arguments(out, sensor, scans, seed, overwrite)
+    out = Path(out)
+    model = SENSORS[sensor]
+    folder = out / "sequences" / "00"
+    with _removed_on_failure(out, folder.parent, folder, out / "poses"):
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".00.partial-", dir=folder.parent))
+        try:
+            _write_drive(staging, model, scans, seed, progress)
+            _move_into(staging, folder)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        write_text_atomic(out / "poses" / "00.txt", (folder / "poses.txt").read_text())
+    return folder
+
+
+def check_arguments(out: str | os.PathLike, sensor: str, scans: int, seed: int, overwrite: bool = False) -> None:
+    """ValueError with a one-line reason for arguments `simulate` cannot use: an unknown sensor, scans < 1,
+    a negative seed (numpy's seeds are non-negative), or an `out` that is, or lies under, a file; and
+    FileExistsError where `out` holds a sequence simulate did not write and `overwrite` is off."""
     if sensor not in SENSORS:
         raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
     if scans < 1:
         raise ValueError(f"scans must be at least 1, got {scans}")
-    model = SENSORS[sensor]
-    folder = Path(out) / "sequences" / "00"
-    _check_target(folder, overwrite)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".00.partial-", dir=folder.parent))
+    if seed < 0:
+        raise ValueError(f"seed must be 0 or more, got {seed}")
+    out = Path(out)
+    existing = next(p for p in (out, *out.parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(f"{out}: " + ("a file" if existing == out else f"{existing} is a file") + ", not a folder")
+    _check_target(out / "sequences" / "00", overwrite)
+
+
+@contextlib.contextmanager
+def _removed_on_failure(out: Path, *inside: Path) -> Iterator[None]:
+    """If the block raises, remove the folders that did not exist before it (`out`, any missing parents of
+    it, the `inside` folders) and are empty by then: a failed run leaves the tree as it found it."""
+    new = [p for p in reversed((out, *out.parents)) if not p.exists()] + [p for p in inside if not p.exists()]
     try:
-        _write_drive(staging, model, scans, seed, progress)
-        _move_into(staging, folder)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    write_text_atomic(Path(out) / "poses" / "00.txt", (folder / "poses.txt").read_text())
-    return folder
+        yield
+    except BaseException:
+        for folder in reversed(new):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
 
 
-def _write_drive(folder: Path, model: Sensor, scans: int, seed: int, progress: Callable[[int, int], None] | None) -> None:
+def _write_drive(
+    folder: Path, model: Sensor, scans: int, seed: int, progress: Callable[[int, int], None] | None
+) -> None:
     """Simulate and write every file of the sequence folder."""
     world = build_world(model, scans, seed)
     caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid)

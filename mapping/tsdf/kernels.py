@@ -3,7 +3,8 @@
 The arithmetic follows VDBFusion 0.1.6 (Vizzo et al., Sensors 2022, MIT licence) and the OpenVDB
 `Ray<float>` / `DDA` it walks with, operation by operation and in the same precision (float32 where
 they use float, float64 where they use double), so that the voxels match the real library bit for bit
-except on rare rounding ties. Storage is ours: an open-addressing table of int64 block keys pointing
+except on rare rounding ties. Storage is ours: an open-addressing table of int64 block keys (packed and hashed as
+`belief.voxel_hash` packs voxel keys) pointing
 into a pool of (block, 512, 2) float32 (tsdf, weight) pairs, side by side so that an update touches
 one cache line; local voxel index = x | y << 3 | z << 6.
 
@@ -17,40 +18,17 @@ same bit for bit for any number of threads. One thread fuses while it walks, wit
 import numba as nb
 import numpy as np
 
+from belief.voxel_hash import AXIS_BITS, EMPTY, hash_key, pack_key
+
 BLOCK_BITS = 3
 BLOCK_VOXELS = 1 << (3 * BLOCK_BITS)
-EMPTY_KEY = np.int64(-1)
-_KEY_BITS = 21
-_KEY_OFFSET = 1 << (_KEY_BITS - 1)
-_KEY_MASK = (1 << _KEY_BITS) - 1
+EMPTY_KEY = np.int64(EMPTY)
 _FLT_MAX = np.float32(np.finfo(np.float32).max)
 
 
 @nb.njit(cache=True, inline="always")
-def pack_block_key(bx: int, by: int, bz: int) -> np.int64:
-    """Block coordinates (each within +-2^20) -> one non-negative int64 key."""
-    return (
-        (np.int64(bx + _KEY_OFFSET) << (2 * _KEY_BITS))
-        | (np.int64(by + _KEY_OFFSET) << _KEY_BITS)
-        | np.int64(bz + _KEY_OFFSET)
-    )
-
-
-def pack_keys(ijk: np.ndarray) -> np.ndarray:
-    """(B, 3) integer coordinates (each within +-2^20) -> (B,) int64 keys, vectorised `pack_block_key`."""
-    ijk = np.asarray(ijk, np.int64) + _KEY_OFFSET
-    return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
-
-
-def unpack_block_keys(keys: np.ndarray) -> np.ndarray:
-    """(B,) int64 keys -> (B, 3) int64 block coordinates."""
-    keys = keys.astype(np.int64)
-    return np.stack([(keys >> (2 * _KEY_BITS)) & _KEY_MASK, (keys >> _KEY_BITS) & _KEY_MASK, keys & _KEY_MASK], 1) - _KEY_OFFSET
-
-
-@nb.njit(cache=True, inline="always")
 def _key_hash(key):
-    return (np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(24)
+    return hash_key(key) >> np.uint64(24)
 
 
 @nb.njit(cache=True, inline="always")
@@ -101,7 +79,7 @@ def _step(next_t, delta, voxel, step, point, origin, vs_d, half_vs_d):
 def _cache_slot(key):
     """Slot of a block in the recent-block cache: its coordinates mod 8. Neighbouring rays mostly meet
     the same few blocks, and the cache skips 9 in 10 lookups in the (much larger, cache-missing) table."""
-    return (key & 7) | (((key >> _KEY_BITS) & 7) << 3) | (((key >> (2 * _KEY_BITS)) & 7) << 6)
+    return (key & 7) | (((key >> AXIS_BITS) & 7) << 3) | (((key >> (2 * AXIS_BITS)) & 7) << 6)
 
 
 @nb.njit(cache=True, inline="always")
@@ -134,9 +112,24 @@ def new_block_cache() -> tuple[np.ndarray, np.ndarray]:
 
 @nb.njit(cache=True, error_model="numpy")
 def walk_rays(
-    points, origin, voxel_size, sdf_trunc, space_carving, weight,
-    table_keys, table_index, pool, n_blocks, start, max_blocks, cache_keys, cache_rows,
-    n_partitions, record_key, record_voxel, record_sdf,
+    points,
+    origin,
+    voxel_size,
+    sdf_trunc,
+    space_carving,
+    weight,
+    table_keys,
+    table_index,
+    pool,
+    n_blocks,
+    start,
+    max_blocks,
+    cache_keys,
+    cache_rows,
+    n_partitions,
+    record_key,
+    record_voxel,
+    record_sdf,
 ):
     """Walk the rays origin -> points[start:] and either fuse their updates (n_partitions == 0) or
     record them (n_partitions = P > 0) in ray order; returns (n_blocks, next ray, records written).
@@ -197,7 +190,7 @@ def walk_rays(
         while True:
             if entered:
                 entered = False
-                key = pack_block_key(vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS)
+                key = pack_key(vx >> BLOCK_BITS, vy >> BLOCK_BITS, vz >> BLOCK_BITS)
                 near = _cache_slot(key)
                 block = cache_rows[near] if cache_keys[near] == key else -1
                 if record:
@@ -216,8 +209,9 @@ def walk_rays(
                         n_records += 1
                     else:
                         if block < 0:
-                            block, n_blocks = _table_row(key, near, cache_keys, cache_rows, table_keys,
-                                                         table_index, n_blocks)
+                            block, n_blocks = _table_row(
+                                key, near, cache_keys, cache_rows, table_keys, table_index, n_blocks
+                            )
                         _fuse(pool, block, local, sdf, sdf_trunc, weight)
             # OpenVDB's math::MinIndex, ties included: x only when strictly smallest, then y before z.
             if next_x < next_y and next_x < next_z:
@@ -232,8 +226,19 @@ def walk_rays(
 
 
 @nb.njit(cache=True, parallel=True)
-def record_chunks(points, origin, voxel_size, sdf_trunc, space_carving, bounds, n_partitions,
-                  record_key, record_voxel, record_sdf, n_records):
+def record_chunks(
+    points,
+    origin,
+    voxel_size,
+    sdf_trunc,
+    space_carving,
+    bounds,
+    n_partitions,
+    record_key,
+    record_voxel,
+    record_sdf,
+    n_records,
+):
     """Phase 1 of multi-threaded integration: thread c records the updates of rays
     points[bounds[c]:bounds[c+1]] into row c of record_key, record_voxel, record_sdf (C, capacity),
     and their count into n_records[c] (see `walk_rays`)."""
@@ -241,15 +246,42 @@ def record_chunks(points, origin, voxel_size, sdf_trunc, space_carving, bounds, 
     no_pool = np.empty((0, BLOCK_VOXELS, 2), np.float32)
     for c in nb.prange(len(bounds) - 1):
         _, _, n_records[c] = walk_rays(
-            points[bounds[c]:bounds[c + 1]], origin, voxel_size, sdf_trunc, space_carving, np.float32(0.0),
-            no_table, no_table, no_pool, 0, 0, 1, no_table, no_table, n_partitions,
-            record_key[c], record_voxel[c], record_sdf[c],
+            points[bounds[c] : bounds[c + 1]],
+            origin,
+            voxel_size,
+            sdf_trunc,
+            space_carving,
+            np.float32(0.0),
+            no_table,
+            no_table,
+            no_pool,
+            0,
+            0,
+            1,
+            no_table,
+            no_table,
+            n_partitions,
+            record_key[c],
+            record_voxel[c],
+            record_sdf[c],
         )
 
 
 @nb.njit(cache=True, parallel=True)
-def apply_records(record_key, record_voxel, record_sdf, n_records, sdf_trunc, weight,
-                  table_keys, table_index, pool, n_blocks, progress, max_blocks):
+def apply_records(
+    record_key,
+    record_voxel,
+    record_sdf,
+    n_records,
+    sdf_trunc,
+    weight,
+    table_keys,
+    table_index,
+    pool,
+    n_blocks,
+    progress,
+    max_blocks,
+):
     """Phase 2: the thread of partition p fuses the records it owns, chunk after chunk, so every voxel
     sees its updates in ray order. table_keys, table_index (P, slots) int64; pool (P, rows, 512, 2)
     float32; n_blocks (P,). progress (P,) int64: the flat record position (chunk * capacity + index)

@@ -4,20 +4,19 @@
 `integrate(points, origin)` walks a 3D-DDA along each ray over [depth - trunc, depth + trunc] (from
 the sensor when space carving), sets sdf = signed distance from the point to each voxel centre (sign
 from its projection on the ray), and updates voxels with sdf > -trunc by a running weighted mean of
-min(trunc, sdf). The default backend is our numba kernel on a hash of 8^3 voxel blocks (memory grows
-with the observed surface, never with the scene's bounding box); `backend="vdbfusion"` runs the real
-vdbfusion package where it is importable (Python <= 3.10 with numpy < 2).
+min(trunc, sdf). The voxels live in a hash of 8^3 voxel blocks (numba kernels, `mapping.tsdf.kernels`),
+so memory grows with the observed surface, never with the scene's bounding box. The real vdbfusion
+(Python <= 3.10, numpy < 2) is only the reference of the parity fixtures: tools/vdbfusion_parity.py.
 """
-
-import os
-from pathlib import Path
 
 import numpy as np
 import trimesh
 
-from mapping.atomic import atomic_path
+from belief.voxel_hash import AXIS_OFFSET, unpack_keys
 
-BACKENDS = ("numba", "vdbfusion")
+# Measured with benchmarks/bench_tsdf.py on 2 cores (see the README): one thread integrates KITTI-sized
+# scans faster than two, because the two-thread path records and then fuses every update.
+DEFAULT_THREADS = 1
 _MAX_LOAD = 0.5
 _INITIAL_SLOTS = 1 << 13
 # Pools start large and grow 4x: zeroed pages cost no memory until written (np.zeros maps them
@@ -26,8 +25,8 @@ _INITIAL_BLOCKS = 1 << 16
 _POOL_GROWTH = 4
 # Multi-threaded integration records at most this many voxel updates (16 bytes each) between fusing.
 _MAX_RECORDS = 1 << 22
-# Block coordinates fit 21 bits each in the hash keys (mapping.tsdf_kernels), voxel indices 24.
-MAX_BLOCK_COORD = (1 << 20) - 1
+# Block coordinates fit the 21 bits an axis of the packed keys (belief.voxel_hash), voxel indices 24.
+MAX_BLOCK_COORD = AXIS_OFFSET - 1
 
 
 def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -58,29 +57,22 @@ class TSDFVolume:
     """A truncated signed distance field built from LiDAR rays, meshed with marching cubes.
 
     voxel_size and sdf_trunc in metres (stored as float32, as VDBFusion does); space_carving also
-    updates the free space between the sensor and each point. backend: "numba" (default) or
-    "vdbfusion" (the reference library, same calls). threads (numba backend): how many threads
-    integrate, None for numba's thread count (all cores unless NUMBA_NUM_THREADS says otherwise); the
-    result is identical bit for bit for any count. On 2 free cores 2 threads integrate a 100-scan
-    hdl64 drive about 1.3x faster than 1; where another process keeps a core busy, threads=1 is faster.
+    updates the free space between the sensor and each point. threads: how many threads integrate
+    (default DEFAULT_THREADS, the faster on KITTI-sized scans as measured; None: numba's thread count,
+    all cores unless NUMBA_NUM_THREADS says otherwise); the result is identical bit for bit for any count.
     """
 
-    def __init__(self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, backend: str = "numba",
-                 threads: int | None = None):
+    def __init__(
+        self, voxel_size: float, sdf_trunc: float, space_carving: bool = False, threads: int | None = DEFAULT_THREADS
+    ):
         if not voxel_size > 0 or not sdf_trunc > 0:
             raise ValueError(f"voxel_size and sdf_trunc must be positive, got {voxel_size} and {sdf_trunc}")
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if threads is not None and threads < 1:
             raise ValueError(f"threads must be at least 1 (or None: all of numba's), got {threads}")
         self.voxel_size = float(np.float32(voxel_size))
         self.sdf_trunc = float(np.float32(sdf_trunc))
         self.space_carving = bool(space_carving)
-        self.backend = backend
-        if backend == "numba":
-            self._impl = _NumbaBackend(self, threads)
-        else:
-            self._impl = _VDBFusionBackend(self)
+        self._impl = _BlockHash(self, threads)
 
     def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float = 1.0) -> None:
         """Fuse one scan: points (N,3) float64 world metres, origin (3,) sensor position in metres.
@@ -107,33 +99,26 @@ class TSDFVolume:
         a cube is meshed only when all 8 corner voxels are observed with weight >= min_weight."""
         return self._impl.extract_mesh(float(min_weight))
 
-    def write_vdb_grids(self, path: str | os.PathLike) -> None:
-        """vdbfusion backend: write its tsdf and weight grids to an OpenVDB file, atomically (vdbfusion's
-        wheels give Python no other way to its voxels; read the file with pyopenvdb)."""
-        if self.backend != "vdbfusion":
-            raise NotImplementedError("write_vdb_grids needs backend='vdbfusion'; use voxels() with numba")
-        self._impl.write_grids(path)
-
     @property
     def n_blocks(self) -> int:
-        """Allocated 8^3 voxel blocks (numba backend): the memory footprint is n_blocks * 4 KiB."""
+        """Allocated 8^3 voxel blocks: the memory footprint is n_blocks * 4 KiB."""
         return self._impl.n_blocks
 
     def __repr__(self) -> str:
         return (
             f"TSDFVolume(voxel_size={self.voxel_size:g}, sdf_trunc={self.sdf_trunc:g}, "
-            f"space_carving={self.space_carving}, backend={self.backend!r})"
+            f"space_carving={self.space_carving})"
         )
 
 
-class _NumbaBackend:
+class _BlockHash:
     """P partitions, each an open-addressing hash of block keys -> rows of a (rows, 512, 2) float32 pool
     of (tsdf, weight) pairs, stacked as (P, slots) and (P, rows, 512, 2) arrays; P = threads."""
 
     def __init__(self, volume: TSDFVolume, threads: int | None):
         import numba
 
-        from mapping import tsdf_kernels
+        from mapping.tsdf import kernels as tsdf_kernels
 
         threads = numba.get_num_threads() if threads is None else int(threads)
 
@@ -184,7 +169,9 @@ class _NumbaBackend:
         else:
             batch = max(1, _MAX_RECORDS // ray_voxels)
             for start in range(0, len(points), batch):
-                self._integrate_recorded(points[start:start + batch], origin, settings, np.float32(weight), ray_voxels)
+                self._integrate_recorded(
+                    points[start : start + batch], origin, settings, np.float32(weight), ray_voxels
+                )
 
     def _make_room(self) -> None:
         """Grow until every partition has room for one more ray's new blocks."""
@@ -197,8 +184,19 @@ class _NumbaBackend:
         while next_ray < len(points):
             self._make_room()
             self._n_blocks[0], next_ray, _ = self._k.walk_rays(
-                points, origin, *settings, weight, self._keys[0], self._index[0], self._pool[0],
-                self._n_blocks[0], next_ray, self._max_blocks(), *self._cache, 0, *self._no_records,
+                points,
+                origin,
+                *settings,
+                weight,
+                self._keys[0],
+                self._index[0],
+                self._pool[0],
+                self._n_blocks[0],
+                next_ray,
+                self._max_blocks(),
+                *self._cache,
+                0,
+                *self._no_records,
             )
 
     def _integrate_recorded(self, points, origin, settings, weight, ray_voxels) -> None:
@@ -208,22 +206,35 @@ class _NumbaBackend:
         bounds = np.linspace(0, len(points), shares + 1).astype(np.int64)
         capacity = int(np.diff(bounds).max()) * ray_voxels
         if self._records is None or self._records[0].shape[1] < capacity:
-            self._records = (np.empty((shares, capacity), np.int64), np.empty((shares, capacity), np.int32),
-                             np.empty((shares, capacity), np.float32))
+            self._records = (
+                np.empty((shares, capacity), np.int64),
+                np.empty((shares, capacity), np.int32),
+                np.empty((shares, capacity), np.float32),
+            )
         n_records = np.zeros(shares, np.int64)
         self._k.record_chunks(points, origin, *settings, bounds, len(self._keys), *self._records, n_records)
         progress = np.zeros(len(self._keys), np.int64)
         done = shares * self._records[0].shape[1]
         while progress.min() < done:
             self._make_room()
-            self._k.apply_records(*self._records, n_records, settings[1], weight, self._keys, self._index,
-                                  self._pool, self._n_blocks, progress, self._max_blocks())
+            self._k.apply_records(
+                *self._records,
+                n_records,
+                settings[1],
+                weight,
+                self._keys,
+                self._index,
+                self._pool,
+                self._n_blocks,
+                progress,
+                self._max_blocks(),
+            )
 
     def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""
         partition, slot = np.nonzero(self._keys != self._k.EMPTY_KEY)
         rows = self._index[partition, slot]
-        coords = self._k.unpack_block_keys(self._keys[partition, slot])
+        coords = unpack_keys(self._keys[partition, slot])
         pool = self._pool[partition, rows]
         return coords, pool[..., 0], pool[..., 1]
 
@@ -234,43 +245,6 @@ class _NumbaBackend:
         return block_coords[block] * 8 + offsets, tsdf[block, local], weights[block, local]
 
     def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
-        from mapping.tsdf_mesh import mesh_from_blocks
+        from mapping.tsdf.mesh import mesh_from_blocks
 
         return mesh_from_blocks(*self._blocks(), self._volume.voxel_size, min_weight)
-
-
-class _VDBFusionBackend:
-    """The real vdbfusion.VDBVolume behind the same calls (Python <= 3.10, numpy < 2)."""
-
-    def __init__(self, volume: TSDFVolume):
-        try:
-            import vdbfusion
-        except ImportError as err:
-            raise ImportError(
-                "backend='vdbfusion' needs the vdbfusion package, which installs only on Python <= 3.10 with "
-                "numpy < 2 (see tools/setup_vdbfusion_venv.sh); use backend='numba' otherwise"
-            ) from err
-        self._volume = volume
-        self._vdb = vdbfusion.VDBVolume(volume.voxel_size, volume.sdf_trunc, volume.space_carving)
-        self.n_blocks = 0
-
-    def integrate(self, points: np.ndarray, origin: np.ndarray, weight: float) -> None:
-        if weight == 1.0:
-            self._vdb.integrate(points, origin)
-        else:
-            self._vdb.integrate(points, origin, weight=weight)
-
-    def write_grids(self, path: str | os.PathLike) -> None:
-        with atomic_path(path) as tmp:
-            self._vdb.extract_vdb_grids(str(tmp))
-
-    def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        raise NotImplementedError(
-            "vdbfusion's wheels do not expose their grids to Python: write them with "
-            "TSDFVolume.write_vdb_grids(path) and read them with pyopenvdb (tools/vdbfusion_parity.py read-vdb)"
-        )
-
-    def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
-        vertices, faces = self._vdb.extract_triangle_mesh(fill_holes=False, min_weight=min_weight)
-        return trimesh.Trimesh(np.asarray(vertices), np.asarray(faces, dtype=np.int64).reshape(-1, 3), process=False)
-

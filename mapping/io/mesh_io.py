@@ -6,8 +6,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from mapping.atomic import atomic_path
-from mapping.errors import DataError, existing_file
+from mosmap_common import DataError, atomic_path, existing_file
 
 MESH_SUFFIXES = (".ply", ".obj")
 
