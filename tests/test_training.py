@@ -97,7 +97,7 @@ def _weights(path):
 def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_path):
     small = {"augment": AugmentConfig(crop_mean=6.0, crop_std=0.0), "mos": MOSConfig(max_range=20.0)}
     config = TrainConfig(
-        lr=3e-3, batch_size=1, epoch_samples=6, epochs=50, max_steps=14, val_samples=1, seed=5, **small
+        lr=3e-3, batch_size=1, epoch_samples=6, max_steps=14, val_samples=1, seed=5, min_moving_ratio=0.0, **small
     )
     losses = []
     train([replayed], [replayed], tmp_path / "full", config, on_step=lambda u: "loss" in u and losses.append(u["loss"]))
@@ -121,20 +121,10 @@ def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_pat
 def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path):
     runner = CliRunner()
     out = tmp_path / "run"
-    args = [
-        "train",
-        str(drives / "a"),
-        "--val",
-        str(drives / "b"),
-        "--out",
-        str(out),
-        "--max-steps",
-        "2",
-        "--batch-size",
-        "1",
-        "--epoch-samples",
-        "2",
-    ]
+    config = tmp_path / "train.yaml"
+    config.write_text("val_samples: 1\naugment: {crop_mean: 5.0}\nmos: {max_range: 15.0}\n")
+    data = ["train", str(drives / "a"), "--val", str(drives / "b"), "--out", str(out), "--config", str(config)]
+    args = [*data, "--batch-size", "1", "--epoch-samples", "2", "--max-steps", "2"]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert {"best.pt", "last.pt", "train_state.pt", "config.yaml", "history.jsonl"} <= {p.name for p in out.iterdir()}
