@@ -238,6 +238,161 @@ def train(
     typer.echo(f"wrote {out / 'best.pt'} and {out / 'last.pt'}; last epoch: {record.get('validation')}")
 
 
+def _progress_bar():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[hz]}"),
+        TimeRemainingColumn(),
+    )
+
+
+def run_drive(data: Path, out: Path, config, overwrite: bool = False, predictor=None) -> dict:
+    """`mosmap run`'s work for one drive, with a progress bar: the metrics, or DataError / FileExistsError."""
+    from mapping.datasets import open_drive
+    from mapping.pipeline import StaticMapPipeline, prepare_output
+
+    drive = open_drive(data, config.data.dataloader, config.data.sequence)
+    pipeline = StaticMapPipeline(drive, out, config, predictor)
+    prepare_output(out, config, overwrite)
+    with _progress_bar() as bar:
+        task = bar.add_task(f"run {drive.name}", total=len(pipeline.scan_indices()), hz="")
+        return pipeline.run(lambda done, _n, hz: bar.update(task, completed=done, hz=f"{hz:.2f} Hz"))
+
+
+def _pipeline_config(config_file: Path | None, updates: dict[str, dict]):
+    """PipelineConfig from `config_file` (or defaults) with the command line's options laid over it."""
+    from mapping.pipeline import PipelineConfig
+
+    config = PipelineConfig.from_yaml(config_file) if config_file else PipelineConfig()
+    sections = {}
+    for section, values in updates.items():
+        given = {k: v for k, v in values.items() if v is not None}
+        sections[section] = getattr(config, section).model_copy(update=given)
+    return config.model_validate({**config.model_dump(), **{k: v.model_dump() for k, v in sections.items()}})
+
+
+@app.command(cls=Command)
+def run(
+    data: Path = typer.Argument(
+        ..., metavar="DATA", help="A SemanticKITTI sequence folder or root, or a kiss-icp dataloader's input."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Output folder (meshes/, labels/, static_map.ply, report.md, ...)."
+    ),
+    config_file: Path | None = typer.Option(
+        None, "--config", help="PipelineConfig YAML; the options below override it."
+    ),
+    weights: Path | None = typer.Option(
+        None, "--weights", help="mosmap MOS checkpoint (default: the shipped weights)."
+    ),
+    baselines: bool = typer.Option(None, "--baselines", help="Also build the 4DMOS-style mesh and labels."),
+    n_scans: int | None = typer.Option(None, "-n", "--n-scans", min=1, help="Process at most N scans."),
+    jump: int | None = typer.Option(None, "--jump", min=0, help="Start at scan K."),
+    dataloader: str | None = typer.Option(
+        None, "--dataloader", help="kiss-icp dataloader (generic, kitti, rosbag, mcap, ouster, ...)."
+    ),
+    sequence: str | None = typer.Option(None, "--sequence", help="Sequence of a SemanticKITTI root or dataloader."),
+    gt_poses: bool = typer.Option(None, "--gt-poses", help="Use the drive's ground-truth poses instead of KISS-ICP."),
+    mesh_format: str | None = typer.Option(None, "--mesh-format", help="ply, obj or glb."),
+    save_static_scans: bool = typer.Option(None, "--save-static-scans", help="Write each scan's static points."),
+    allow_untrained: bool = typer.Option(None, "--allow-untrained", help="Run without trained weights (testing only)."),
+    device: str | None = typer.Option(None, "--device", help="torch device of the network (cpu, cuda, ...)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier run's outputs in OUT."),
+) -> None:
+    """Clean a drive: KISS-ICP, Scan2Map MOS, volumetric belief, masked TSDF; meshes, labels and a report."""
+    from pydantic import ValidationError
+
+    from mosmap_common import DataError
+
+    updates = {
+        "data": {
+            "dataloader": dataloader,
+            "sequence": sequence,
+            "first": jump,
+            "n_scans": n_scans,
+            "gt_poses": gt_poses,
+        },
+        "mos": {"weights": weights, "allow_untrained": allow_untrained, "device": device},
+        "outputs": {"baselines": baselines, "mesh_format": mesh_format, "save_static_scans": save_static_scans},
+    }
+    try:
+        metrics = run_drive(data, out, _pipeline_config(config_file, updates), overwrite)
+    except FileExistsError as error:
+        fail(error, status=2)
+    except (DataError, ValidationError, ValueError, OSError) as error:
+        fail(str(error).splitlines()[0] if isinstance(error, ValidationError) else error)
+    typer.echo(_summary(out, metrics))
+
+
+def _summary(out: Path, metrics: dict) -> str:
+    lines = [
+        f"{metrics['scans']} scans ({len(metrics['skipped'])} skipped), {metrics['timings']['total']['hz']:.2f} Hz"
+    ]
+    for row, v in metrics["moving_object_segmentation"].items():
+        lines.append(f"  {row}: moving IoU {v['iou']:.1f} (precision {v['precision']:.1f}, recall {v['recall']:.1f})")
+    return "\n".join([*lines, f"wrote {out} (report: {out / 'report.md'})"])
+
+
+@app.command(cls=Command)
+def demo(
+    out: Path = typer.Option(Path("mosmap_demo"), "--out", "-o", help="Folder for the simulated drive and the run."),
+    scans: int = typer.Option(100, "--scans", "-n", min=10, help="Scans to simulate."),
+    seed: int = typer.Option(7, "--seed", min=0, help="Simulation seed."),
+) -> None:
+    """Simulate a 100-scan hdl64 drive with moving and parked cars, clean it with baselines, write the report."""
+    from mapping.pipeline import PipelineConfig
+    from mapping.simulation import simulate as run_simulation
+    from mosmap_common import DataError
+
+    drive = out / "drive"
+    with _progress_bar() as bar:
+        task = bar.add_task("simulate hdl64", total=scans, hz="")
+        folder = run_simulation(
+            drive, "hdl64", scans, seed, lambda done, _n: bar.update(task, completed=done), overwrite=True
+        )
+    config = PipelineConfig.model_validate({"outputs": {"baselines": True}})
+    try:
+        metrics = run_drive(folder, out / "run", config, overwrite=True)
+    except DataError as error:
+        fail(error)
+    typer.echo(_summary(out / "run", metrics))
+
+
+@app.command("eval", cls=Command)
+def evaluate(
+    predictions: Path = typer.Argument(..., metavar="PRED", help="Folder of predicted .label files (251-259 moving)."),
+    ground_truth: Path = typer.Argument(
+        ..., metavar="GT", help="Folder of SemanticKITTI .label files, or a sequence folder with labels/."
+    ),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the scores as JSON."),
+) -> None:
+    """Moving IoU / precision / recall of predicted labels against SemanticKITTI labels (ignoring classes 0-1)."""
+    import json
+
+    from mapping.evaluation import score_label_folders
+    from mosmap_common import DataError, write_text_atomic
+
+    try:
+        scores = score_label_folders(predictions, ground_truth)
+    except DataError as error:
+        fail(error)
+    typer.echo(
+        f"{scores['scans']} scans: moving IoU {scores['iou']:.2f}, precision {scores['precision']:.2f}, "
+        f"recall {scores['recall']:.2f} ({scores['tp']} TP, {scores['fp']} FP, {scores['fn']} FN)"
+    )
+    if scores["missing"]:
+        typer.echo(
+            f"warning: {len(scores['missing'])} ground-truth scans have no prediction: {scores['missing'][:5]}",
+            err=True,
+        )
+    if json_out is not None:
+        write_text_atomic(json_out, json.dumps(scores, indent=1))
+
+
 @app.command("convert-mapmos", cls=Command)
 def convert_mapmos(
     mapmos_checkpoint: Path = typer.Argument(..., metavar="MAPMOS_CKPT", help="MapMOS Lightning checkpoint (.ckpt)"),

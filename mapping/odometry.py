@@ -140,8 +140,14 @@ class Odometry:
         poses = self.poses
         write_tum_poses(path, poses, np.arange(len(poses), dtype=np.float64) if timestamps is None else timestamps)
 
-    def register(self, points: np.ndarray, timestamps: np.ndarray | None = None) -> OdometryResult:
-        """Register one scan: (N,3) sensor-frame metres, optional (N,) per-point times in any unit."""
+    def register(
+        self, points: np.ndarray, timestamps: np.ndarray | None = None, pose: np.ndarray | None = None
+    ) -> OdometryResult:
+        """Register one scan: (N,3) sensor-frame metres, optional (N,) per-point times in any unit.
+
+        `pose` (4,4) world <- sensor replaces the ICP estimate (ground-truth poses): the scan is still
+        cropped, deskewed with the motion between the given poses, downsampled and added to the map.
+        """
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"scan points must have shape (N, 3), got {points.shape}")
@@ -162,15 +168,20 @@ class Odometry:
 
         # KissICP.register_frame's steps, keeping the downsampled frame it adds to its map.
         source, frame_downsample = kiss.voxelize(frame)
-        sigma = kiss.adaptive_threshold.get_threshold()
         initial_guess = kiss.last_pose @ kiss.last_delta
-        new_pose = kiss.registration.align_points_to_map(
-            points=source,
-            voxel_map=kiss.local_map,
-            initial_guess=initial_guess,
-            max_correspondance_distance=3 * sigma,
-            kernel=sigma,
-        )
+        if pose is None:
+            sigma = kiss.adaptive_threshold.get_threshold()
+            new_pose = kiss.registration.align_points_to_map(
+                points=source,
+                voxel_map=kiss.local_map,
+                initial_guess=initial_guess,
+                max_correspondance_distance=3 * sigma,
+                kernel=sigma,
+            )
+        else:
+            new_pose = np.asarray(pose, dtype=np.float64)
+            if new_pose.shape != (4, 4) or not np.isfinite(new_pose).all():
+                raise ValueError(f"pose must be a finite (4, 4) matrix, got shape {new_pose.shape}")
         kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
         kiss.local_map.update(frame_downsample, new_pose)
         kiss.last_delta = np.linalg.inv(kiss.last_pose) @ new_pose

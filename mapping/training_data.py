@@ -31,11 +31,13 @@ from belief.voxel_hash import VoxelHash
 from mapping.io.semantic_kitti import SemanticKittiSequence, is_ignored, is_moving
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
-from mos.train import IGNORE, MOVING, STATIC, Sample
+from mos.metrics import IGNORE, MOVING, STATIC
+from mos.train import Sample
 from mosmap_common import DataError, write_bytes_atomic
 
 CACHE_VERSION = 1
 MAP_VOTE_VOXEL = 0.5
+_MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
 
 
 def point_labels(labels: np.ndarray) -> np.ndarray:
@@ -168,9 +170,18 @@ def replay(
 
 
 def _rows_in(candidates: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """(C,) bool: which rows of (C,3) float64 `candidates` occur exactly in (P,3) `present`."""
-    row = np.dtype((np.void, 3 * 8))
-    return np.isin(np.ascontiguousarray(candidates).view(row).ravel(), np.ascontiguousarray(present).view(row).ravel())
+    """(C,) bool: which rows of (C,3) float64 `candidates` occur in (P,3) `present` (exact copies).
+
+    Rows are compared by a 64-bit mix of their coordinates' bits (a collision among the few million
+    points of a drive is vanishingly unlikely), so the search is one integer sort.
+    """
+    return np.isin(_row_hash(candidates), _row_hash(present))
+
+
+def _row_hash(points: np.ndarray) -> np.ndarray:
+    bits = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    with np.errstate(over="ignore"):
+        return bits[:, 0] * _MIX[0] ^ bits[:, 1] * _MIX[1] ^ bits[:, 2] * _MIX[2]
 
 
 def load_replayed(

@@ -26,11 +26,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from mos.checkpoint import load_checkpoint, network_from_state_dict, save_checkpoint
 from mos.config import MOSConfig
+from mos.metrics import IGNORE, MOVING, IoUCounts
 from mos.network import MinkUNet14
 from mos.predictor import MAP_TIME, SCAN_TIME, ScanToMapMOS, normalized_age, point_logits
 from mosmap_common import within_range
 
-MOVING, STATIC, IGNORE = 1, 0, -1
 LAST, BEST, STATE = "last.pt", "best.pt", "train_state.pt"
 
 
@@ -190,46 +190,6 @@ def batch_inputs(samples: Sequence[Sample]) -> tuple[torch.Tensor, torch.Tensor,
         batch.append(torch.full((n + m,), b, dtype=torch.int64))
         targets.append(torch.from_numpy(np.concatenate([s.scan_targets, s.map_targets]).astype(np.int8)))
     return torch.cat(points), torch.cat(feats), torch.cat(batch), torch.cat(targets)
-
-
-class IoUCounts:
-    """Moving-class confusion counts; `iou`, `precision`, `recall` in percent (nan with nothing to count)."""
-
-    def __init__(self) -> None:
-        self.tp = self.fp = self.fn = 0
-
-    def add(self, predicted_moving: np.ndarray, targets: np.ndarray) -> None:
-        labelled = targets != IGNORE
-        predicted, truth = predicted_moving[labelled], targets[labelled] == MOVING
-        self.tp += int((predicted & truth).sum())
-        self.fp += int((predicted & ~truth).sum())
-        self.fn += int((~predicted & truth).sum())
-
-    @staticmethod
-    def _percent(num: int, den: int) -> float:
-        return 100.0 * num / den if den else math.nan
-
-    @property
-    def iou(self) -> float:
-        return self._percent(self.tp, self.tp + self.fp + self.fn)
-
-    @property
-    def precision(self) -> float:
-        return self._percent(self.tp, self.tp + self.fp)
-
-    @property
-    def recall(self) -> float:
-        return self._percent(self.tp, self.tp + self.fn)
-
-    def as_dict(self) -> dict:
-        return {
-            "iou": self.iou,
-            "precision": self.precision,
-            "recall": self.recall,
-            "tp": self.tp,
-            "fp": self.fp,
-            "fn": self.fn,
-        }
 
 
 def evaluate(model: ScanToMapMOS, samples: Sequence[Sample]) -> dict:

@@ -13,7 +13,8 @@ from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.simulation import simulate
 from mos import MOSConfig, ScanToMapMOS
-from mos.train import IGNORE, MOVING, AugmentConfig, TrainConfig, augment, train
+from mos.metrics import IGNORE, MOVING
+from mos.train import AugmentConfig, TrainConfig, augment, train
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Triangle meshes on disk: PLY (binary) or OBJ by file suffix, written atomically, read back unchanged."""
+"""Triangle meshes on disk: PLY (binary), OBJ or GLB by file suffix, written atomically, read back unchanged."""
 
 import os
 from pathlib import Path
@@ -8,7 +8,7 @@ import trimesh
 
 from mosmap_common import DataError, atomic_path, existing_file
 
-MESH_SUFFIXES = (".ply", ".obj")
+MESH_SUFFIXES = (".ply", ".obj", ".glb")
 
 
 def _mesh_suffix(path: Path) -> str:
@@ -19,7 +19,7 @@ def _mesh_suffix(path: Path) -> str:
 
 
 def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
-    """Write a mesh (vertices in metres) atomically as binary PLY or OBJ, chosen by the suffix; returns the path."""
+    """Write a mesh (vertices in metres) atomically as binary PLY, OBJ or GLB (by the suffix); returns the path."""
     path = Path(path)
     file_type = _mesh_suffix(path)
     with atomic_path(path) as tmp:

@@ -39,7 +39,7 @@ __all__ = [
 
 STATIC = 9
 MOVING_CLASSES = range(251, 260)
-NONFINITE_POLICIES = ("drop", "error")
+NONFINITE_POLICIES = ("drop", "error", "keep")
 
 
 def _records(path: str | os.PathLike, dtype: type, width: int, what: str, layout: str) -> np.ndarray:
@@ -66,6 +66,8 @@ def _finite_rows(points: np.ndarray, path: str | os.PathLike, nonfinite: str) ->
         raise ValueError(f"nonfinite must be one of {NONFINITE_POLICIES}, got {nonfinite!r}")
     finite = np.isfinite(points[:, :3]).all(axis=1)
     bad = int(len(finite) - finite.sum())
+    if nonfinite == "keep":
+        return np.ones(len(finite), bool)
     if bad and nonfinite == "error":
         raise DataError(f"{path}: {bad} of {len(finite)} points have NaN or inf coordinates")
     if bad:
@@ -76,8 +78,9 @@ def _finite_rows(points: np.ndarray, path: str | os.PathLike, nonfinite: str) ->
 def read_scan(path: str | os.PathLike, nonfinite: str = "drop") -> np.ndarray:
     """Read a KITTI .bin scan as float32 (N,4) x y z intensity.
 
-    Rows with NaN/inf coordinates are dropped with a warning giving their count (`nonfinite="drop"`)
-    or make a DataError (`nonfinite="error"`). An empty file is a scan without points, with a warning.
+    Rows with NaN/inf coordinates are dropped with a warning giving their count (`nonfinite="drop"`),
+    make a DataError (`nonfinite="error"`) or are kept (`nonfinite="keep"`, every row in file order). An empty
+    file is a scan without points, with a warning.
     """
     points = _raw_scan(path)
     if len(points) == 0:

@@ -1,0 +1,124 @@
+"""Drives as the pipeline reads them: SemanticKITTI sequences and every kiss-icp dataloader, one interface.
+
+`open_drive(path, dataloader=None, sequence=None)` returns a `Drive`: `len(drive)` scans, `drive.read(i)`
+gives (N,3) float64 sensor-frame points in file order (rows with NaN/inf included, the pipeline masks
+them) and per-point timestamps or None; `labels(i)` (SemanticKITTI only, for evaluation) the (N,)
+uint32 labels of the same rows; `poses` (K,4,4) world <- sensor ground truth where the data has it;
+`scan_name(i)` the stem the pipeline names per-scan outputs after.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, read_scan
+from mosmap_common import DataError
+
+
+class SemanticKittiDrive:
+    """A SemanticKITTI sequence folder (DIR/velodyne, optional labels/, poses.txt + calib.txt, times.txt)."""
+
+    def __init__(self, path: str | os.PathLike, sequence: str | None = None):
+        self.sequence = SemanticKittiSequence(path, sequence, nonfinite="keep")
+        self.folder = self.sequence.folder
+        self.name = Path(path).name if sequence is None else f"{Path(path).name}-{self.folder.name}"
+        if len(self.sequence) == 0:
+            raise DataError(f"{self.sequence.velodyne_dir}: no .bin scans")
+
+    def __len__(self) -> int:
+        return len(self.sequence)
+
+    def scan_name(self, index: int) -> str:
+        return self.sequence.scan_file(index).stem
+
+    def read(self, index: int) -> tuple[np.ndarray, np.ndarray | None]:
+        points = read_scan(self.sequence.scan_file(index), nonfinite="keep")[:, :3].astype(np.float64)
+        return points, self.sequence.point_times(index)
+
+    def labels(self, index: int) -> np.ndarray | None:
+        path = self.sequence.label_file(index)
+        if not path.is_file():
+            return None
+        return read_labels(path, None, self.sequence.scan_file(index))
+
+    @property
+    def has_labels(self) -> bool:
+        return self.sequence.labels_dir.is_dir()
+
+    @property
+    def poses(self) -> np.ndarray | None:
+        if not (self.folder / "poses.txt").is_file():
+            return None
+        return self.sequence.poses
+
+    @property
+    def times(self) -> np.ndarray | None:
+        return self.sequence.timestamps if (self.folder / "times.txt").is_file() else None
+
+    @property
+    def static_mesh(self) -> Path | None:
+        """The simulator's ground-truth static mesh, where the drive has one."""
+        path = self.folder / "static_mesh.ply"
+        return path if path.is_file() else None
+
+
+class KissICPDrive:
+    """Any kiss-icp 1.3 dataloader (`kiss_icp.datasets.dataset_factory`): generic folders, rosbag, mcap, ..."""
+
+    def __init__(self, path: str | os.PathLike, dataloader: str, sequence: str | None = None):
+        from kiss_icp.datasets import available_dataloaders, dataset_factory
+
+        if dataloader not in available_dataloaders():
+            raise DataError(
+                f"{path}: unknown dataloader {dataloader!r}; kiss-icp has {', '.join(available_dataloaders())}"
+            )
+        try:
+            self.dataset = dataset_factory(dataloader=dataloader, data_dir=Path(path), sequence=sequence)
+        except Exception as error:
+            raise DataError(f"{path}: kiss-icp's {dataloader} dataloader cannot open it ({error})") from None
+        self.name = Path(path).name if sequence is None else f"{Path(path).name}-{sequence}"
+        if len(self.dataset) == 0:
+            raise DataError(f"{path}: the {dataloader} dataloader found no scans")
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def scan_name(self, index: int) -> str:
+        return f"{index:06d}"
+
+    def read(self, index: int) -> tuple[np.ndarray, np.ndarray | None]:
+        frame = self.dataset[index]
+        points, timestamps = frame if isinstance(frame, tuple) else (frame, None)
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        timestamps = None if timestamps is None or np.size(timestamps) == 0 else np.asarray(timestamps, np.float64)
+        return points, timestamps
+
+    def labels(self, index: int) -> None:
+        return None
+
+    has_labels = False
+    times = None
+    static_mesh = None
+
+    @property
+    def poses(self) -> np.ndarray | None:
+        poses = getattr(self.dataset, "gt_poses", None)
+        return None if poses is None else np.asarray(poses, dtype=np.float64)
+
+
+def open_drive(path: str | os.PathLike, dataloader: str | None = None, sequence: str | None = None):
+    """The drive at `path`: a kiss-icp dataloader by name, else a SemanticKITTI sequence folder or root."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path}: no such file or folder")
+    if dataloader is not None:
+        return KissICPDrive(path, dataloader, sequence)
+    if (path / "velodyne").is_dir() or (path / "sequences").is_dir():
+        return SemanticKittiDrive(path, sequence)
+    raise DataError(
+        f"{path}: not a SemanticKITTI sequence (DIR/velodyne) or root (DIR/sequences/NN); "
+        "for other data name a kiss-icp dataloader with --dataloader (e.g. generic for a folder of .bin/.pcd/.ply)"
+    )

@@ -1,0 +1,421 @@
+"""The static-map pipeline (MapMOS): registration, Scan2Map MOS, volumetric belief, masked TSDF, exports.
+
+Per scan i (Mersch et al., RA-L 2023, Sec. III and IV-D; MapMOS's pipeline.py):
+  1. register the scan with KISS-ICP (or take the drive's ground-truth pose);
+  2. predict moving logits for the scan and for the local map as it was before scan i, both in scan i's
+     sensor frame (as in training);
+  3. fuse into the belief every scan point the network saw and the map points it called moving;
+  4. add scan i to the local map, prune the local map and the belief around the sensor;
+  5. once `delay` scans wait, query the belief for the oldest (fused with the `delay - 1` scans after
+     it) and integrate into the TSDF its points whose belief voxel is static AND whose own scan
+     prediction is static; at the end the waiting scans are flushed the same way.
+A raw TSDF takes every point; with baselines a 4DMOS-style TSDF takes the points its receding-horizon
+fusion calls static (`mapping.baseline`). The world frame is the first scan's sensor frame, metres.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import time
+import warnings
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from belief import VolumetricBelief
+from belief.voxel_hash import VoxelHash
+from mapping.baseline import RecedingHorizonMOS
+from mapping.io.mesh_io import save_mesh
+from mapping.io.ply import write_ply_points
+from mapping.io.poses import write_kitti_poses, write_tum_poses
+from mapping.io.semantic_kitti import STATIC, is_ignored, is_moving, write_labels, write_scan
+from mapping.local_map import LocalMap
+from mapping.odometry import Odometry, OdometryConfig, transform
+from mapping.tsdf import TSDFVolume
+from mos.metrics import IGNORE, MOVING, IoUCounts
+from mosmap_common import DataError, within_range, write_text_atomic
+
+MOVING_LABEL = 251
+OUTPUT_FILES = (
+    "meshes",
+    "labels",
+    "static_scans",
+    "static_map.ply",
+    "poses_kitti.txt",
+    "poses_tum.txt",
+    "metrics.json",
+    "report.md",
+    "figures",
+    "config.yaml",
+)
+
+
+class DataConfig(BaseModel):
+    """Which scans of the drive: `first` skips that many (`--jump`), `n_scans` caps the count (`-n`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dataloader: str | None = Field(None, description="kiss-icp dataloader name; None: SemanticKITTI folder")
+    sequence: str | None = Field(None, description="sequence of a SemanticKITTI root or multi-sequence dataloader")
+    first: int = Field(0, ge=0)
+    n_scans: int | None = Field(None, ge=1)
+    gt_poses: bool = Field(False, description="use the drive's ground-truth poses instead of KISS-ICP")
+
+
+class MOSSection(BaseModel):
+    """The network: voxel size and range crop come from the checkpoint; `delay` is MapMOS's delay_mos."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    weights: Path | None = Field(None, description="mosmap checkpoint; None: the shipped mos/weights/default.pt")
+    allow_untrained: bool = False
+    device: str = "cpu"
+    delay: int = Field(10, ge=1, description="scans fused before a scan's belief is queried (10-slot buffer)")
+
+
+class BeliefSection(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    voxel_size: float = Field(0.25, gt=0)
+    max_range: float = Field(150.0, gt=0, description="voxels farther from the sensor are dropped (metres)")
+
+
+class TSDFSection(BaseModel):
+    """VDBFusion's KITTI settings."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    voxel_size: float = Field(0.1, gt=0)
+    sdf_trunc: float = Field(0.3, gt=0)
+    space_carving: bool = False
+    min_weight: float = Field(5.0, ge=0, description="marching cubes skips voxels with less weight")
+    threads: int | None = Field(1, ge=1)
+
+
+class OutputsSection(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    mesh_format: Literal["ply", "obj", "glb"] = "ply"
+    baselines: bool = Field(False, description="also build the 4DMOS-style TSDF (runs the network twice a scan)")
+    save_static_scans: bool = False
+    static_map_voxel: float = Field(0.1, gt=0, description="voxel of static_map.ply's downsampling (metres)")
+    report: bool = True
+
+
+class PipelineConfig(BaseModel):
+    """Everything `mosmap run` does, one YAML (`--config`); written to OUT/config.yaml."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    data: DataConfig = DataConfig()
+    odometry: OdometryConfig = OdometryConfig()
+    mos: MOSSection = MOSSection()
+    belief: BeliefSection = BeliefSection()
+    tsdf: TSDFSection = TSDFSection()
+    outputs: OutputsSection = OutputsSection()
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> PipelineConfig:
+        """Read a config YAML; a DataError naming the file when it does not parse or validate."""
+        try:
+            return cls(**(yaml.safe_load(Path(path).read_text()) or {}))
+        except (OSError, yaml.YAMLError, ValueError) as error:
+            raise DataError(f"{path}: not a valid pipeline config ({error})") from None
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(json.loads(self.model_dump_json()), sort_keys=False)
+
+
+def load_predictor(section: MOSSection):
+    """The ScanToMapMOS to run: `weights`, else the shipped default; untrained only when allowed."""
+    from mos.predictor import DEFAULT_WEIGHTS, ScanToMapMOS
+
+    if section.weights is not None:
+        return ScanToMapMOS.from_checkpoint(section.weights, device=section.device)
+    if DEFAULT_WEIGHTS.is_file():
+        return ScanToMapMOS.from_checkpoint(DEFAULT_WEIGHTS, device=section.device)
+    if not section.allow_untrained:
+        raise DataError(
+            f"{DEFAULT_WEIGHTS}: no shipped MOS weights; pass --weights FILE, or --allow-untrained for a test run"
+        )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return ScanToMapMOS()
+
+
+def targets_of(labels: np.ndarray) -> np.ndarray:
+    """SemanticKITTI labels -> int8 MOVING / STATIC / IGNORE (classes 0-1)."""
+    targets = np.where(is_moving(labels), MOVING, 0).astype(np.int8)
+    targets[is_ignored(labels)] = IGNORE
+    return targets
+
+
+@dataclass
+class PendingScan:
+    """A registered scan waiting in the delay buffer: rows are the points the odometry kept.
+
+    rows (K,) index into the input scan; world (K,3) metres; scan_logits (K,); targets (K,) or None.
+    """
+
+    index: int
+    name: str
+    n_input: int
+    rows: np.ndarray
+    world: np.ndarray
+    pose: np.ndarray
+    scan_logits: np.ndarray
+    targets: np.ndarray | None
+
+
+@dataclass
+class RunState:
+    """What a run accumulates besides the volumes: timings, scores, skipped scans."""
+
+    seconds: dict[str, float] = field(default_factory=dict)
+    scores: dict[str, IoUCounts] = field(default_factory=dict)
+    map_counts: dict[str, dict[str, int]] = field(default_factory=dict)
+    skipped: list[dict] = field(default_factory=list)
+    processed: int = 0
+
+    def timed(self, stage: str, start: float) -> float:
+        now = time.perf_counter()
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - start
+        return now
+
+    def score(self, row: str, predicted_moving: np.ndarray, targets: np.ndarray | None) -> None:
+        if targets is not None:
+            self.scores.setdefault(row, IoUCounts()).add(predicted_moving, targets)
+
+    def count_map(self, name: str, kept: np.ndarray, targets: np.ndarray | None) -> None:
+        """Static-map scores: how many static points a map kept and how many moving points it removed."""
+        if targets is None:
+            return
+        counts = self.map_counts.setdefault(name, {"static": 0, "static_kept": 0, "moving": 0, "moving_removed": 0})
+        static, moving = targets == 0, targets == MOVING
+        counts["static"] += int(static.sum())
+        counts["static_kept"] += int((static & kept).sum())
+        counts["moving"] += int(moving.sum())
+        counts["moving_removed"] += int((moving & ~kept).sum())
+
+
+class VoxelPoints:
+    """Voxel-downsampled points (the mean point of each voxel); memory follows the mapped extent."""
+
+    def __init__(self, voxel_size: float):
+        self._hash = VoxelHash(voxel_size, {"sum": ((3,), np.float64), "count": ((), np.int64)})
+
+    def add(self, points: np.ndarray) -> None:
+        if len(points) == 0:
+            return
+        rows = self._hash.find_or_insert(self._hash.keys(points))
+        np.add.at(self._hash.columns["sum"], rows, points)
+        np.add.at(self._hash.columns["count"], rows, 1)
+
+    def points(self) -> np.ndarray:
+        rows = self._hash.live_rows()
+        return self._hash.columns["sum"][rows] / self._hash.columns["count"][rows, None]
+
+
+class StaticMapPipeline:
+    """`mosmap run` on one drive: `StaticMapPipeline(drive, out, config).run()` writes OUT and returns metrics.
+
+    `predictor` (default: `load_predictor(config.mos)`) needs `.config` (a MOSConfig) and
+    `.predict(scan_points, map_points, map_timestamps, scan_index)` as `mos.ScanToMapMOS` has them.
+    """
+
+    def __init__(self, drive, out_dir: str | os.PathLike, config: PipelineConfig | None = None, predictor=None):
+        self.drive = drive
+        self.out = Path(out_dir)
+        self.config = config or PipelineConfig()
+        self.predictor = predictor if predictor is not None else load_predictor(self.config.mos)
+        c = self.config
+        self.odometry = Odometry(c.odometry)
+        self.local_map = LocalMap.from_config(c.odometry)
+        self.belief = VolumetricBelief(c.belief.voxel_size, c.belief.max_range)
+        self.volumes = {
+            name: self._volume() for name in ("belief", "raw", *(("4dmos",) if c.outputs.baselines else ()))
+        }
+        self.baseline = RecedingHorizonMOS(self.predictor) if c.outputs.baselines else None
+        self.static_map = VoxelPoints(c.outputs.static_map_voxel)
+        self.waiting: deque[PendingScan] = deque()
+        self.state = RunState()
+        self.poses: list[np.ndarray] = []
+        self.times: list[float] = []
+        self.removed = VoxelPoints(0.2)
+        self.truth = {"moving": VoxelPoints(0.1), "static": VoxelPoints(0.1)}
+
+    def _volume(self) -> TSDFVolume:
+        t = self.config.tsdf
+        return TSDFVolume(t.voxel_size, t.sdf_trunc, t.space_carving, threads=t.threads)
+
+    def scan_indices(self) -> range:
+        data = self.config.data
+        stop = len(self.drive) if data.n_scans is None else min(len(self.drive), data.first + data.n_scans)
+        return range(min(data.first, len(self.drive)), stop)
+
+    def run(self, progress: Callable[[int, int, float], None] | None = None) -> dict:
+        """Process the drive, write every output; `progress(done, total, hz)` after each scan."""
+        indices = self.scan_indices()
+        if len(indices) == 0:
+            raise DataError(f"{self.out}: no scans to process (the drive has {len(self.drive)}; check -n/--jump)")
+        gt = self._ground_truth_poses() if self.config.data.gt_poses else None
+        started = time.perf_counter()
+        for done, index in enumerate(indices, 1):
+            self.step(index, None if gt is None else gt[index])
+            if progress is not None:
+                progress(done, len(indices), self.state.processed / (time.perf_counter() - started))
+        if self.state.processed == 0:
+            raise DataError(f"no readable scan in the {len(indices)} scans of {self.drive.name}")
+        while self.waiting:
+            self._finish(self.waiting.popleft())
+        if self.baseline is not None:
+            for finished in self.baseline.flush():
+                self._finish_baseline(*finished)
+        self.state.seconds["total"] = time.perf_counter() - started
+        return self._write_outputs()
+
+    def _ground_truth_poses(self) -> np.ndarray:
+        poses = self.drive.poses
+        if poses is None:
+            raise DataError(f"{self.drive.name}: --gt-poses needs ground-truth poses, and the drive has none")
+        return np.linalg.inv(poses[self.scan_indices()[0]]) @ poses
+
+    def step(self, index: int, gt_pose: np.ndarray | None = None) -> None:
+        """Steps 1-5 of the module docstring for scan `index` of the drive."""
+        state, t = self.state, time.perf_counter()
+        name = self.drive.scan_name(index)
+        try:
+            points, timestamps = self.drive.read(index)
+            finite = np.flatnonzero(np.isfinite(points).all(axis=1))
+            if len(finite) == 0:
+                raise DataError(f"{name}: no finite point ({len(points)} points)")
+            if timestamps is not None:
+                timestamps = timestamps[finite]
+            labels = self.drive.labels(index) if self.drive.has_labels else None
+            t = state.timed("read", t)
+            result = self.odometry.register(points[finite], timestamps, pose=gt_pose)
+        except (DataError, ValueError, OSError) as error:
+            state.skipped.append({"index": index, "scan": name, "error": str(error)})
+            return
+        t = state.timed("odometry", t)
+        rows = finite[result.kept]
+        targets = None if labels is None else targets_of(labels)[rows]
+        world = result.world_points()
+        if targets is not None:
+            self.truth["moving"].add(world[targets == MOVING])
+            self.truth["static"].add(world[targets == 0])
+
+        map_world, map_stamps = self.local_map.points_and_timestamps()
+        map_sensor = transform(map_world, np.linalg.inv(result.pose))
+        scan_logits, map_logits = self.predictor.predict(result.points, map_sensor, map_stamps, scan_index=index)
+        t = state.timed("mos", t)
+
+        mos = self.predictor.config
+        seen = within_range(result.points, mos.min_range, mos.max_range)
+        fused_map = (map_logits > 0) & within_range(map_sensor, 0.0, self.config.belief.max_range)
+        self.belief.update(
+            np.concatenate([world[seen], map_world[fused_map]]),
+            np.concatenate([scan_logits[seen], map_logits[fused_map]]),
+        )
+        state.score("belief without delay", self.belief.query(world) > 0, targets)
+        self.local_map.add(result.map_points, index)
+        self.local_map.prune(result.position)
+        self.belief.prune(result.position)
+        t = state.timed("belief", t)
+
+        self.volumes["raw"].integrate(world, result.position)
+        state.count_map("raw", np.ones(len(world), bool), targets)
+        t = state.timed("tsdf", t)
+        if self.baseline is not None:
+            info = (name, len(points), rows, targets)
+            for finished in self.baseline.step(index, result.points, result.map_points, result.pose, info):
+                self._finish_baseline(*finished)
+            t = state.timed("baseline", t)
+
+        state.score("scan", scan_logits > 0, targets)
+        self.poses.append(result.pose)
+        self.times.append(float(index) if self.drive.times is None else float(self.drive.times[index]))
+        state.processed += 1
+        self.waiting.append(PendingScan(index, name, len(points), rows, world, result.pose, scan_logits, targets))
+        if len(self.waiting) == self.config.mos.delay:
+            self._finish(self.waiting.popleft())
+
+    def _finish(self, scan: PendingScan) -> None:
+        """Query the belief for a scan leaving the delay buffer, write its labels, integrate its static points."""
+        t = time.perf_counter()
+        belief_moving = self.belief.query(scan.world) > 0
+        scan_moving = scan.scan_logits > 0
+        static = ~belief_moving & ~scan_moving
+        self.state.score("belief with delay", belief_moving, scan.targets)
+        self.state.count_map("belief", static, scan.targets)
+        t = self.state.timed("belief", t)
+        self.volumes["belief"].integrate(scan.world[static], scan.pose[:3, 3])
+        self.static_map.add(scan.world[static])
+        self.removed.add(scan.world[~static])
+        t = self.state.timed("tsdf", t)
+        for folder, moving in (("belief", belief_moving), ("scan", scan_moving), ("map", ~static)):
+            self._write_labels(folder, scan.name, scan.n_input, scan.rows, moving)
+        if self.config.outputs.save_static_scans:
+            kept = scan.rows[static]
+            sensor = transform(scan.world[static], np.linalg.inv(scan.pose))
+            write_scan(self.out / "static_scans" / f"{scan.name}.bin", np.column_stack([sensor, np.zeros(len(kept))]))
+        self.state.timed("write", t)
+
+    def _finish_baseline(self, world: np.ndarray, pose: np.ndarray, moving: np.ndarray, info: tuple) -> None:
+        name, n_input, rows, targets = info
+        self.state.score("4DMOS-style", moving, targets)
+        self.state.count_map("4dmos", ~moving, targets)
+        self.volumes["4dmos"].integrate(world[~moving], pose[:3, 3])
+        self._write_labels("4dmos", name, n_input, rows, moving)
+
+    def _write_labels(self, folder: str, name: str, n_input: int, rows: np.ndarray, moving: np.ndarray) -> None:
+        """labels/FOLDER/NAME.label: one label a point of the input scan, 251 where `moving`, else 9."""
+        labels = np.full(n_input, STATIC, np.uint32)
+        labels[rows[moving]] = MOVING_LABEL
+        write_labels(self.out / "labels" / folder / f"{name}.label", labels)
+
+    def _write_outputs(self) -> dict:
+        from mapping.report import metrics_document, write_report
+
+        out, c, t = self.out, self.config, time.perf_counter()
+        meshes = {}
+        for name, volume in self.volumes.items():
+            mesh = volume.extract_mesh(min_weight=c.tsdf.min_weight)
+            meshes[name] = mesh
+            save_mesh(mesh, out / "meshes" / f"{name}.{c.outputs.mesh_format}")
+        write_ply_points(out / "static_map.ply", self.static_map.points())
+        poses = np.array(self.poses)
+        write_kitti_poses(out / "poses_kitti.txt", poses)
+        write_tum_poses(out / "poses_tum.txt", poses, np.array(self.times))
+        self.state.timed("write", t)
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        metrics = metrics_document(self, meshes, peak_mb)
+        write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=1))
+        if c.outputs.report:
+            write_report(out, metrics, meshes, self.removed.points())
+        return metrics
+
+
+def prepare_output(out: str | os.PathLike, config: PipelineConfig, overwrite: bool = False) -> Path:
+    """Create OUT and write config.yaml; an earlier run's outputs are removed only with `overwrite`."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: exists and is not a folder")
+    earlier = [name for name in OUTPUT_FILES if (out / name).exists()]
+    if earlier and not overwrite:
+        raise FileExistsError(f"{out}: holds an earlier run ({', '.join(earlier)}); pass --overwrite to replace it")
+    for name in earlier:
+        path = out / name
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "config.yaml", config.to_yaml())
+    return out

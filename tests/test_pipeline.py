@@ -1,0 +1,154 @@
+"""`mosmap run` end to end on short simulated drives, with the oracle predictor (tests/oracle.py)."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import mos.predictor
+from mapping.cli import app
+from mapping.datasets import open_drive
+from mapping.io.mesh_io import load_mesh
+from mapping.io.ply import read_ply_points
+from mapping.io.poses import read_kitti_poses
+from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels
+from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
+from mapping.simulation import simulate
+from mosmap_common import DataError
+from tests.oracle import OraclePredictor
+
+SCANS = 14
+LABEL_FOLDERS = ("belief", "scan", "map", "4dmos")
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    return simulate(tmp_path_factory.mktemp("sim") / "drive", "hdl64", SCANS, seed=21)
+
+
+def _run(drive, out, **sections):
+    config = PipelineConfig.model_validate(sections)
+    prepare_output(out, config)
+    return StaticMapPipeline(open_drive(drive), out, config, OraclePredictor(drive)).run()
+
+
+@pytest.fixture(scope="module")
+def oracle_run(drive, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    return out, _run(drive, out, outputs={"baselines": True})
+
+
+def test_every_output_is_written_with_one_label_per_input_point(drive, oracle_run):
+    out, metrics = oracle_run
+    sequence = SemanticKittiSequence(drive)
+    for name in ("belief", "raw", "4dmos"):
+        assert len(load_mesh(out / "meshes" / f"{name}.ply").faces) > 1000
+    for folder in LABEL_FOLDERS:
+        files = sorted((out / "labels" / folder).glob("*.label"))
+        assert [f.stem for f in files] == [f.stem for f in sequence.scan_files]  # the delay buffer was flushed
+        for index, path in enumerate(files):
+            labels = read_labels(path)
+            assert len(labels) == len(sequence.scan(index))
+            assert set(np.unique(labels)) <= {9, MOVING_LABEL}
+    poses = read_kitti_poses(out / "poses_kitti.txt")
+    assert len(poses) == SCANS and np.allclose(poses[0], np.eye(4))
+    assert len([line for line in (out / "poses_tum.txt").read_text().splitlines() if line[0] != "#"]) == SCANS
+    assert len(read_ply_points(out / "static_map.ply")) > 10000
+    assert PipelineConfig.from_yaml(out / "config.yaml").outputs.baselines
+    assert json.loads((out / "metrics.json").read_text())["scans"] == SCANS
+    assert "## Moving object segmentation" in (out / "report.md").read_text()
+    assert (out / "figures" / "meshes_top.png").stat().st_size > 10000
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+
+
+def test_labels_follow_the_belief_the_scan_and_the_mask(drive, oracle_run):
+    out, metrics = oracle_run
+    sequence = SemanticKittiSequence(drive)
+    moving = {folder: 0 for folder in LABEL_FOLDERS}
+    for index, scan_file in enumerate(sequence.scan_files):
+        labels = {f: read_labels(out / "labels" / f / f"{scan_file.stem}.label") == MOVING_LABEL for f in LABEL_FOLDERS}
+        assert (labels["map"] == (labels["belief"] | labels["scan"])).all()
+        for folder in LABEL_FOLDERS:
+            moving[folder] += int(labels[folder].sum())
+    assert all(count > 0 for count in moving.values())
+    mos = metrics["moving_object_segmentation"]
+    assert mos["scan"]["precision"] > 99 and mos["scan"]["recall"] > 80
+    assert mos["belief with delay"]["iou"] > 60 and mos["4DMOS-style"]["iou"] > 60
+
+
+def test_cleaned_mesh_has_fewer_ghosts_than_raw_and_keeps_the_static_map(oracle_run):
+    _, metrics = oracle_run
+    meshes, static = metrics["meshes"], metrics["static_map"]
+    assert meshes["raw"]["ghost_area_m2"] > 1.0
+    assert meshes["belief"]["ghost_area_m2"] < 0.1 * meshes["raw"]["ghost_area_m2"]
+    assert meshes["belief"]["completeness"] > meshes["raw"]["completeness"] - 2
+    assert static["belief"]["static_accuracy"] > 99 and static["belief"]["dynamic_accuracy"] > 80
+    assert static["raw"]["dynamic_accuracy"] == 0
+    assert set(metrics["timings"]) >= {"odometry", "mos", "belief", "tsdf", "baseline", "total"}
+    assert metrics["peak_memory_mb"] > 0
+
+
+def test_bad_scans_are_skipped_and_listed(drive, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(drive, broken)
+    velodyne = sorted((broken / "velodyne").glob("*.bin"))
+    velodyne[3].write_bytes(velodyne[3].read_bytes()[:-6])
+    np.full((50, 4), np.nan, np.float32).tofile(velodyne[5])
+    velodyne[6].write_bytes(b"")
+    out = tmp_path / "out"
+    metrics = _run(broken, out, data={"n_scans": 8})
+    assert [s["index"] for s in metrics["skipped"]] == [3, 5, 6]
+    assert "not a multiple of 16" in metrics["skipped"][0]["error"]
+    written = sorted(p.stem for p in (out / "labels" / "belief").glob("*.label"))
+    assert written == [velodyne[i].stem for i in (0, 1, 2, 4, 7)]
+
+
+def test_a_drive_without_one_readable_scan_fails_in_one_line(drive, tmp_path):
+    broken = tmp_path / "broken"
+    (broken / "velodyne").mkdir(parents=True)
+    for i in range(3):
+        (broken / "velodyne" / f"{i:06d}.bin").write_bytes(b"\x00" * 10)
+    result = CliRunner().invoke(app, ["run", str(broken), "--out", str(tmp_path / "out"), "--allow-untrained"])
+    assert result.exit_code == 1
+    assert result.stderr.startswith("error: no readable scan") and result.stderr.count("\n") == 1
+
+
+def test_run_refuses_untrained_weights_and_missing_inputs(drive, tmp_path, monkeypatch):
+    monkeypatch.setattr(mos.predictor, "DEFAULT_WEIGHTS", tmp_path / "none.pt")
+    with pytest.raises(DataError, match="no shipped MOS weights"):
+        load_predictor(PipelineConfig().mos)
+    runner = CliRunner()
+    missing = runner.invoke(app, ["run", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")])
+    assert missing.exit_code == 1 and "no such file or folder" in missing.output
+    bad_weights = runner.invoke(app, ["run", str(drive), "--out", str(tmp_path / "o"), "--weights", str(drive)])
+    assert bad_weights.exit_code == 1 and "error:" in bad_weights.output
+
+
+def test_an_earlier_run_is_kept_unless_overwrite(drive, oracle_run):
+    out, _ = oracle_run
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        prepare_output(out, PipelineConfig())
+
+
+def test_gt_poses_and_jump(drive, tmp_path):
+    out = tmp_path / "out"
+    metrics = _run(drive, out, data={"gt_poses": True, "first": 4, "n_scans": 5})
+    assert metrics["scans"] == 5
+    assert sorted(p.stem for p in (out / "labels" / "scan").glob("*.label")) == [f"{i:06d}" for i in range(4, 9)]
+    gt = SemanticKittiSequence(drive).poses
+    expected = np.linalg.inv(gt[4]) @ gt[4:9]
+    assert np.allclose(read_kitti_poses(out / "poses_kitti.txt"), expected, atol=1e-6)
+
+
+def test_eval_scores_label_folders(drive, oracle_run, tmp_path):
+    out, _ = oracle_run
+    runner = CliRunner()
+    perfect = runner.invoke(app, ["eval", str(drive / "labels"), str(drive), "--json", str(tmp_path / "s.json")])
+    assert perfect.exit_code == 0, perfect.output
+    assert json.loads((tmp_path / "s.json").read_text())["iou"] == 100.0
+    scan = runner.invoke(app, ["eval", str(out / "labels" / "scan"), str(drive)])
+    assert scan.exit_code == 0 and f"{SCANS} scans: moving IoU" in scan.output
+    wrong = runner.invoke(app, ["eval", str(tmp_path), str(drive)])
+    assert wrong.exit_code == 1 and "none of its .label files" in wrong.output
