@@ -67,7 +67,7 @@ def test_labels_follow_the_belief_the_scan_and_the_mask(drive, oracle_run):
     out, metrics = oracle_run
     sequence = SemanticKittiSequence(drive)
     moving = {folder: 0 for folder in LABEL_FOLDERS}
-    for index, scan_file in enumerate(sequence.scan_files):
+    for scan_file in sequence.scan_files:
         labels = {f: read_labels(out / "labels" / f / f"{scan_file.stem}.label") == MOVING_LABEL for f in LABEL_FOLDERS}
         assert (labels["map"] == (labels["belief"] | labels["scan"])).all()
         for folder in LABEL_FOLDERS:
