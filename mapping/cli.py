@@ -382,7 +382,8 @@ def evaluate(
         fail(error)
     typer.echo(
         f"{scores['scans']} scans: moving IoU {scores['iou']:.2f}, precision {scores['precision']:.2f}, "
-        f"recall {scores['recall']:.2f} ({scores['tp']} TP, {scores['fp']} FP, {scores['fn']} FN)"
+        f"recall {scores['recall']:.2f}, static points marked moving {scores['false_positive_rate']:.3f} % "
+        f"({scores['tp']} TP, {scores['fp']} FP, {scores['fn']} FN)"
     )
     if scores["missing"]:
         typer.echo(

@@ -13,7 +13,7 @@ class IoUCounts:
     """Moving-class confusion counts; `iou`, `precision`, `recall` in percent (nan with nothing to count)."""
 
     def __init__(self) -> None:
-        self.tp = self.fp = self.fn = 0
+        self.tp = self.fp = self.fn = self.tn = 0
 
     def add(self, predicted_moving: np.ndarray, targets: np.ndarray) -> None:
         """Count (N,) bool predictions against (N,) int8 targets (MOVING, STATIC; IGNORE rows skipped)."""
@@ -22,6 +22,7 @@ class IoUCounts:
         self.tp += int((predicted & truth).sum())
         self.fp += int((predicted & ~truth).sum())
         self.fn += int((~predicted & truth).sum())
+        self.tn += int((~predicted & ~truth).sum())
 
     @staticmethod
     def _percent(num: int, den: int) -> float:
@@ -39,12 +40,19 @@ class IoUCounts:
     def recall(self) -> float:
         return self._percent(self.tp, self.tp + self.fn)
 
+    @property
+    def false_positive_rate(self) -> float:
+        """Share of static points predicted moving, percent."""
+        return self._percent(self.fp, self.fp + self.tn)
+
     def as_dict(self) -> dict:
         return {
             "iou": self.iou,
             "precision": self.precision,
             "recall": self.recall,
+            "false_positive_rate": self.false_positive_rate,
             "tp": self.tp,
             "fp": self.fp,
             "fn": self.fn,
+            "tn": self.tn,
         }

@@ -1,0 +1,55 @@
+"""The scripts in examples/ run as a newcomer copies them, with the shipped model, on a small simulated drive."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mapping.io.mesh_io import load_mesh
+from mapping.io.semantic_kitti import read_labels
+from mapping.simulation import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory):
+    root = tmp_path_factory.mktemp("examples")
+    return {
+        "vlp32": simulate(root / "vlp32", "vlp32", 5, seed=31),
+        "livox": simulate(root / "livox", "livox-mid40", 5, seed=32),
+    }
+
+
+def _example(name: str, *args) -> str:
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / name), *map(str, args)], capture_output=True, text=True, cwd=ROOT
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout
+
+
+def test_clean_bin_folder_writes_a_mesh_and_labels(drives, tmp_path):
+    _example("clean_bin_folder.py", drives["vlp32"], tmp_path, "-n", 4)
+    assert len(load_mesh(tmp_path / "meshes" / "belief.ply").faces) > 100
+    assert len(list((tmp_path / "labels" / "belief").glob("*.label"))) == 4
+
+
+def test_clean_a_flat_folder_of_bin_files_through_kiss_icps_generic_loader(drives, tmp_path):
+    _example("clean_bin_folder.py", drives["vlp32"] / "velodyne", tmp_path, "-n", 3)
+    assert len(list((tmp_path / "labels" / "scan").glob("*.label"))) == 3
+
+
+def test_mesh_for_planner_writes_an_obj_at_the_chosen_voxel(drives, tmp_path):
+    _example("mesh_for_planner.py", drives["vlp32"], tmp_path, "--voxel", "0.25", "-n", 4)
+    assert len(load_mesh(tmp_path / "meshes" / "belief.obj").faces) > 50
+    assert "voxel_size: 0.25" in (tmp_path / "config.yaml").read_text()
+
+
+def test_livox_drive_uses_the_livox_odometry(drives, tmp_path):
+    out = _example("livox_drive.py", drives["livox"], tmp_path, "-n", 5)
+    assert "5 Livox scans" in out
+    assert "voxel_size: 0.25" in (tmp_path / "config.yaml").read_text()
+    label = sorted((tmp_path / "labels" / "belief").glob("*.label"))[0]
+    assert len(read_labels(label)) == len(read_labels(drives["livox"] / "labels" / label.name))

@@ -1,0 +1,117 @@
+"""The MOS model on the real scans in MOSMAP_DATA (default ../shared/data): the training issue's real-scan checks.
+
+    python -m tools.real_scan_checks [--weights FILE] [--out docs/real_scans]
+
+Runs `mosmap run` (KISS-ICP, local map, network, belief; no baselines) on each real folder, then reports
+- kitti_odometry_00_first6, frames 1-2 (real SemanticKITTI labels, one moving motorcyclist): the share
+  of static points predicted moving and the motorcyclist's recall, for the scan and the belief labels;
+- kitti_city_22 and kitti_traffic_78 (real, unlabelled): the share of points predicted moving per scan,
+  plotted along each drive, and bird's-eye renders (moving in red) of a few scans.
+Prints a table and writes OUT/real_scans.json and the PNGs.
+"""
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from mapping.datasets import open_drive
+from mapping.io.semantic_kitti import read_labels, read_scan
+from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, prepare_output, targets_of
+from mos.metrics import IoUCounts
+from mosmap_common import atomic_path, write_text_atomic
+from tools.parity import DATA
+
+LABELLED = "kitti_odometry_00_first6"
+UNLABELLED = ("kitti_city_22", "kitti_traffic_78")
+
+
+def run_folder(folder: Path, work: Path, weights: Path | None) -> Path:
+    config = PipelineConfig.model_validate({"mos": {"weights": weights}, "outputs": {"report": False}})
+    out = prepare_output(work / folder.name, config)
+    StaticMapPipeline(open_drive(folder), out, config).run()
+    return out
+
+
+def labelled_check(folder: Path, run: Path) -> dict:
+    """Static points marked moving and moving recall on the labelled frames 1-2 (frame 0 has an empty map)."""
+    result = {}
+    for kind in ("scan", "belief"):
+        counts = IoUCounts()
+        for frame in ("000001", "000002"):
+            truth = targets_of(read_labels(folder / "labels" / f"{frame}.label"))
+            counts.add(read_labels(run / "labels" / kind / f"{frame}.label") == MOVING_LABEL, truth)
+        result[kind] = counts.as_dict()
+    return result
+
+
+def moving_share(run: Path, kind: str = "scan") -> list[float]:
+    """Percent of each scan's points labelled moving."""
+    files = sorted((run / "labels" / kind).glob("*.label"))
+    return [100.0 * float(np.mean(read_labels(f) == MOVING_LABEL)) for f in files]
+
+
+def render(folder: Path, run: Path, names: list[str], shares: dict[str, list[float]], path: Path) -> None:
+    """Bird's-eye views (40 m around the sensor, moving in red) of `names`, and the moving share along each drive."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, len(names) + 1, figsize=(5.5 * (len(names) + 1), 5.5))
+    for ax, name in zip(axes, names, strict=False):
+        points = read_scan(folder / "velodyne" / f"{name}.bin")
+        moving = read_labels(run / "labels" / "scan" / f"{name}.label") == MOVING_LABEL
+        near = (np.abs(points[:, :2]) < 40).all(1)
+        ax.scatter(*points[near & ~moving, :2].T, s=0.05, c="0.5", linewidths=0, rasterized=True)
+        ax.scatter(*points[near & moving, :2].T, s=0.4, c="red", linewidths=0, rasterized=True)
+        ax.set(title=f"{folder.name} scan {name}: {moving.mean() * 100:.2f} % moving", aspect="equal")
+    for label, values in shares.items():
+        axes[-1].plot(values, label=label)
+    axes[-1].set(xlabel="scan", ylabel="points predicted moving (%)", title="moving share along the drive")
+    axes[-1].legend()
+    figure.tight_layout()
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, dpi=100)
+    plt.close(figure)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", type=Path, default=None, help="mosmap checkpoint (default: the shipped weights)")
+    parser.add_argument("--out", type=Path, default=Path("docs/real_scans"))
+    args = parser.parse_args()
+    report = {}
+    with tempfile.TemporaryDirectory() as work:
+        run = run_folder(DATA / LABELLED, Path(work), args.weights)
+        report[LABELLED] = labelled_check(DATA / LABELLED, run)
+        for name in UNLABELLED:
+            run = run_folder(DATA / name, Path(work), args.weights)
+            shares = {kind: moving_share(run, kind) for kind in ("scan", "belief")}
+            report[name] = {
+                kind: {"median": float(np.median(v)), "max": float(np.max(v)), "per_scan": v}
+                for kind, v in shares.items()
+            }
+            stems = [p.stem for p in sorted((DATA / name / "velodyne").glob("*.bin"))]
+            picks = [stems[int(i)] for i in np.linspace(len(stems) // 4, len(stems) - 1, 3)]
+            render(DATA / name, run, picks, shares, args.out / f"{name}.png")
+    write_text_atomic(args.out / "real_scans.json", json.dumps(report, indent=1))
+    odo = report[LABELLED]
+    print("| check | scan labels | belief labels |\n|---|---|---|")
+    for key, text in (
+        ("false_positive_rate", "odometry 00 frames 1-2: static marked moving (%)"),
+        ("recall", "odometry 00 frames 1-2: motorcyclist recall (%)"),
+    ):
+        print(f"| {text} | {odo['scan'][key]:.3f} | {odo['belief'][key]:.3f} |")
+    for name in UNLABELLED:
+        r = report[name]
+        print(
+            f"| {name}: moving share median / max (%) | {r['scan']['median']:.2f} / {r['scan']['max']:.2f} | "
+            f"{r['belief']['median']:.2f} / {r['belief']['max']:.2f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
