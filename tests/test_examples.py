@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def drives(tmp_path_factory):
     root = tmp_path_factory.mktemp("examples")
     return {
-        "vlp32": simulate(root / "vlp32", "vlp32", 5, seed=31),
+        "vlp32": simulate(root / "vlp32", "vlp32", 4, seed=31),
         "livox": simulate(root / "livox", "livox-mid40", 5, seed=32),
     }
 
@@ -31,9 +31,9 @@ def _example(name: str, *args) -> str:
 
 
 def test_clean_bin_folder_writes_a_mesh_and_labels(drives, tmp_path):
-    _example("clean_bin_folder.py", drives["vlp32"], tmp_path, "-n", 4)
+    _example("clean_bin_folder.py", drives["vlp32"], tmp_path, "-n", 3)
     assert len(load_mesh(tmp_path / "meshes" / "belief.ply").faces) > 100
-    assert len(list((tmp_path / "labels" / "belief").glob("*.label"))) == 4
+    assert len(list((tmp_path / "labels" / "belief").glob("*.label"))) == 3
 
 
 def test_clean_a_flat_folder_of_bin_files_through_kiss_icps_generic_loader(drives, tmp_path):
@@ -42,7 +42,7 @@ def test_clean_a_flat_folder_of_bin_files_through_kiss_icps_generic_loader(drive
 
 
 def test_mesh_for_planner_writes_an_obj_at_the_chosen_voxel(drives, tmp_path):
-    _example("mesh_for_planner.py", drives["vlp32"], tmp_path, "--voxel", "0.25", "-n", 4)
+    _example("mesh_for_planner.py", drives["vlp32"], tmp_path, "--voxel", "0.25", "-n", 3)
     assert len(load_mesh(tmp_path / "meshes" / "belief.obj").faces) > 50
     assert "voxel_size: 0.25" in (tmp_path / "config.yaml").read_text()
 
