@@ -1,0 +1,82 @@
+"""End-to-end `mosmap run` speed and memory: per-stage Hz on KITTI-size drives, with and without baselines.
+
+    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--long 0]
+
+Drives: the real ../shared/data/kitti_traffic_78 (HDL-64E, 78 scans; MOSMAP_DATA) and a simulated hdl64
+drive of --sim-scans scans, each with the default config, without and with --baselines (same process,
+one after the other). --long N also runs an N-scan simulated drive without baselines and samples the
+process's resident memory every 50 scans (the belief and the local map are bounded by range; the TSDF
+grows with the mapped area). Prints a table and a JSON document.
+"""
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+from mapping.datasets import open_drive
+from mapping.pipeline import PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
+from mapping.simulation import simulate
+from tools.parity import DATA
+
+STAGES = ("read", "odometry", "mos", "belief", "tsdf", "baseline", "write", "total")
+
+
+def resident_mb() -> float:
+    """This process's resident set size now, MB (Linux /proc)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def run(drive_path: Path, out: Path, predictor, baselines: bool, memory_every: int = 0) -> dict:
+    config = PipelineConfig.model_validate({"outputs": {"baselines": baselines, "report": False}})
+    prepare_output(out, config, overwrite=True)
+    samples = []
+
+    def progress(done: int, _total: int, _hz: float) -> None:
+        if memory_every and done % memory_every == 0:
+            samples.append((done, resident_mb()))
+
+    metrics = StaticMapPipeline(open_drive(drive_path), out, config, predictor).run(progress)
+    return {
+        "scans": metrics["scans"],
+        "timings": metrics["timings"],
+        "peak_mb": metrics["peak_memory_mb"],
+        "memory_mb": samples,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", type=Path, default=None)
+    parser.add_argument("--sim-scans", type=int, default=60)
+    parser.add_argument("--long", type=int, default=0, help="scans of the memory drive (0: skip)")
+    args = parser.parse_args()
+    predictor = load_predictor(PipelineConfig.model_validate({"mos": {"weights": args.weights}}).mos)
+    results = {}
+    with tempfile.TemporaryDirectory() as work:
+        work = Path(work)
+        drives = {"kitti_traffic_78": DATA / "kitti_traffic_78"}
+        drives["sim hdl64"] = simulate(work / "sim", "hdl64", args.sim_scans, seed=3)
+        for name, path in drives.items():
+            for baselines in (False, True):
+                key = f"{name}{' + baselines' if baselines else ''}"
+                results[key] = run(path, work / "out", predictor, baselines)
+        if args.long:
+            long_drive = simulate(work / "long", "hdl64", args.long, seed=4)
+            results[f"sim hdl64 {args.long} scans"] = run(long_drive, work / "out", predictor, False, memory_every=50)
+    print(json.dumps(results, indent=1))
+    print("\n| drive | scans | " + " | ".join(f"{s} Hz" for s in STAGES) + " | peak MB |")
+    print("|---|---|" + "---|" * (len(STAGES) + 1))
+    for key, r in results.items():
+        hz = [f"{r['timings'][s]['hz']:.2f}" if s in r["timings"] else "-" for s in STAGES]
+        print(f"| {key} | {r['scans']} | " + " | ".join(hz) + f" | {r['peak_mb']:.0f} |")
+    for key, r in results.items():
+        if r["memory_mb"]:
+            print(f"{key}: resident MB every 50 scans: " + ", ".join(f"{mb:.0f}" for _, mb in r["memory_mb"]))
+
+
+if __name__ == "__main__":
+    main()
