@@ -212,6 +212,7 @@ def train(
             if "val" in update:
                 v = update["val"]
                 shown["val"] = f"val IoU scan {v['scan']['iou']:.1f} map {v['map']['iou']:.1f}"
+                bar.console.print(f"epoch {update['epoch']} step {update['step']}: {shown['val']}")
                 return
             if update["loss"] == update["loss"]:
                 shown["loss"] = (
