@@ -50,7 +50,7 @@ def test_agents_cover_every_behaviour_and_all_move_during_the_drive(world):
 
 
 def test_agent_speeds_are_realistic(world):
-    limits = {"car": 14.5, "van": 14.5, "bus": 14.5, "cyclist": 7.5, "pedestrian": 1.7}
+    limits = {"car": 14.5, "van": 14.5, "truck": 14.5, "bus": 14.5, "cyclist": 7.5, "pedestrian": 1.7}
     for agent in world.agents:
         assert agent.trajectory.speed.max() <= limits[agent.kind], (agent.kind, agent.behaviour)
 
@@ -69,15 +69,15 @@ def test_parking_agents_end_in_and_leaving_agents_start_from_a_parking_lane(worl
 
 
 def test_walking_pedestrians_swing_their_legs():
-    atlas = AgentAtlas()
     world = build_world(SENSORS["hdl64"], 50, seed=2)
+    atlas = AgentAtlas(world.agents)
     walker = next(a for a in world.agents if a.kind == "pedestrian" and a.trajectory.speed.max() > 1.0)
     entries = atlas.entries_for(walker, walker.trajectory.speed, walker.trajectory.distance)
     walking = walker.trajectory.speed > 1.0
     assert len(np.unique(entries[walking])) >= 5
     standing = walker.trajectory.speed < 0.01
     if standing.any():
-        assert np.all(entries[standing] == atlas.entry[f"{walker.shape}/{4}"]), "legs together at rest"
+        assert np.all(entries[standing] == atlas.first[walker.id] + 4), "legs together at rest"
 
 
 def test_static_scene_has_the_street_furniture(world):

@@ -9,23 +9,51 @@ standing and then walking. Candidates that would collide with the ego or an acce
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from mapping.simulation.geometry import smoothstep
+from mapping.simulation.people import CyclistBody, PersonBody, sample_cyclist, sample_person
 from mapping.simulation.routes import Path, grid_route, junctions_along, lane_corners
-from mapping.simulation.shapes import CAR_SHAPES, VEHICLES, pedestrian_box
 from mapping.simulation.streets import LANE_WIDTH, PARKING_WIDTH, StreetGrid, Terrain
 from mapping.simulation.trajectory import SpeedPlan, Stop, Trajectory, plan_motion
+from mapping.simulation.vehicles import VehicleBody, sample_vehicle
 
 SAMPLE_DT = 0.05
 MOVING_SPEED = 0.1  # m/s: faster than this counts as moving at that instant
 
 # SemanticKITTI classes: (moving, at rest)
-CLASSES = {"car": (252, 10), "van": (258, 18), "bus": (259, 20), "cyclist": (253, 31), "pedestrian": (254, 30)}
-PEDESTRIAN_HEIGHTS = (1.62, 1.75, 1.88)
+CLASSES = {
+    "car": (252, 10),
+    "van": (258, 18),
+    "truck": (258, 18),
+    "bus": (259, 20),
+    "cyclist": (253, 31),
+    "pedestrian": (254, 30),
+}
+TRAFFIC_MIX = {"car": 0.72, "van": 0.12, "truck": 0.07, "bus": 0.09}  # shares of the vehicles in traffic
+PARKED_MIX = {"car": 0.88, "van": 0.09, "truck": 0.03}  # shares of the parked vehicles and those that park
 PARKING_OFFSET = LANE_WIDTH + PARKING_WIDTH / 2
+CYCLE_OFFSET = LANE_WIDTH - 0.35  # metres right of the centre line: cyclists ride at the lane's right edge
+PLATOON_SHARE = 0.3  # oncoming vehicles that lead a queue of 2-5 more
+GROUP_SHARE = 0.35  # walkers who walk with 1-3 others
+Body = VehicleBody | PersonBody | CyclistBody
+BODY_TYPES = {"vehicle": VehicleBody, "person": PersonBody, "cyclist": CyclistBody}
+
+
+def sample_body(rng: np.random.Generator, kind: str) -> Body:
+    """A fresh body for an agent of `kind` (a key of CLASSES)."""
+    if kind == "pedestrian":
+        return sample_person(rng)
+    if kind == "cyclist":
+        return sample_cyclist(rng)
+    return sample_vehicle(rng, kind)
+
+
+def draw_kind(rng: np.random.Generator, mix: dict[str, float]) -> str:
+    """A vehicle kind drawn with the shares of `mix`."""
+    return str(list(mix)[rng.choice(len(mix), p=list(mix.values()))])
 
 
 @dataclass
@@ -34,12 +62,17 @@ class Agent:
 
     id: int
     kind: str  # key of CLASSES
-    shape: str  # vehicle shape name, "cyclist" or "pedestrian"
     behaviour: str
     trajectory: Trajectory
-    length: float
-    width: float
-    height: float
+    body: Body
+
+    def __post_init__(self) -> None:
+        self.length, self.width, self.height = self.body.dimensions
+
+    @property
+    def shape(self) -> str:
+        """The vehicle's style (sedan, suv, van, ...), or "pedestrian" / "cyclist"."""
+        return self.body.style if isinstance(self.body, VehicleBody) else self.kind
 
     @property
     def moving_class(self) -> int:
@@ -59,6 +92,7 @@ class Agent:
             "moving_class": self.moving_class,
             "static_class": self.static_class,
             "box": {"length": self.length, "width": self.width, "height": self.height},
+            "body": {"type": _body_type(self.body), **self.body.to_json()},
             "trajectory": self.trajectory.to_json(),
         }
 
@@ -74,17 +108,18 @@ def read_agents(path: str | os.PathLike) -> list[Agent]:
             Agent(
                 a["id"],
                 a["kind"],
-                a["shape"],
                 a["behaviour"],
                 Trajectory.from_json(a["trajectory"]),
-                a["box"]["length"],
-                a["box"]["width"],
-                a["box"]["height"],
+                BODY_TYPES[a["body"]["type"]].from_json({k: v for k, v in a["body"].items() if k != "type"}),
             )
             for a in document["agents"]
         ]
     except (ValueError, KeyError, TypeError) as error:
         raise DataError(f"{path}: not a simulated drive's agents file ({error!r})") from None
+
+
+def _body_type(body: Body) -> str:
+    return next(name for name, cls in BODY_TYPES.items() if isinstance(body, cls))
 
 
 @dataclass
@@ -126,15 +161,6 @@ def body_trajectory(
     return Trajectory(
         float(times[0]), SAMPLE_DT, np.stack([x, y, z], axis=1), heading, pitch, roll, speed, s - s[0]
     ).rounded()
-
-
-def _dimensions(shape: str, height: float = 1.75) -> tuple[float, float, float]:
-    if shape in VEHICLES:
-        spec = VEHICLES[shape]
-        return spec.length, spec.width, spec.height
-    if shape == "cyclist":
-        return 1.8, 0.6, 1.75
-    return (*pedestrian_box(height), height)
 
 
 class AgentFactory:
@@ -187,57 +213,51 @@ class AgentFactory:
     def add(
         self,
         kind: str,
-        shape: str,
         behaviour: str,
         path: Path,
         plan: SpeedPlan,
         s_start: float = 0.0,
-        height: float = 1.75,
         s_override: tuple[np.ndarray, np.ndarray] | None = None,
+        body: Body | None = None,
     ) -> Agent | None:
-        """Plan, check and keep one agent; returns None when it collides or never moves during the drive."""
+        """Plan, check and keep one agent (a fresh body of `kind` unless `body` is given); returns None when
+        it collides or never moves during the drive."""
         s, speed = s_override if s_override is not None else plan_motion(path, plan, self.times, s_start)
         trajectory = body_trajectory(path, s, speed, self.terrain, kind in ("pedestrian", "cyclist"), self.times)
         during = self.times <= self.duration
         if not (trajectory.speed[during] > MOVING_SPEED).any():
             return None
-        length, width, box_height = _dimensions(shape, height)
-        if self._collides(trajectory, length, width):
+        agent = Agent(len(self.agents), kind, behaviour, trajectory, body or sample_body(self.rng, kind))
+        if self._collides(trajectory, agent.length, agent.width):
             return None
-        agent = Agent(len(self.agents), kind, shape, behaviour, trajectory, length, width, box_height)
         self.agents.append(agent)
         sample = trajectory.sample(self._check_times)
-        self._footprints.append((sample["position"][:, :2], sample["yaw"], *self._circles_of(length, width)))
+        self._footprints.append(
+            (sample["position"][:, :2], sample["yaw"], *self._circles_of(agent.length, agent.width))
+        )
         return agent
-
-    def vehicle_kind(self) -> tuple[str, str]:
-        roll = self.rng.random()
-        if roll < 0.78:
-            return "car", CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))]
-        if roll < 0.95:
-            return "van", "van"
-        return "bus", "bus"
 
     def ego_time_for(self, s: float) -> float:
         return float(np.interp(s, self.ego.s, self.ego.times))
 
     def add_ego_lane_companions(self) -> None:
-        """A lead car ahead of the ego and a car following it, both in the ego lane, stopping when the ego stops."""
+        """Cars ahead of the ego (a queue of 1-3) and one following it, all in the ego lane, stopping and going
+        with it: each drives the ego's own motion delayed by a reaction lag, at its own gap."""
         for sign in (1, -1):
             if self.rng.random() > 0.55:
                 continue
-            lag = float(self.rng.uniform(1.0, 2.5))
-            gap = float(self.rng.uniform(12.0, 30.0))
-            kind, shape = self.vehicle_kind() if sign < 0 else ("car", CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))])
-            s = self.ego.s_at(self.times + sign * lag) + sign * gap
-            self.add(
-                kind,
-                shape,
-                "lead" if sign > 0 else "follow",
-                self.ego.path,
-                SpeedPlan(0.0),
-                s_override=(s, np.gradient(s, self.times)),
-            )
+            lag, gap = 0.0, 0.0
+            for _ in range(int(self.rng.integers(1, 4)) if sign > 0 else 1):
+                lag += float(self.rng.uniform(1.0, 2.5))
+                gap += float(self.rng.uniform(12.0, 25.0))
+                s = self.ego.s_at(self.times + sign * lag) + sign * gap
+                self.add(
+                    draw_kind(self.rng, TRAFFIC_MIX) if sign < 0 else "car",
+                    "lead" if sign > 0 else "follow",
+                    self.ego.path,
+                    SpeedPlan(0.0),
+                    s_override=(s, np.gradient(s, self.times)),
+                )
 
     def add_oncoming(self, count: int) -> None:
         """Vehicles and cyclists in the opposite lane of the ego's streets, meeting the ego during the drive."""
@@ -250,15 +270,49 @@ class AgentFactory:
             cyclist = self.rng.random() < 0.2
             path = lanes["cyclist" if cyclist else "vehicle"]
             meet = self.rng.uniform(-5.0, self.duration + 5.0)
-            cruise = self.rng.uniform(4.0, 7.0) if cyclist else self.rng.uniform(7.0, 13.0)
+            platoon = 0 if cyclist or self.rng.random() > PLATOON_SHARE else int(self.rng.integers(2, 6))
+            cruise = self.rng.uniform(4.0, 7.0) if cyclist else self.rng.uniform(5.0 if platoon else 7.0, 13.0)
             s_meet = path.length - self.ego.s_at(meet) + self.rng.uniform(-20, 40)
             s_start = float(np.clip(s_meet - cruise * meet, 0, path.length - 50))
             stops = (
-                (Stop(s_start + self.rng.uniform(10, 60), self.rng.uniform(1, 4)),) if self.rng.random() < 0.3 else ()
+                (Stop(s_start + self.rng.uniform(10, 60), self.rng.uniform(1, 4) + 2 * bool(platoon)),)
+                if platoon or self.rng.random() < 0.3
+                else ()
             )
             plan = SpeedPlan(cruise, start_speed=cruise, stops=stops)
-            kind, shape = ("cyclist", "cyclist") if cyclist else self.vehicle_kind()
-            self.add(kind, shape, "oncoming", path, plan, s_start)
+            if cyclist:
+                self.add("cyclist", "oncoming", path, plan, s_start)
+                continue
+            kinds = [draw_kind(self.rng, TRAFFIC_MIX) for _ in range(1 + platoon)]
+            gaps = np.cumsum([0.0] + [self.rng.uniform(6.5, 9.0) + 6.0 * (k == "bus") for k in kinds[1:]])
+            self.add_group(kinds, ["oncoming"] + ["queue"] * platoon, [path] * len(kinds), plan, s_start, gaps)
+
+    def add_group(
+        self,
+        kinds: list[str],
+        behaviours: list[str],
+        paths: list[Path],
+        plan: SpeedPlan,
+        s_start: float,
+        shifts: np.ndarray,
+    ) -> None:
+        """Agents that move as one (a queue of cars, a group of people): member k on `paths[k]` follows `plan`
+        `shifts[k]` metres behind the first, its stops shifted with it, so the group stops and goes together."""
+        for kind, behaviour, path, shift in zip(kinds, behaviours, paths, shifts, strict=True):
+            if s_start - shift < 0:
+                continue
+            stops = tuple(Stop(stop.s - shift, stop.dwell) for stop in plan.stops)
+            self.add(kind, behaviour, path, replace(plan, stops=stops), s_start - shift)
+
+    def add_cyclists(self, count: int) -> None:
+        """Cyclists riding ahead of the ego at the right edge of its lane, overtaken during the drive."""
+        path = Path.from_polyline(lane_corners(self.ego.waypoints, CYCLE_OFFSET))
+        for _ in range(count):
+            passed = self.rng.uniform(0.2, 1.0) * self.duration
+            cruise = self.rng.uniform(3.5, 6.5)
+            s_start = float(self.ego.s_at(passed) - cruise * passed + self.rng.uniform(-5, 30))
+            if s_start > 0:
+                self.add("cyclist", "rides_ahead", path, SpeedPlan(cruise, start_speed=cruise), s_start)
 
     def junctions_on_route(self) -> list[tuple[np.ndarray, float, int]]:
         """(junction centre, ego arc length there, axis of the ego's street there) for junctions the ego passes."""
@@ -298,10 +352,8 @@ class AgentFactory:
                     if self.rng.random() < 0.4
                     else ()
                 )
-                kind, shape = self.vehicle_kind()
                 self.add(
-                    kind,
-                    shape,
+                    draw_kind(self.rng, TRAFFIC_MIX),
                     "cross",
                     path,
                     SpeedPlan(cruise, start_speed=cruise, stops=tuple(s for s in stops if s.s > 5)),
@@ -318,20 +370,18 @@ class AgentFactory:
             leaving = used % 2 == 1
             t_event = self.rng.uniform(0.1, 0.8) * self.duration
             ahead = float(np.dot(spot.centre - self._ego_pose(np.array([t_event]))[0][0], spot.direction))
-            kind, shape = (
-                ("car", CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))]) if self.rng.random() < 0.85 else ("van", "van")
-            )
+            kind = draw_kind(self.rng, PARKED_MIX)
             shift = PARKING_OFFSET - LANE_WIDTH / 2
             if leaving:
                 path = _lane_change_path(spot.centre, spot.direction, 0.0, 160.0, 0.0, shift, 2.0, 14.0)
                 plan = SpeedPlan(self.rng.uniform(6, 10), accel=1.2, start_delay=t_event)
-                agent = self.add(kind, shape, "leaves_spot", path, plan)
+                agent = self.add(kind, "leaves_spot", path, plan)
             else:
                 cruise = self.rng.uniform(6, 9)
                 approach = float(np.clip(cruise * t_event + cruise**2 / 5, 20, 150))
                 path = _lane_change_path(spot.centre, spot.direction, -approach, 10.0, shift, 0.0, -14.0, -1.0)
                 plan = SpeedPlan(cruise, start_speed=cruise, decel=2.0, stops=(Stop(approach, np.inf),))
-                agent = self.add(kind, shape, "parks", path, plan)
+                agent = self.add(kind, "parks", path, plan)
             if agent is not None and abs(ahead) < 150:
                 used += 1
 
@@ -377,17 +427,25 @@ class AgentFactory:
     def _walker(
         self, start: np.ndarray, direction: np.ndarray, distance: float, behaviour: str, stop: Stop | None = None
     ) -> None:
-        path = Path.from_polyline(np.array([start, start + direction * distance]))
-        stops = [stop] if stop is not None and stop.s > 0.5 else []
+        """A pedestrian (or a group of 2-4 side by side and staggered) walking `distance` metres from `start`."""
+        lead_in = 3.0
+        stops = [Stop(stop.s + lead_in, stop.dwell)] if stop is not None and stop.s > 0.5 else []
         if self.rng.random() < 0.25:
-            stops.append(Stop(self.rng.uniform(2, distance - 2), self.rng.uniform(1, 4)))
+            stops.append(Stop(lead_in + self.rng.uniform(2, distance - 2), self.rng.uniform(1, 4)))
         delay = self.rng.uniform(0.2, 0.6) * self.duration if self.rng.random() < 0.3 else 0.0
         speed = self.rng.uniform(1.0, 1.6)
         plan = SpeedPlan(
             speed, accel=1.0, decel=1.5, start_speed=0.0 if delay else speed, start_delay=delay, stops=tuple(stops)
         )
-        height = PEDESTRIAN_HEIGHTS[self.rng.integers(len(PEDESTRIAN_HEIGHTS))]
-        self.add("pedestrian", f"pedestrian_{PEDESTRIAN_HEIGHTS.index(height)}", behaviour, path, plan, height=height)
+        members = 1 + (int(self.rng.integers(1, 4)) if self.rng.random() < GROUP_SHARE else 0)
+        left = np.array([-direction[1], direction[0]])
+        lateral = (np.arange(members) - (members - 1) / 2) * 0.75 + self.rng.uniform(-0.1, 0.1, members)
+        shifts = self.rng.uniform(-0.6, 0.6, members) * (members > 1)
+        paths = [
+            Path.from_polyline(np.array([start - direction * lead_in, start + direction * distance]) + offset * left)
+            for offset in lateral
+        ]
+        self.add_group(["pedestrian"] * members, [behaviour] * members, paths, plan, lead_in, shifts)
 
 
 def _lane_change_path(

@@ -128,6 +128,7 @@ def build_world(sensor: Sensor, scans: int, seed: int) -> World:
     factory.add_ego_lane_companions()
     factory.add_oncoming(3 + int(duration / 3))
     factory.add_cross_traffic(2)
+    factory.add_cyclists(1 + int(duration / 8))
     factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
     factory.add_pedestrians(2 + int(duration / 3), 2)
     return World(
@@ -261,7 +262,7 @@ def _write_drive(
     """Simulate and write every file of the sequence folder."""
     world = build_world(model, scans, seed)
     calibration = model.calibrate(np.random.default_rng(np.random.SeedSequence([seed, 2])))
-    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(), world.grid, calibration)
+    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(world.agents), world.grid, calibration)
     noise_seeds = np.random.SeedSequence([seed, 1]).spawn(scans)
     for k in range(scans):
         sweep = caster.cast(world.ego, k * model.period, k, np.random.default_rng(noise_seeds[k]))

@@ -18,22 +18,23 @@ import numpy as np
 
 from mapping.io.semantic_kitti import STATIC
 from mapping.simulation import optics
-from mapping.simulation.agents import MOVING_SPEED, PEDESTRIAN_HEIGHTS, Agent
+from mapping.simulation.agents import MOVING_SPEED, Agent
 from mapping.simulation.geometry import rotation_matrices
 from mapping.simulation.meshes import MATERIAL_ID, Mesh
-from mapping.simulation.sensors import Calibration, Sensor
-from mapping.simulation.shapes import (
+from mapping.simulation.people import (
     GAIT_POSES,
     MAX_SWING,
     STRIDE,
-    VEHICLES,
+    CyclistBody,
+    PersonBody,
     cyclist_mesh,
-    ego_body_mesh,
     pedestrian_mesh,
-    vehicle_mesh,
 )
+from mapping.simulation.sensors import Calibration, Sensor
+from mapping.simulation.shapes import ego_body_mesh
 from mapping.simulation.streets import StreetGrid
 from mapping.simulation.trajectory import Trajectory
+from mapping.simulation.vehicles import vehicle_mesh
 
 ATLAS_SPACING = 700.0
 
@@ -58,33 +59,36 @@ def _cast(scene, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarra
 
 
 class AgentAtlas:
-    """Every agent shape once, in its own frame, on a lattice `ATLAS_SPACING` metres apart, in one scene."""
+    """Every agent's body once (a pedestrian once per gait pose), in its own frame, on a lattice `ATLAS_SPACING`
+    metres apart, in one scene. `first[agent.id]` is the agent's first entry, `radius[agent.id]` the radius
+    (metres) of the sphere about its origin that holds it."""
 
-    def __init__(self) -> None:
-        meshes = {name: vehicle_mesh(spec) for name, spec in VEHICLES.items()}
-        meshes["cyclist"] = cyclist_mesh()
+    def __init__(self, agents: list[Agent]) -> None:
         swings = np.linspace(-MAX_SWING, MAX_SWING, GAIT_POSES)
-        for h, height in enumerate(PEDESTRIAN_HEIGHTS):
-            for g, swing in enumerate(swings):
-                meshes[f"pedestrian_{h}/{g}"] = pedestrian_mesh(height, swing)
-        self.entry = {name: k for k, name in enumerate(meshes)}
-        side = int(np.ceil(len(meshes) ** (1 / 3)))
+        meshes, self.first, self.radius = [], {}, {}
+        for agent in agents:
+            self.first[agent.id] = len(meshes)
+            if isinstance(agent.body, PersonBody):
+                meshes += [pedestrian_mesh(agent.body, swing) for swing in swings]
+            elif isinstance(agent.body, CyclistBody):
+                meshes.append(cyclist_mesh(agent.body))
+            else:
+                meshes.append(vehicle_mesh(agent.body))
+            self.radius[agent.id] = float(np.linalg.norm(np.abs(meshes[-1].vertices).max(axis=0)))
+        side = max(1, int(np.ceil(len(meshes) ** (1 / 3) - 1e-9)))
         lattice = np.stack(np.unravel_index(np.arange(len(meshes)), (side, side, side)), axis=1)
         self.offsets = (lattice - (side - 1) / 2) * ATLAS_SPACING
-        parts = [
-            mesh.transformed(np.eye(3), offset) for mesh, offset in zip(meshes.values(), self.offsets, strict=True)
-        ]
+        parts = [mesh.transformed(np.eye(3), offset) for mesh, offset in zip(meshes, self.offsets, strict=True)]
         self.mesh = Mesh.concatenate(parts)
-        self.radius = {name: float(np.linalg.norm(np.abs(m.vertices).max(axis=0))) for name, m in meshes.items()}
-        self.scene = _scene(self.mesh)
+        self.scene = _scene(self.mesh) if len(self.mesh.triangles) else None
 
     def entries_for(self, agent: Agent, speed: np.ndarray, distance: np.ndarray) -> np.ndarray:
-        """Atlas entry of `agent` at each sample: its shape, or for a pedestrian the gait pose of the moment."""
-        if not agent.shape.startswith("pedestrian"):
-            return np.full(len(speed), self.entry[agent.shape])
+        """Atlas entry of `agent` at each sample: its body, or for a pedestrian the gait pose of the moment."""
+        if not isinstance(agent.body, PersonBody):
+            return np.full(len(speed), self.first[agent.id])
         swing = MAX_SWING * np.minimum(1.0, speed / 1.3) * np.sin(2 * np.pi * distance / STRIDE)
         pose = np.rint((swing + MAX_SWING) / (2 * MAX_SWING) * (GAIT_POSES - 1)).astype(np.int64)
-        return self.entry[f"{agent.shape}/0"] + pose
+        return self.first[agent.id] + pose
 
 
 @dataclass
@@ -217,9 +221,7 @@ class SweepCaster:
         ray_ids, atlas_origins, atlas_dirs, bodies, agent_ids, moving = [], [], [], [], [], []
         for agent in self.agents:
             state = agent.trajectory.sample(times)
-            radius = (
-                self.atlas.radius[agent.shape if not agent.shape.startswith("pedestrian") else f"{agent.shape}/0"] + 0.3
-            )
+            radius = self.atlas.radius[agent.id] + 0.3
             centre = state["position"] + [0, 0, agent.height / 2]
             offset = centre - origins
             distance = np.linalg.norm(offset, axis=1)

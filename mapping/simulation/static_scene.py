@@ -10,10 +10,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mapping.simulation.agents import PARKING_OFFSET, ParkingSpot
+from mapping.simulation.agents import PARKED_MIX, PARKING_OFFSET, ParkingSpot, draw_kind
 from mapping.simulation.meshes import MATERIAL_ID, Mesh, boxes, cylinder
-from mapping.simulation.shapes import CAR_SHAPES, VEHICLES, bush_mesh, tree_mesh, vehicle_mesh
+from mapping.simulation.shapes import bush_mesh, tree_mesh
 from mapping.simulation.streets import Street, StreetGrid, Terrain
+from mapping.simulation.vehicles import sample_vehicle, vehicle_mesh
 
 SPOT_LENGTH = 6.0
 NEAR_ROUTE = 130.0  # metres: objects farther from the route are left out
@@ -111,10 +112,9 @@ class StaticSceneBuilder:
         for k in range(count):
             if reserved[k] or not self.near(xy[k])[0] or self.rng.random() > 0.6:
                 continue
-            shape = CAR_SHAPES[self.rng.integers(len(CAR_SHAPES))] if self.rng.random() < 0.9 else "van"
             jitter = self.rng.uniform(-0.4, 0.4) * np.array([np.cos(heading), np.sin(heading)])
             self.place(
-                vehicle_mesh(VEHICLES[shape]),
+                vehicle_mesh(sample_vehicle(self.rng, draw_kind(self.rng, PARKED_MIX))),
                 xy[k] + jitter,
                 heading + self.rng.normal(0, 0.03),
                 self.terrain.hills(*xy[k]),
