@@ -52,8 +52,9 @@ def sample_body(rng: np.random.Generator, kind: str) -> Body:
 
 
 def draw_kind(rng: np.random.Generator, mix: dict[str, float]) -> str:
-    """A vehicle kind drawn with the shares of `mix`."""
-    return str(list(mix)[rng.choice(len(mix), p=list(mix.values()))])
+    """A vehicle kind drawn with the shares of `mix` (normalised to sum 1)."""
+    shares = np.array(list(mix.values()))
+    return str(list(mix)[rng.choice(len(mix), p=shares / shares.sum())])
 
 
 @dataclass

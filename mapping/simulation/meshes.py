@@ -37,6 +37,7 @@ MATERIALS = {
     "tyre": 0.06,
     "skin": 0.40,
     "cloth": 0.30,
+    "plastic": 0.25,
 }
 SPECULAR = (
     "glass",

@@ -30,6 +30,12 @@ def bush_mesh(rng: np.random.Generator, radius: float) -> Mesh:
     return blob([0, 0, radius * 0.6], [radius, radius * rng.uniform(0.7, 1.3), radius * 0.75], rng, 0.25, 1)
 
 
+def hedge_mesh(rng: np.random.Generator, length: float) -> Mesh:
+    """A trimmed hedge `length` metres long along x: a rounded block of porous foliage, 0.6-1.8 m high."""
+    height, depth = rng.uniform(0.6, 1.8), rng.uniform(0.5, 1.1)
+    return rounded_box([0, 0, height / 2], [length, depth, height], 0.35, "foliage")
+
+
 def ego_body_mesh(sensor: Sensor) -> Mesh:
     """The carrier car in the sensor frame: a rounded lower body up to the bonnet and a shorter, narrower
     cabin up to the roof `ego_body[2]` metres below the sensor origin. The cabin blocks the steepest rays

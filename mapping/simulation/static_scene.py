@@ -1,5 +1,6 @@
-"""Everything that never moves during a drive: ground, buildings with facade detail, trees, bushes,
-street lamps, signs, traffic lights, walls, fences and parked cars, near the ego's route.
+"""Everything that never moves during a drive: rough ground, buildings with facade detail, trees, bushes,
+hedges, grass verges, street lamps, signs, traffic lights, walls, fences, small clutter (`clutter`), car
+parks and parked cars, near the ego's route.
 
 Parking lanes are cut into 6 m spots. Runs of three free spots are kept for the agents that park or
 leave during the drive (their middle spot), so manoeuvres never clip a parked car.
@@ -11,13 +12,17 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mapping.simulation.agents import PARKED_MIX, PARKING_OFFSET, ParkingSpot, draw_kind
+from mapping.simulation.clutter import clutter_item
 from mapping.simulation.meshes import MATERIAL_ID, Mesh, boxes, cylinder
-from mapping.simulation.shapes import bush_mesh, tree_mesh
+from mapping.simulation.shapes import bush_mesh, hedge_mesh, tree_mesh
 from mapping.simulation.streets import Street, StreetGrid, Terrain
 from mapping.simulation.vehicles import sample_vehicle, vehicle_mesh
 
 SPOT_LENGTH = 6.0
 NEAR_ROUTE = 130.0  # metres: objects farther from the route are left out
+CAR_PARK_DEPTH, CAR_PARK_BAY, CAR_PARK_OCCUPANCY = 17.0, 2.6, 0.7  # metres, metres, share of bays taken
+CLUTTER_NEAR = 70.0  # metres: small clutter farther from the route is left out
+CLUTTER_SPACING = (4.0, 12.0)  # metres between clutter items along a footway
 
 
 @dataclass
@@ -58,12 +63,13 @@ class StaticSceneBuilder:
         self.parts.append(mesh.transformed(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), [xy[0], xy[1], float(ground)]))
 
     def build(self, bounds: tuple[float, float, float, float]) -> StaticScene:
-        self.parts.append(self.terrain.mesh(*bounds))
+        self.parts.append(self.terrain.mesh(*bounds, rng=self.rng))
         free = []
         for street in self.grid.x_streets + self.grid.y_streets:
             for start, end in _segments(self.grid, street, 0.0):
                 for side in (-1.0, 1.0):
                     self._street_side(street, start, end, side)
+                    self._clutter(street, start, end, side)
                     if street.parking:
                         free += self._parking(street, start + 8.0, end - 8.0, side)
             self._junction_furniture(street)
@@ -71,23 +77,37 @@ class StaticSceneBuilder:
         return StaticScene(Mesh.concatenate(self.parts), free)
 
     def _street_side(self, street: Street, start: float, end: float, side: float) -> None:
-        """Trees, lamps and signs on the curb side of a sidewalk, away from the junction corners."""
-        across = street.offset + side * (street.half_road + 0.6)
+        """Trees, lamps and signs on the curb side of a sidewalk, away from the junction corners; along a grass
+        verge, a regular row of trees in it."""
+        across = street.offset + side * (street.half_road + (street.verge / 2 if street.verge else 0.6))
         facing = (0.0 if street.axis == 0 else np.pi / 2) + (np.pi / 2 if side < 0 else -np.pi / 2)
+        tree_share, spacing = (0.75, (7.0, 11.0)) if street.verge else (0.45, (7.0, 16.0))
         position = start + 6.0 + self.rng.uniform(0, 6)
         while position < end - 6.0:
             xy = _frame(street.axis, np.array([position]), np.array([across]))[0]
             if self.near(xy)[0]:
                 roll = self.rng.random()
-                if roll < 0.45:
+                if roll < tree_share:
                     self.place(tree_mesh(self.rng, self.rng.uniform(5, 10), self.rng.uniform(1.5, 3.0)), xy, 0.0)
-                elif roll < 0.65:
+                elif roll < tree_share + 0.2:
                     self.place(_street_lamp(), xy, facing)
-                elif roll < 0.75:
+                elif roll < tree_share + 0.3:
                     self.place(_sign(self.rng), xy, facing)
-                elif roll < 0.85:
+                elif roll < tree_share + 0.4:
                     self.place(bush_mesh(self.rng, self.rng.uniform(0.35, 0.6)), xy, 0.0)
-            position += self.rng.uniform(7.0, 16.0)
+            position += self.rng.uniform(*spacing)
+
+    def _clutter(self, street: Street, start: float, end: float, side: float) -> None:
+        """Bins, bollards, bicycles, benches and the like every few metres on the footway, at its kerb side or
+        against the buildings, near the route."""
+        kerb = street.half_road + street.verge + 0.45
+        position = start + self.rng.uniform(1, 6)
+        while position < end - 2.0:
+            across = street.offset + side * (kerb if self.rng.random() < 0.6 else street.half_width - 0.5)
+            xy = _frame(street.axis, np.array([position]), np.array([across]))[0]
+            if self.near(xy, CLUTTER_NEAR)[0]:
+                self.place(clutter_item(self.rng), xy, (0.0 if street.axis == 0 else np.pi / 2))
+            position += self.rng.uniform(*CLUTTER_SPACING)
 
     def _parking(self, street: Street, start: float, end: float, side: float) -> list[ParkingSpot]:
         """Fill a parking lane with parked cars; returns the spots kept free for parking agents."""
@@ -144,6 +164,7 @@ class StaticSceneBuilder:
                     "height": self.rng.uniform(6, 22),
                     "setback": self.rng.uniform(0, 3),
                     "light": self.rng.random() < 0.5,
+                    "hedges": self.rng.random() < 0.6,
                 }
                 edges = [
                     (np.array([x0, y0]), np.array([1.0, 0.0]), x1 - x0),
@@ -155,19 +176,53 @@ class StaticSceneBuilder:
                     self._frontage(origin, along, length, style)
 
     def _frontage(self, origin: np.ndarray, along: np.ndarray, length: float, style: dict) -> None:
+        """Buildings (behind a hedge where set back), gap fillers and car parks along one block edge, which
+        starts at `origin` (the back of the sidewalk) and runs `length` metres along the unit `along`."""
         inward = np.array([-along[1], along[0]])
+        yaw = float(np.arctan2(along[1], along[0]))
         position = self.rng.uniform(0, 4)
         while position < length - 6:
-            width = min(self.rng.uniform(8, 25), length - position)
-            front = origin + along * (position + width / 2) + inward * style["setback"]
+            roll = self.rng.random()
+            car_park = roll >= 0.9 and length - position > 20
+            width = min(self.rng.uniform(20, 45) if car_park else self.rng.uniform(8, 25), length - position)
+            edge = origin + along * (position + width / 2)
+            front = edge + inward * style["setback"]
             if self.near(front)[0]:
-                if self.rng.random() < 0.82:
+                if car_park:
+                    self._car_park(edge, along, inward, width)
+                elif roll < 0.76:
                     depth = self.rng.uniform(9, 16)
                     height = float(np.clip(style["height"] * self.rng.uniform(0.7, 1.3), 4, 30))
                     self._building(front, along, inward, width, depth, height, style["light"])
+                    if style["setback"] > 1.3 and style["hedges"]:
+                        self.place(hedge_mesh(self.rng, width - 0.6), edge + inward * 0.6, yaw)
                 else:
                     self._gap_filler(front, along, width)
             position += width + (self.rng.uniform(2, 6) if self.rng.random() < 0.3 else 0.0)
+
+    def _car_park(self, edge: np.ndarray, along: np.ndarray, inward: np.ndarray, width: float) -> None:
+        """An asphalt lot `width` metres along the street, `CAR_PARK_DEPTH` deep from `edge` (the middle of its
+        street side), with two rows of cars parked nose-in or reversed in, drawn from the parked-car family."""
+        yaw = float(np.arctan2(along[1], along[0]))
+        corners = edge + np.array(
+            [s * along * width / 2 + d * inward * CAR_PARK_DEPTH for s in (-1, 1) for d in (0, 1)]
+        )
+        heights = self.terrain.surface(corners[:, 0], corners[:, 1])
+        top = float(heights.max()) + 0.03
+        bottom = float(heights.min()) - 0.3
+        centre = edge + inward * CAR_PARK_DEPTH / 2
+        self.parts.append(
+            boxes([[*centre, (top + bottom) / 2]], [[width, CAR_PARK_DEPTH, top - bottom]], yaw, "asphalt")
+        )
+        bays = int((width - 1.0) // CAR_PARK_BAY)
+        for row in (3.0, CAR_PARK_DEPTH - 3.0):
+            for k in range(bays):
+                if self.rng.random() > CAR_PARK_OCCUPANCY:
+                    continue
+                u = (k - (bays - 1) / 2) * CAR_PARK_BAY + self.rng.uniform(-0.2, 0.2)
+                heading = yaw + np.pi / 2 + np.pi * (self.rng.random() < 0.5) + self.rng.normal(0, 0.04)
+                body = sample_vehicle(self.rng, draw_kind(self.rng, PARKED_MIX | {"truck": 0.0}))
+                self.place(vehicle_mesh(body), edge + along * u + inward * row, heading, top)
 
     def _building(
         self,
@@ -202,8 +257,7 @@ class StaticSceneBuilder:
         elif roll < 0.75:
             self.parts.append(_fence(front, along, width, ground))
         else:
-            for offset in np.arange(-width / 2 + 0.8, width / 2 - 0.5, 1.4):
-                self.place(bush_mesh(self.rng, self.rng.uniform(0.6, 1.0)), front + along * offset + inward * 1.7, 0.0)
+            self.place(hedge_mesh(self.rng, width - 0.4), front + inward * 1.7, yaw)
 
 
 def _facade(

@@ -11,12 +11,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.simulation.geometry import smoothstep
+from mapping.simulation.ground import GRASS, ROAD, WALK, ground_texture
 from mapping.simulation.meshes import MATERIAL_ID, Mesh
 
 LANE_WIDTH = 3.5
 PARKING_WIDTH = 2.3
 CURB_HEIGHT = 0.15
 EGO_STREET_OFFSET = LANE_WIDTH / 2
+VERGE_SHARE = 0.35  # streets with a grass verge (and trees along it)
 
 
 @dataclass(frozen=True)
@@ -27,6 +29,7 @@ class Street:
     offset: float
     parking: bool
     sidewalk: float
+    verge: float = 0.0  # metres of grass between the kerb and the footway (part of the sidewalk width)
 
     @property
     def half_road(self) -> float:
@@ -59,13 +62,15 @@ class StreetGrid:
             return sorted(backward + forward)
 
         def street(axis: int, offset: float) -> Street:
-            return Street(axis, offset, bool(rng.random() < 0.75), float(rng.uniform(3.0, 4.5)))
+            sidewalk = float(rng.uniform(3.0, 4.5))
+            verge = float(rng.uniform(1.2, 0.45 * sidewalk)) if rng.random() < VERGE_SHARE else 0.0
+            return Street(axis, offset, bool(rng.random() < 0.75), sidewalk, verge)
 
         x_offsets = offsets(EGO_STREET_OFFSET)
         y_offsets = offsets(float(rng.uniform(45, 90)))
         x_streets = [street(0, y) for y in x_offsets]
         ego = x_offsets.index(EGO_STREET_OFFSET)
-        x_streets[ego] = Street(0, EGO_STREET_OFFSET, True, float(rng.uniform(3.0, 4.5)))
+        x_streets[ego] = Street(0, EGO_STREET_OFFSET, True, x_streets[ego].sidewalk, x_streets[ego].verge)
         return StreetGrid(x_streets, [street(1, x) for x in y_offsets])
 
     def streets(self, axis: int) -> list[Street]:
@@ -107,6 +112,16 @@ class StreetGrid:
                 road |= distance < street.half_road
                 walk |= distance < street.half_width
         return road, walk & ~road
+
+    def surface_kind(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """`ground.ROAD`, `ground.WALK` or `ground.GRASS` (lots and verges) for points (x, y)."""
+        road, walk = self.classify(x, y)
+        verge = np.zeros(np.shape(x), dtype=bool)
+        for streets, coordinate in ((self.x_streets, y), (self.y_streets, x)):
+            for street in streets:
+                distance = np.abs(coordinate - street.offset)
+                verge |= (distance >= street.half_road) & (distance < street.half_road + street.verge)
+        return np.where(road, ROAD, np.where(walk & ~verge, WALK, GRASS))
 
 
 @dataclass
@@ -157,8 +172,17 @@ class Terrain:
         left = self.hills(x - half_base * s, y + half_base * c) - self.hills(x + half_base * s, y - half_base * c)
         return -np.arctan2(front, 2 * half_base), np.arctan2(left, 2 * half_base)
 
-    def mesh(self, xmin: float, xmax: float, ymin: float, ymax: float, step: float = 1.0) -> Mesh:
-        """The ground as a grid mesh with extra grid lines 2 cm either side of every curb (near-vertical steps)."""
+    def mesh(
+        self,
+        xmin: float,
+        xmax: float,
+        ymin: float,
+        ymax: float,
+        rng: np.random.Generator | None = None,
+        step: float = 1.0,
+    ) -> Mesh:
+        """The ground as a grid mesh with extra grid lines 2 cm either side of every curb (near-vertical steps),
+        roughened by `ground.ground_texture` where `rng` is given."""
 
         def lines(low: float, high: float, streets: list[Street]) -> np.ndarray:
             regular = np.arange(low, high + step, step)
@@ -174,15 +198,16 @@ class Terrain:
         xs = lines(xmin, xmax, self.grid.y_streets)
         ys = lines(ymin, ymax, self.grid.x_streets)
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
-        vertices = np.stack([gx, gy, self.surface(gx, gy)], axis=-1).reshape(-1, 3)
+        height = self.surface(gx, gy)
+        if rng is not None:
+            height = height + ground_texture(rng, gx, gy, self.grid.surface_kind(gx, gy))
+        vertices = np.stack([gx, gy, height], axis=-1).reshape(-1, 3)
         nx, ny = len(xs), len(ys)
         index = np.arange(nx * ny).reshape(nx, ny)
         a, b, c, d = index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]
         triangles = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
         cx = ((xs[:-1] + xs[1:]) / 2)[:, None] * np.ones(ny - 1)
         cy = np.ones(nx - 1)[:, None] * ((ys[:-1] + ys[1:]) / 2)
-        road, walk = self.grid.classify(cx, cy)
-        material = np.where(
-            road, MATERIAL_ID["asphalt"], np.where(walk, MATERIAL_ID["sidewalk"], MATERIAL_ID["grass"])
-        ).reshape(-1)
+        kind = self.grid.surface_kind(cx, cy)
+        material = np.array([MATERIAL_ID["asphalt"], MATERIAL_ID["sidewalk"], MATERIAL_ID["grass"]])[kind].reshape(-1)
         return Mesh(vertices, triangles, np.concatenate([material, material]).astype(np.int32))
