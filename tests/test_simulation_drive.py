@@ -140,7 +140,7 @@ def in_box(local: np.ndarray, box: dict, margin: float) -> np.ndarray:
 def test_moving_labels_lie_on_agents_moving_at_that_instant(world_points, sequence):
     agents = json.loads((sequence.folder / "agents.json").read_text())["agents"]
     moving_total = 0
-    for _, world, labels, times in world_points:
+    for points, world, labels, times in world_points:
         moving = is_moving(labels)
         instance = (labels >> 16).astype(np.int64) - 1
         assert (instance[moving] >= 0).all(), "every moving point names its agent"
@@ -150,7 +150,9 @@ def test_moving_labels_lie_on_agents_moving_at_that_instant(world_points, sequen
             if not mine.any():
                 continue
             local, speed = agent_frame(agent, world[mine], times[mine])
-            assert in_box(local, agent["box"], 0.15).all(), f"agent {agent['id']} points outside its box"
+            # range noise grows with range (grazing footprint): 5 mm a metre on top of 0.15 m
+            slack = 0.15 + 0.005 * np.linalg.norm(points[mine], axis=1)
+            assert in_box(local, agent["box"], slack).all(), f"agent {agent['id']} points outside its box"
             classes = semantic_class(labels[mine])
             np.testing.assert_array_equal(classes, np.where(speed > 0.1, agent["moving_class"], agent["static_class"]))
     assert moving_total > 1000

@@ -1,8 +1,8 @@
 """Small street clutter: bins, bollards, benches, parked bicycles, hydrants, planters, cabinets, short posts.
 
 `clutter_item(rng)` draws one item (or a small group: a row of bollards, a rack of bicycles) as a mesh in
-its own frame: origin on the ground, x along the kerb, z up. Most items are under 1 m, as the small
-static clusters of real street scans are; none ever moves.
+its own frame: origin on the ground, x along the kerb, z up. All are lower than 1.5 m and single pieces
+(a bin, a bollard, a hydrant) under about 1 m, as the small static clusters of real street scans are.
 """
 
 import numpy as np

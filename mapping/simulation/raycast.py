@@ -170,7 +170,14 @@ class SweepCaster:
         values = optics.intensity(sensor, t_hit[keep], material[keep], cos_incidence[keep], rng)
         points = emitters.reshape(-1, 3)[keep] + local[keep] * ranges[:, None]
         times = np.repeat(group_times, beams)[keep]
-        return Sweep(points.astype(np.float32), values.astype(np.float32), labels[keep], times.astype(np.float32))
+        distance = np.linalg.norm(points, axis=1)
+        inside = (distance >= sensor.min_range) & (distance <= sensor.max_range)  # noise never leaves the range
+        return Sweep(
+            points[inside].astype(np.float32),
+            values[inside].astype(np.float32),
+            labels[keep][inside],
+            times[inside].astype(np.float32),
+        )
 
     def _cast_ego_body(
         self,

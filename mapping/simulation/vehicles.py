@@ -85,70 +85,70 @@ def sample_vehicle(rng: np.random.Generator, kind: str) -> VehicleBody:
         belt = float(height * rng.uniform(0.58, 0.64))
         clearance = float(rng.uniform(0.14, 0.2) if style != "suv" else rng.uniform(0.19, 0.24))
         return VehicleBody(
-            kind,
-            style,
-            length,
-            width,
-            height,
-            belt,
-            clearance,
-            radius,
-            _axles(length, overhang),
-            (float(rear), front),
-            rake,
-            paint,
+            kind=kind,
+            style=style,
+            length=length,
+            width=width,
+            height=height,
+            belt=belt,
+            clearance=clearance,
+            wheel_radius=radius,
+            axles=_axles(length, overhang),
+            cabin=(float(rear), front),
+            rake=rake,
+            paint=paint,
         )
     if kind == "van":
         length, height = float(rng.uniform(4.8, 6.2)), float(rng.uniform(1.9, 2.6))
         radius = float(rng.uniform(0.33, 0.37))
         return VehicleBody(
-            kind,
-            "van",
-            length,
-            float(rng.uniform(1.9, 2.1)),
-            height,
-            float(rng.uniform(1.0, 1.15)),
-            float(rng.uniform(0.16, 0.22)),
-            radius,
-            _axles(length, (0.8, float(rng.uniform(0.7, 1.1)))),
-            (0.0, float(1 - rng.uniform(0.75, 1.0) / length)),
-            (float(rng.uniform(0.5, 0.8)), 0.0),
-            paint,
+            kind=kind,
+            style="van",
+            length=length,
+            width=float(rng.uniform(1.9, 2.1)),
+            height=height,
+            belt=float(rng.uniform(1.0, 1.15)),
+            clearance=float(rng.uniform(0.16, 0.22)),
+            wheel_radius=radius,
+            axles=_axles(length, (0.8, float(rng.uniform(0.7, 1.1)))),
+            cabin=(0.0, float(1 - rng.uniform(0.75, 1.0) / length)),
+            rake=(float(rng.uniform(0.5, 0.8)), 0.0),
+            paint=paint,
         )
     if kind == "truck":
         length, height = float(rng.uniform(6.0, 10.0)), float(rng.uniform(2.8, 3.6))
         axles = _axles(length, (1.2, float(rng.uniform(1.0, 2.0))))
         rear_axle = axles[0] + (1.35 if length > 8 else 0.0)
         return VehicleBody(
-            kind,
-            "truck",
-            length,
-            float(rng.uniform(2.3, 2.55)),
-            height,
-            float(rng.uniform(1.35, 1.55)),
-            0.3,
-            float(rng.uniform(0.45, 0.5)),
-            (axles[0], rear_axle, axles[1]) if length > 8 else axles,
-            (0.0, 1.0),
-            (float(rng.uniform(0.1, 0.3)), 0.0),
-            paint,
+            kind=kind,
+            style="truck",
+            length=length,
+            width=float(rng.uniform(2.3, 2.55)),
+            height=height,
+            belt=float(rng.uniform(1.35, 1.55)),
+            clearance=0.3,
+            wheel_radius=float(rng.uniform(0.45, 0.5)),
+            axles=(axles[0], rear_axle, axles[1]) if length > 8 else axles,
+            cabin=(0.0, 1.0),
+            rake=(float(rng.uniform(0.1, 0.3)), 0.0),
+            paint=paint,
             cargo=float(length - rng.uniform(2.0, 2.4) - 0.3),
         )
     if kind == "bus":
         length = float(rng.uniform(10.0, 13.5))
         return VehicleBody(
-            kind,
-            "bus",
-            length,
-            float(rng.uniform(2.5, 2.55)),
-            float(rng.uniform(2.9, 3.3)),
-            float(rng.uniform(1.0, 1.2)),
-            0.3,
-            0.5,
-            _axles(length, (2.6, float(rng.uniform(2.8, 3.6)))),
-            (0.02, 0.99),
-            (0.15, 0.05),
-            str(PAINTS[rng.choice(2)]),
+            kind=kind,
+            style="bus",
+            length=length,
+            width=float(rng.uniform(2.5, 2.55)),
+            height=float(rng.uniform(2.9, 3.3)),
+            belt=float(rng.uniform(1.0, 1.2)),
+            clearance=0.3,
+            wheel_radius=0.5,
+            axles=_axles(length, (2.6, float(rng.uniform(2.8, 3.6)))),
+            cabin=(0.02, 0.99),
+            rake=(0.15, 0.05),
+            paint=str(PAINTS[rng.choice(2)]),
         )
     raise ValueError(f"unknown vehicle kind {kind!r}; choose one of {', '.join(KINDS)}")
 
@@ -170,7 +170,7 @@ def _arched_body(body: VehicleBody, top: float) -> Mesh:
             parts.append(_panel([(x0 + x1) / 2, 0], x1 - x0, body.width, body.clearance, arch, body.paint))
     liner = body.width - 2 * (TYRE_WIDTH + 0.12)
     for x in body.axles:
-        parts.append(boxes([[x, 0, r + ARCH_GAP / 2 + 0.15]], [[2 * r, liner, 2 * r - 0.1]], 0.0, "tyre"))
+        parts.append(boxes([[x, 0, (0.9 * r + arch) / 2]], [[2 * (r + ARCH_GAP), liner, arch - 0.9 * r]], 0.0, "tyre"))
         for side in (-1, 1):
             wheel = cylinder(r, TYRE_WIDTH, 14, "tyre", axis="y")
             parts.append(wheel.transformed(np.eye(3), [x, side * (half_w - 0.04 - TYRE_WIDTH / 2), r]))
