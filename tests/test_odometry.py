@@ -110,7 +110,7 @@ def simulate_drive(root, sensor: str, scans: int):
 
 @pytest.fixture(scope="module")
 def simulated_drive(tmp_path_factory):
-    return simulate_drive(tmp_path_factory.mktemp("sim_hdl64"), "hdl64", 12)
+    return simulate_drive(tmp_path_factory.mktemp("sim_hdl64"), "hdl64", 20)
 
 
 def relative_motion(poses: np.ndarray) -> np.ndarray:
@@ -145,8 +145,10 @@ def test_odometry_follows_the_simulated_ground_truth(simulated_drive, deskew):
         relative_motion(odometry.poses)[:, :3, 3] - relative_motion(simulated_drive.poses)[:, :3, 3], axis=1
     )
     # KISS-ICP deskews from its third scan on (it needs a motion estimate), against a map built from
-    # skewed scans: the steps settle after a few scans. Without deskewing they match from the start.
-    settled = step_error[8:] if deskew else step_error
+    # skewed scans: the steps settle after about ten scans, later the faster the ego (the skew of those
+    # first scans grows with speed; at 0.9-1 m a step they are not settled by scan 8). Without deskewing
+    # they match from the start.
+    settled = step_error[10:] if deskew else step_error
     assert settled.max() < 0.05
 
 
@@ -158,6 +160,8 @@ def test_documented_livox_settings_track_a_simulated_livox_drive(tmp_path):
     step_error = np.linalg.norm(
         relative_motion(odometry.poses)[:, :3, 3] - relative_motion(drive.poses)[:, :3, 3], axis=1
     )
-    # 0.65 m steps; the Livox frames are not deskewed and carry the simulator's range noise, foliage speckle and
-    # mixed pixels, so a few centimetres of error a step remain (up to about 0.17 m on the worst step)
-    assert np.median(step_error) < 0.05 and step_error.max() < 0.2
+    steps = np.linalg.norm(relative_motion(drive.poses)[:, :3, 3], axis=1)
+    # the Livox frames are not deskewed: each is smeared by the ego's motion during it, so the error a step
+    # grows with the step (about 6 % of it at 0.65 and 0.92 m steps); range noise, foliage speckle and mixed
+    # pixels add to it (up to about 0.17 m on the worst step)
+    assert np.median(step_error / steps) < 0.08 and step_error.max() < 0.2

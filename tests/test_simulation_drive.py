@@ -150,7 +150,10 @@ def test_moving_labels_lie_on_agents_moving_at_that_instant(world_points, sequen
             if not mine.any():
                 continue
             local, speed = agent_frame(agent, world[mine], times[mine])
-            # range noise grows with range (grazing footprint): 5 mm a metre on top of 0.15 m
+            # range noise grows with range: at grazing incidence the beam footprint term alone reaches 3.2 mm a
+            # metre on the hdl64 (divergence / 2 x tan of the steepest incidence modelled), so 0.15 m plus 5 mm a
+            # metre (about 1.5 of those worst-case sigmas); a point on the wrong agent or a mislabelled wall is
+            # metres off
             slack = 0.15 + 0.005 * np.linalg.norm(points[mine], axis=1)
             assert in_box(local, agent["box"], slack).all(), f"agent {agent['id']} points outside its box"
             classes = semantic_class(labels[mine])
