@@ -2,7 +2,6 @@
 bird's-eye view (40 m around the sensor, coloured by height) and a range image (rings x azimuth, coloured
 by range; empty pixels white), rings taken from the point order as `benchmarks/realism_statistics.py` does.
 
-Needs matplotlib (not a mosmap dependency): `pip install matplotlib`.
 Usage: python -m tools.render_realism_figure SIM_ROOT REAL_VELODYNE_BIN docs/realism_hdl64.png
 """
 
