@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from mos.sparse import (
     CoordinateSet,
     downsampling,
+    kernel_map,
     kernel_offsets,
     strided_conv,
     submanifold_conv,
@@ -112,6 +113,19 @@ def test_kernel_map_pairs_are_true_neighbours():
     diff = (coords[:, None, 1:] - coords[None, :, 1:]).abs().max(2).values
     same_batch = coords[:, None, 0] == coords[None, :, 0]
     assert len(all_pairs) == int(((diff <= 1) & same_batch).sum())
+
+
+@pytest.mark.parametrize("kernel_size", [(3, 3, 3, 3), (5, 5, 5, 1), (3, 1, 5, 3)])
+@pytest.mark.parametrize("seed", [7, 8])
+def test_cpu_merge_map_is_the_searchsorted_map(kernel_size, seed):
+    """The CPU build (numba merge) gives the torch build's pairs in the same order, slot by slot."""
+    coords, _ = CoordinateSet.from_coords(random_coords(seed, n=400, times=4))
+    merged = kernel_map._merge_submanifold_map(coords, kernel_size)
+    searched = kernel_map._build_submanifold_map(coords, kernel_size)
+    assert merged.center == searched.center
+    for ours, ref in ((merged.in_rows, searched.in_rows), (merged.out_rows, searched.out_rows)):
+        assert len(ours) == len(ref) and all(torch.equal(a, b) for a, b in zip(ours, ref, strict=True))
+    assert sum(r.numel() for r in merged.in_rows) > len(coords)  # neighbours were found
 
 
 def test_strided_conv_matches_dense_conv3d_stride2():

@@ -10,6 +10,8 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
 
 from mos.sparse.tensor import PACKING_MARGIN, CoordinateSet, KeyPacker
@@ -65,17 +67,87 @@ def submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap
     kernel_size = tuple(int(k) for k in kernel_size)
     key = ("submanifold", kernel_size)
     if key not in coords.cache:
-        coords.cache[key] = _build_submanifold_map(coords, kernel_size)
+        build = _merge_submanifold_map if coords.device.type == "cpu" else _build_submanifold_map
+        coords.cache[key] = build(coords, kernel_size)
     return coords.cache[key]
 
 
+def _merge_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap:
+    """The CPU build of `submanifold_map`: the same pairs in the same order, by a sequential merge.
+
+    The keys of the neighbours of row i in one (dx, dy) column lie in a window starting at
+    keys[i] + delta(dx, dy, -rz, -rt) of width 2 (rz * z step + rt), and that start grows with i, so
+    one pointer walks the sorted keys once per column of the positive half (`_positive_pairs`).
+    """
+    offsets = kernel_offsets(kernel_size)
+    num_slots, center = len(offsets), len(offsets) // 2
+    radii = np.array([k // 2 for k in kernel_size], dtype=np.int64)
+    columns = np.array(
+        sorted({tuple(offsets[slot][:2].tolist()) for slot in _positive_slots(offsets)}), dtype=np.int64
+    ).reshape(-1, 2)
+    keys, strides = coords.keys.numpy(), coords.packer.strides.numpy()
+    sizes = np.array(kernel_size, dtype=np.int64)
+    counts, unused = np.zeros(num_slots, dtype=np.int64), np.empty(0, dtype=np.int64)
+    _positive_pairs(keys, strides, radii, sizes, columns, counts, unused, unused, unused, False)
+    starts = np.cumsum(counts) - counts
+    pairs = np.empty((2, int(counts.sum())), dtype=np.int64)
+    _positive_pairs(keys, strides, radii, sizes, columns, np.zeros_like(counts), starts, pairs[0], pairs[1], True)
+    src, dst = torch.from_numpy(pairs)
+    rows = torch.arange(len(coords))
+    in_rows: list = [rows] * num_slots
+    out_rows: list = [rows] * num_slots
+    for slot in _positive_slots(offsets):
+        found = slice(int(starts[slot]), int(starts[slot] + counts[slot]))
+        in_rows[slot], out_rows[slot] = src[found], dst[found]
+        in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = dst[found], src[found]
+    return KernelMap(in_rows, out_rows, center)
+
+
+@numba.njit(cache=True)
+def _positive_pairs(keys, strides, radii, sizes, columns, counts, starts, src, dst, fill):  # pragma: no cover
+    """Count (fill=False) or write (fill=True) the pairs src -> dst of every slot after the centre.
+
+    keys (N,) sorted packed keys, strides (5,) of the packing (t step 1), radii and sizes (4,) of the
+    kernel, columns (C, 2) the (dx, dy) of the positive half. Slot k's pairs go to
+    src/dst[starts[k] + j]; counts[k] counts them. A key in the window decodes to dz, dt by the z step.
+    """
+    n = keys.shape[0]
+    rx, ry, rz, rt = radii[0], radii[1], radii[2], radii[3]
+    z_step = strides[3]
+    reach = 2 * rz * z_step + 2 * rt
+    for c in range(columns.shape[0]):
+        dx, dy = columns[c, 0], columns[c, 1]
+        origin = dx * strides[1] + dy * strides[2] - rz * z_step - rt
+        first_slot = (dx + rx) + sizes[0] * (dy + ry)
+        j = 0
+        for i in range(n):
+            low = keys[i] + origin
+            while j < n and keys[j] < low:
+                j += 1
+            m = j
+            while m < n and keys[m] - low <= reach:
+                z, t = divmod(keys[m] - low, z_step)
+                if t <= 2 * rt and (dx != 0 or dy != 0 or z > rz or (z == rz and t > rt)):
+                    slot = first_slot + sizes[0] * sizes[1] * (z + sizes[2] * t)
+                    if fill:
+                        src[starts[slot] + counts[slot]] = m
+                        dst[starts[slot] + counts[slot]] = i
+                    counts[slot] += 1
+                m += 1
+
+
+def _positive_slots(offsets: torch.Tensor) -> list[int]:
+    """Slots whose offset is after zero in (dx, dy, dz, dt) order: one of each mirrored pair."""
+    return [slot for slot, offset in enumerate(offsets.tolist()) if tuple(offset) > (0, 0, 0, 0)]
+
+
 def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap:
+    positive = _positive_slots(kernel_offsets(kernel_size))
     offsets = kernel_offsets(kernel_size).tolist()
     num_slots = len(offsets)
     center = num_slots // 2
     rows = torch.arange(len(coords), device=coords.device)
     runs = _Runs(coords, time_padding=kernel_size[3] // 2)
-    positive = [slot for slot, offset in enumerate(offsets) if tuple(offset) > (0, 0, 0, 0)]
     needed = {tuple(offsets[slot][:3]) for slot in positive}
     neighbour_runs = _cached_neighbour_runs(coords, runs, needed)
     in_rows: list = [None] * num_slots
