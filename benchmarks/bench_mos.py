@@ -1,6 +1,6 @@
 """Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
 
-    python -m benchmarks.bench_mos [--me-python PYTHON]       # from the repository root
+    python -m benchmarks.bench_mos [--me-python PYTHON] [--baseline CHECKOUT]   # from the repository root
 
 Inputs: real KITTI scans (MOSMAP_DATA/kitti_city_22), scan 10 as the current scan and scans 0-9,
 registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from
@@ -12,7 +12,9 @@ load: inference (points in, logits out) at 100k and 300k, and a training step (f
 backward, Adam step) at 100k. Reports medians over repeats, ME / mosmap ratios (of the medians, and
 the median of the per-round ratios), peak RSS growth over the set-up (VmHWM), and the largest logit
 difference between the two. Prints a JSON and a table; the MinkowskiEngine columns need its venv
-(tools/build_minkowski.sh, MOSMAP_ME_VENV); without it only mosmap is measured.
+(tools/build_minkowski.sh, MOSMAP_ME_VENV); without it only mosmap is measured. `--baseline` adds a
+third worker running another checkout's mosmap (e.g. main's, to measure a change) in the same turns,
+with its own ratio (baseline / ours) and largest logit difference.
 
 Threads: leave OMP_WAIT_POLICY unset (or ACTIVE). With PASSIVE, mosmap's many short parallel ops
 wake sleeping threads each time and run 2.2x slower (KITTI 100k inference 0.32 -> 0.76 s, training
@@ -185,14 +187,23 @@ class Worker:
     """A `worker` subprocess (mosmap in this venv, MinkowskiEngine in its own) answering one JSON line a command."""
 
     def __init__(
-        self, python: str, impl: str, mode: str, inputs: Path, weights: Path, logits: Path, log: Path, threads: int
+        self,
+        name: str,
+        python: str,
+        impl: str,
+        mode: str,
+        paths: tuple[Path, Path, Path, Path],
+        threads: int,
+        root: Path = parity.ROOT,
     ):
+        """`paths`: inputs, weights, logits out, log; `root`: the checkout whose code the worker runs."""
+        inputs, weights, logits, log = paths
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         cmd = [python, "-m", __spec__.name, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
-        self.name, self.log = impl, log
+        self.name, self.log = name, log
         self.process = subprocess.Popen(
             cmd,
-            cwd=parity.ROOT,
+            cwd=root,
             env=env,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
@@ -232,12 +243,26 @@ def measure(workers: list[Worker], repeats: int) -> dict[str, dict]:
     return out
 
 
+def compare(row: dict, other: str, other_logits: Path, our_logits: Path) -> dict:
+    """Ratios of `other`'s times to mosmap's (of the medians, median of the per-round ratios) and, for
+    inference, the largest logit difference."""
+    ours, theirs = row["mosmap"]["times_s"], row[other]["times_s"]
+    out = {
+        f"{other}_ratio": row[other]["median_s"] / row["mosmap"]["median_s"],
+        f"{other}_ratio_paired_median": statistics.median(t / o for t, o in zip(theirs, ours, strict=True)),
+    }
+    if row["workload"] == "inference":
+        out[f"{other}_max_abs_logit_diff"] = float(np.abs(np.load(other_logits) - np.load(our_logits)).max())
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--me-python", default=str(parity.ME_PYTHON), help="default: $MOSMAP_ME_VENV/bin/python")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch / OpenMP threads per worker")
     parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--baseline", type=Path, help="another checkout (e.g. main's) measured in the same turns")
     args = parser.parse_args()
     with_me = Path(args.me_python).is_file()
     with tempfile.TemporaryDirectory() as tmp:
@@ -267,30 +292,26 @@ def main() -> None:
         results = []
         for data, mode, size in WORKLOADS:
             row = {"data": data, "workload": mode, "points": SIZES[size]}
-            impls = [("mosmap", sys.executable, ours_weights)]
-            impls += [("minkowski", args.me_python, me_weights)] if with_me else []
+            impls = [("mosmap", sys.executable, "mosmap", ours_weights, parity.ROOT)]
+            impls += [("minkowski", args.me_python, "minkowski", me_weights, parity.ROOT)] if with_me else []
+            impls += [("baseline", sys.executable, "mosmap", ours_weights, args.baseline)] if args.baseline else []
             workers = [
                 Worker(
+                    name,
                     python,
                     impl,
                     mode,
-                    inputs[data][size],
-                    weights,
-                    tmp / f"{impl}_{data}_{size}.npy",
-                    tmp / f"{impl}.log",
+                    (inputs[data][size], weights, tmp / f"{name}_{data}_{size}.npy", tmp / f"{name}.log"),
                     args.threads,
+                    root,
                 )
-                for impl, python, weights in impls
+                for name, python, impl, weights, root in impls
             ]
             row.update(measure(workers, args.repeats))
-            if with_me:
-                row["speedup"] = row["minkowski"]["median_s"] / row["mosmap"]["median_s"]
-                paired = [m / o for m, o in zip(row["minkowski"]["times_s"], row["mosmap"]["times_s"], strict=True)]
-                row["speedup_paired_median"] = statistics.median(paired)
-                if mode == "inference":
-                    ours_logits, me_logits = (np.load(tmp / f"{i}_{data}_{size}.npy") for i in ("mosmap", "minkowski"))
-                    diff = np.abs(ours_logits - me_logits)
-                    row["max_abs_logit_diff"] = float(diff.max())
+            for other in ("minkowski", "baseline"):
+                if other in row:
+                    logits = (tmp / f"{name}_{data}_{size}.npy" for name in (other, "mosmap"))
+                    row.update(compare(row, other, *logits))
             results.append(row)
     report = {
         "threads": args.threads,
@@ -307,14 +328,24 @@ def main() -> None:
 
 def print_table(results: list[dict]) -> None:
     columns = ["data", "workload", "points", "mosmap s", "RSS+ MB", "ME s", "RSS+ MB", "ME/ours", "max |dlogit|"]
-    widths = [5, 10, 7, 9, 8, 7, 8, 7, 12]
+    columns += ["base s", "base/ours", "|dlogit| base"]
+    widths = [5, 10, 7, 9, 8, 7, 8, 7, 12, 7, 9, 13]
     print(" ".join(f"{c:>{w}}" for c, w in zip(columns, widths, strict=True)))
     for r in results:
-        ours, me = r["mosmap"], r.get("minkowski")
+        ours = r["mosmap"]
         cells = [r["data"], r["workload"], r["points"], f"{ours['median_s']:.3f}", f"{ours['workload_rss_mb']:.0f}"]
-        cells += [f"{me['median_s']:.3f}", f"{me['workload_rss_mb']:.0f}", f"{r['speedup']:.2f}x"] if me else ["-"] * 3
-        cells.append(f"{r['max_abs_logit_diff']:.1e}" if "max_abs_logit_diff" in r else "-")
+        cells += _other_cells(r, "minkowski", with_memory=True) + _other_cells(r, "baseline", with_memory=False)
         print(" ".join(f"{c:>{w}}" for c, w in zip(cells, widths, strict=True)))
+
+
+def _other_cells(row: dict, other: str, with_memory: bool) -> list[str]:
+    """Median, (memory), ratio and logit difference of `other` in `row`, "-" where not measured."""
+    if other not in row:
+        return ["-"] * (4 if with_memory else 3)
+    memory = [f"{row[other]['workload_rss_mb']:.0f}"] if with_memory else []
+    diff = row.get(f"{other}_max_abs_logit_diff")
+    ratio = f"{row[other + '_ratio']:.2f}x"
+    return [f"{row[other]['median_s']:.3f}", *memory, ratio, "-" if diff is None else f"{diff:.1e}"]
 
 
 if __name__ == "__main__":
