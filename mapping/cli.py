@@ -5,6 +5,7 @@ value), and commands are `Command`s, whose usage lines name arguments as the REA
 Bad input ends in one line on stderr that names the file or the argument, and exit status 1 or 2.
 """
 
+import contextlib
 from pathlib import Path
 
 import typer
@@ -251,17 +252,19 @@ def _progress_bar():
     )
 
 
-def run_drive(data: Path, out: Path, config, overwrite: bool = False, predictor=None) -> dict:
-    """`mosmap run`'s work for one drive, with a progress bar: the metrics, or DataError / FileExistsError."""
-    from mapping.datasets import open_drive
-    from mapping.pipeline import StaticMapPipeline, prepare_output
+def _run_with_bar(data: Path, out: Path, config, overwrite: bool = False) -> dict:
+    """`mapping.pipeline.run_drive` with a progress bar: the metrics, or DataError / FileExistsError."""
+    from mapping.pipeline import run_drive
 
-    drive = open_drive(data, config.data.dataloader, config.data.sequence)
-    pipeline = StaticMapPipeline(drive, out, config, predictor)
-    prepare_output(out, config, overwrite)
     with _progress_bar() as bar:
-        task = bar.add_task(f"run {drive.name}", total=len(pipeline.scan_indices()), hz="")
-        return pipeline.run(lambda done, _n, hz: bar.update(task, completed=done, hz=f"{hz:.2f} Hz"))
+        task = bar.add_task(f"run {data.absolute().name}", total=None, hz="")
+        return run_drive(
+            data,
+            out,
+            config,
+            overwrite,
+            progress=lambda done, total, hz: bar.update(task, completed=done, total=total, hz=f"{hz:.2f} Hz"),
+        )
 
 
 def _pipeline_config(config_file: Path | None, updates: dict[str, dict]):
@@ -321,12 +324,140 @@ def run(
         "outputs": {"baselines": baselines, "mesh_format": mesh_format, "save_static_scans": save_static_scans},
     }
     try:
-        metrics = run_drive(data, out, _pipeline_config(config_file, updates), overwrite)
+        metrics = _run_with_bar(data, out, _pipeline_config(config_file, updates), overwrite)
     except FileExistsError as error:
         fail(error, status=2)
     except (DataError, ValidationError, ValueError, OSError) as error:
         fail(str(error).splitlines()[0] if isinstance(error, ValidationError) else error)
     typer.echo(_summary(out, metrics))
+
+
+@app.command(cls=Command)
+def batch(
+    drives: list[Path] = typer.Argument(
+        ..., metavar="DRIVES", help="Drives (any input `mosmap run` takes), or .txt files listing them, one a line."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Output folder: OUT/<drive name>/ as `mosmap run` writes it, and OUT/batch.json."
+    ),
+    config_file: Path | None = typer.Option(None, "--config", help="PipelineConfig YAML for every drive."),
+    weights: Path | None = typer.Option(
+        None, "--weights", help="mosmap MOS checkpoint (default: the shipped weights)."
+    ),
+    allow_untrained: bool = typer.Option(None, "--allow-untrained", help="Run without trained weights (testing only)."),
+    address: str | None = typer.Option(
+        None,
+        "--address",
+        help="Join this Ray cluster (auto: the one `ray start` runs on this node); default: a local Ray.",
+    ),
+    local_cpus: int | None = typer.Option(
+        None, "--local-cpus", min=1, help="Cores the local Ray may use (default: all of them)."
+    ),
+    cpus_per_drive: int = typer.Option(
+        1, "--cpus-per-drive", min=1, help="CPUs a drive's task takes, and its torch and numba threads."
+    ),
+    retries: int = typer.Option(
+        1, "--retries", min=0, help="Times a drive that failed (an error, a dead worker) is tried again."
+    ),
+) -> None:
+    """Clean many drives with `mosmap run`'s pipeline, one Ray task a drive; a rerun skips the finished ones."""
+    import importlib.util
+
+    from mapping.batch import SUMMARY, list_drives, name_drives, run_batch
+
+    if importlib.util.find_spec("ray") is None:
+        fail("mosmap batch needs Ray: pip install 'mosmap[batch]'")
+    if address is not None and local_cpus is not None:
+        fail("--local-cpus is for a local Ray; with --address the cluster's nodes give their own cores", status=2)
+    try:
+        config = _pipeline_config(config_file, {"mos": {"weights": weights, "allow_untrained": allow_untrained}})
+        jobs = name_drives(list_drives(drives))
+        with _batch_display(len(jobs)) as show:
+            rows = run_batch(jobs, out, config, address, local_cpus, cpus_per_drive, retries, on_update=show)
+    except (ValueError, ConnectionError, OSError) as error:  # DataError is a ValueError
+        fail(error)
+    _print_batch_table(rows)
+    failed = [row for row in rows if row["status"] == "failed"]
+    if failed:
+        fail(f"{len(failed)} of {len(rows)} drives failed; their errors are in {out / SUMMARY}")
+    typer.echo(f"{len(rows)} drives finished; wrote {out / SUMMARY}")
+
+
+SHOWN_RUNNING = 8
+
+
+@contextlib.contextmanager
+def _batch_display(total: int):
+    """Yield `mapping.batch.run_batch`'s on_update drawing a bar across drives (done / running / failed,
+    scans/s) and a line for each of the first SHOWN_RUNNING running drives."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+    ) as bar:
+        overall = bar.add_task("drives", total=total, info="")
+        lines: dict[str, int] = {}
+
+        def show(p) -> None:
+            bar.update(
+                overall,
+                completed=p.done + p.skipped + p.failed,
+                info=f"{p.done} done, {p.skipped} skipped, {len(p.running)} running, {p.queued} queued, "
+                f"{p.failed} failed; {p.scans} scans, {p.scans_per_s:.2f} scans/s",
+            )
+            shown = dict(list(p.running.items())[:SHOWN_RUNNING])
+            for name in set(lines) - set(shown):
+                bar.remove_task(lines.pop(name))
+            for name, r in shown.items():
+                if name not in lines:
+                    lines[name] = bar.add_task(f"  {name}", total=None, info="")
+                info = f"attempt {r['attempt']} on {r['node']} (pid {r['pid']})"
+                bar.update(lines[name], completed=r["done"], total=r["total"], info=info)
+
+        yield show
+
+
+WIDE_TABLE = 120
+
+
+def _print_batch_table(rows: list[dict]) -> None:
+    """Print `mosmap batch`'s table, a row a drive: status, tries, scans, Hz, wall and CPU seconds, peak memory
+    (MB), error; on a console narrower than WIDE_TABLE columns the errors follow the table, a line each."""
+    from rich import box
+    from rich.console import Console
+    from rich.table import Column, Table
+    from rich.text import Text
+
+    console = Console()
+    inline = console.width >= WIDE_TABLE
+    figures = [
+        Column(name, justify="right", no_wrap=True) for name in ("tries", "scans", "Hz", "wall s", "CPU s", "MB")
+    ]
+    errors = [Column("error")] if inline else []
+    table = Table(Column("drive", no_wrap=True), Column("status", no_wrap=True), *figures, *errors, box=box.SIMPLE_HEAD)
+
+    def number(value, digits: int) -> str:
+        return "-" if value is None else f"{value:.{digits}f}"
+
+    for row in rows:
+        table.add_row(
+            Text(row["drive"]),
+            row["status"],
+            str(row["attempts"]),
+            "-" if row["scans"] is None else str(row["scans"]),
+            number(row["hz"], 2),
+            number(row["wall_s"], 1),
+            number(row["cpu_s"], 1),
+            number(row["peak_memory_mb"], 0),
+            *([Text(row["error"] or "")] if inline else []),
+        )
+    console.print(table)
+    for row in [] if inline else [row for row in rows if row["error"]]:
+        console.print(Text(f"{row['drive']}: {row['error']}"), soft_wrap=True)
 
 
 def _summary(out: Path, metrics: dict) -> str:
@@ -357,7 +488,7 @@ def demo(
         )
     config = PipelineConfig.model_validate({"outputs": {"baselines": True}})
     try:
-        metrics = run_drive(folder, out / "run", config, overwrite=True)
+        metrics = _run_with_bar(folder, out / "run", config, overwrite=True)
     except DataError as error:
         fail(error)
     typer.echo(_summary(out / "run", metrics))

@@ -34,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from belief import VolumetricBelief
 from belief.voxel_hash import VoxelHash
 from mapping.baseline import RecedingHorizonMOS
+from mapping.datasets import open_drive
 from mapping.io.mesh_io import save_mesh
 from mapping.io.ply import write_ply_points
 from mapping.io.poses import write_kitti_poses, write_tum_poses
@@ -419,3 +420,19 @@ def prepare_output(out: str | os.PathLike, config: PipelineConfig, overwrite: bo
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "config.yaml", config.to_yaml())
     return out
+
+
+def run_drive(
+    data: str | os.PathLike,
+    out: str | os.PathLike,
+    config: PipelineConfig,
+    overwrite: bool = False,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> dict:
+    """`mosmap run`'s work for one drive, also what each `mosmap batch` task runs: open the drive at `data`,
+    write every output to `out`, return the metrics. `progress(done, total, hz)` after each scan (None: no
+    display). Bad input raises DataError, an earlier run in `out` FileExistsError (unless `overwrite`)."""
+    drive = open_drive(data, config.data.dataloader, config.data.sequence)
+    pipeline = StaticMapPipeline(drive, out, config)
+    prepare_output(out, config, overwrite)
+    return pipeline.run(progress)
