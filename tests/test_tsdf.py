@@ -220,3 +220,11 @@ def test_pose_origin_and_empty_scan():
     for x, y in zip(a.voxels(), b.voxels(), strict=True):
         np.testing.assert_array_equal(x, y)
     assert len(TSDFVolume(0.1, 0.3).extract_mesh().faces) == 0
+
+
+def test_a_volume_without_a_meshable_cube_gives_an_empty_mesh():
+    volume = TSDFVolume(0.1, 0.3)
+    volume.integrate(np.array([[3.05, 0.52, 0.23], [2.91, -0.48, 0.11]]), np.zeros(3))
+    assert len(volume.voxels()[0]) > 0
+    assert len(volume.extract_mesh(min_weight=5.0).faces) == 0
+    assert len(volume.extract_mesh(min_weight=1.0).faces) == 0  # two rays: no cube with all 8 corners seen

@@ -31,7 +31,7 @@ def mesh_from_blocks(
     import open3d.core as o3c
 
     if len(block_coords) == 0:
-        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), process=False)
+        return _empty_mesh()
     grid = o3d.t.geometry.VoxelBlockGrid(
         ("tsdf", "weight"),
         (o3c.float32, o3c.float32),
@@ -46,7 +46,17 @@ def mesh_from_blocks(
     slots = slots.numpy().astype(np.int64)
     grid.attribute("tsdf").numpy()[slots] = tsdf.reshape(-1, 8, 8, 8, 1)
     grid.attribute("weight").numpy()[slots] = weights.reshape(-1, 8, 8, 8, 1)
-    mesh = grid.extract_triangle_mesh(weight_threshold=open3d_weight_threshold(min_weight))
+    try:
+        mesh = grid.extract_triangle_mesh(weight_threshold=open3d_weight_threshold(min_weight))
+    except RuntimeError as error:
+        # Open3D 0.19 raises instead of returning an empty mesh when no cube has a zero crossing.
+        if "Tensor has shape {0}" in str(error):
+            return _empty_mesh()
+        raise
     vertices = mesh.vertex.positions.numpy().astype(np.float64) + 0.5 * float(np.float32(voxel_size))
     faces = mesh.triangle.indices.numpy().astype(np.int64)
     return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def _empty_mesh() -> trimesh.Trimesh:
+    return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), process=False)
