@@ -121,7 +121,11 @@ def train(
     out: Path = typer.Option(
         ..., "--out", "-o", help="Folder for best.pt, last.pt, train_state.pt, config.yaml, history.jsonl."
     ),
-    val: list[Path] = typer.Option(..., "--val", help="Validation drives (same forms; repeat the option for several)."),
+    val: list[Path] = typer.Option(
+        ...,
+        "--val",
+        help="Validation drives (same forms): repeat the option, --val A --val B (--val A B makes B a training drive).",
+    ),
     sequences: str | None = typer.Option(
         None, "--sequences", help="Comma-separated sequences to take from training roots (default: all)."
     ),
@@ -176,6 +180,8 @@ def train(
         fail("no training or no validation sequence found")
     if resume and not (out / STATE).is_file():
         fail(f"{out / STATE}: nothing to resume")
+    if not resume and (out / STATE).is_file():
+        fail(f"{out}: holds a training run; pass --resume to continue it, or choose another --out", status=2)
     if threads is not None:
         torch.set_num_threads(threads)
     cache_dir = cache or out / "cache"
@@ -305,11 +311,13 @@ def run(
     save_static_scans: bool = typer.Option(None, "--save-static-scans", help="Write each scan's static points."),
     allow_untrained: bool = typer.Option(None, "--allow-untrained", help="Run without trained weights (testing only)."),
     device: str | None = typer.Option(None, "--device", help="torch device of the network (cpu, cuda, ...)."),
+    threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads (default 1, see README)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier run's outputs in OUT."),
 ) -> None:
     """Clean a drive: KISS-ICP, Scan2Map MOS, volumetric belief, masked TSDF; meshes, labels and a report."""
     from pydantic import ValidationError
 
+    from mapping.pipeline import validation_message
     from mosmap_common import DataError
 
     updates = {
@@ -320,15 +328,17 @@ def run(
             "n_scans": n_scans,
             "gt_poses": gt_poses,
         },
-        "mos": {"weights": weights, "allow_untrained": allow_untrained, "device": device},
+        "mos": {"weights": weights, "allow_untrained": allow_untrained, "device": device, "threads": threads},
         "outputs": {"baselines": baselines, "mesh_format": mesh_format, "save_static_scans": save_static_scans},
     }
     try:
         metrics = _run_with_bar(data, out, _pipeline_config(config_file, updates), overwrite)
     except FileExistsError as error:
         fail(error, status=2)
-    except (DataError, ValidationError, ValueError, OSError) as error:
-        fail(str(error).splitlines()[0] if isinstance(error, ValidationError) else error)
+    except ValidationError as error:
+        fail(validation_message(error))
+    except (DataError, ValueError, OSError) as error:
+        fail(error)
     typer.echo(_summary(out, metrics))
 
 

@@ -29,7 +29,7 @@ from typing import Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from belief import VolumetricBelief
 from belief.voxel_hash import VoxelHash
@@ -80,6 +80,11 @@ class MOSSection(BaseModel):
     weights: Path | None = Field(None, description="mosmap checkpoint; None: the shipped mos/weights/default.pt")
     allow_untrained: bool = False
     device: str = "cpu"
+    threads: int | None = Field(
+        1,
+        ge=1,
+        description="torch threads on CPU (None: torch's default); 1 is robust where other jobs share the cores",
+    )
     delay: int = Field(10, ge=1, description="scans fused before a scan's belief is queried (10-slot buffer)")
 
 
@@ -129,16 +134,34 @@ class PipelineConfig(BaseModel):
         """Read a config YAML; a DataError naming the file when it does not parse or validate."""
         try:
             return cls(**(yaml.safe_load(Path(path).read_text()) or {}))
+        except ValidationError as error:
+            raise DataError(f"{path}: not a valid pipeline config ({validation_message(error)})") from None
         except (OSError, yaml.YAMLError, ValueError) as error:
-            raise DataError(f"{path}: not a valid pipeline config ({error})") from None
+            problem = str(error).splitlines()[0]
+            raise DataError(f"{path}: not a valid pipeline config ({problem})") from None
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(json.loads(self.model_dump_json()), sort_keys=False)
 
 
+def validation_message(error: ValidationError) -> str:
+    """A pydantic error on one line: `field.path: problem` for each problem."""
+    return "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors())
+
+
 def load_predictor(section: MOSSection):
-    """The ScanToMapMOS to run: `weights`, else the shipped default; untrained only when allowed."""
+    """The ScanToMapMOS to run: `weights`, else the shipped default; untrained only when allowed.
+
+    Sets torch's CPU thread count to `section.threads` (two threads on two busy cores measured 10-20x
+    slower than one)."""
+    import torch
+
     from mos.predictor import DEFAULT_WEIGHTS, ScanToMapMOS
+
+    if section.threads is not None:
+        torch.set_num_threads(section.threads)
+    if section.device != "cpu" and section.device.startswith("cuda") and not torch.cuda.is_available():
+        raise DataError(f"--device {section.device}: this torch build has no CUDA device")
 
     if section.weights is not None:
         return ScanToMapMOS.from_checkpoint(section.weights, device=section.device)
@@ -267,7 +290,9 @@ class StaticMapPipeline:
         """Process the drive, write every output; `progress(done, total, hz)` after each scan."""
         indices = self.scan_indices()
         if len(indices) == 0:
-            raise DataError(f"{self.out}: no scans to process (the drive has {len(self.drive)}; check -n/--jump)")
+            raise DataError(
+                f"{self.drive.name}: no scans to process (the drive has {len(self.drive)}; check -n/--jump)"
+            )
         gt = self._ground_truth_poses() if self.config.data.gt_poses else None
         started = time.perf_counter()
         for done, index in enumerate(indices, 1):
@@ -275,7 +300,8 @@ class StaticMapPipeline:
             if progress is not None:
                 progress(done, len(indices), self.state.processed / (time.perf_counter() - started))
         if self.state.processed == 0:
-            raise DataError(f"no readable scan in the {len(indices)} scans of {self.drive.name}")
+            first = self.state.skipped[0]["error"] if self.state.skipped else ""
+            raise DataError(f"no readable scan in the {len(indices)} scans of {self.drive.name} (first: {first})")
         while self.waiting:
             self._finish(self.waiting.popleft())
         if self.baseline is not None:
@@ -400,6 +426,7 @@ class StaticMapPipeline:
         self.state.timed("write", t)
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         metrics = metrics_document(self, meshes, peak_mb)
+        write_text_atomic(out / "config.yaml", c.to_yaml())
         write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=1))
         if c.outputs.report:
             write_report(out, metrics, meshes, self.removed.points())
@@ -407,10 +434,12 @@ class StaticMapPipeline:
 
 
 def prepare_output(out: str | os.PathLike, config: PipelineConfig, overwrite: bool = False) -> Path:
-    """Create OUT and write config.yaml; an earlier run's outputs are removed only with `overwrite`."""
+    """Create OUT; an earlier run's outputs are removed only with `overwrite`; a folder of scans is refused."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: exists and is not a folder")
+    if (out / "velodyne").is_dir() or (out / "sequences").is_dir():
+        raise DataError(f"{out}: holds scans (velodyne/ or sequences/); write the run's outputs to another folder")
     earlier = [name for name in OUTPUT_FILES if (out / name).exists()]
     if earlier and not overwrite:
         raise FileExistsError(f"{out}: holds an earlier run ({', '.join(earlier)}); pass --overwrite to replace it")
@@ -418,7 +447,6 @@ def prepare_output(out: str | os.PathLike, config: PipelineConfig, overwrite: bo
         path = out / name
         shutil.rmtree(path) if path.is_dir() else path.unlink()
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "config.yaml", config.to_yaml())
     return out
 
 

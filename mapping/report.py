@@ -20,6 +20,7 @@ from mapping.io.mesh_io import load_mesh
 from mapping.mesh_metrics import accuracy, completeness, ghost_area
 from mosmap_common import atomic_path, write_text_atomic
 
+MOS_ROWS = ("scan", "belief without delay", "belief with delay", "4DMOS-style")  # the paper's Table III
 MESH_NAMES = {"raw": "raw (all points)", "4dmos": "4DMOS-style", "belief": "belief (MapMOS)"}
 OBSERVED_RADIUS_M = 0.3
 
@@ -68,7 +69,7 @@ def metrics_document(pipeline, meshes: dict, peak_mb: float) -> dict:
         "skipped": state.skipped,
         "timings": stages,
         "peak_memory_mb": peak_mb,
-        "moving_object_segmentation": {row: counts.as_dict() for row, counts in state.scores.items()},
+        "moving_object_segmentation": {row: state.scores[row].as_dict() for row in MOS_ROWS if row in state.scores},
         "static_map": {name: static_map_scores(counts) for name, counts in state.map_counts.items()},
     }
     reference = pipeline.drive.static_mesh
@@ -136,12 +137,17 @@ def report_markdown(metrics: dict, figure: str | None) -> str:
         f"Peak memory: {metrics['peak_memory_mb']:.0f} MB.",
     ]
     if figure:
-        parts += ["", "## Meshes from above (removed points in red)", "", f"![meshes]({figure})"]
+        parts += [
+            "",
+            "## Meshes from above (on the belief mesh, the points kept out in red)",
+            "",
+            f"![meshes]({figure})",
+        ]
     return "\n".join(parts) + "\n"
 
 
 def render_meshes(path: Path, meshes: dict, removed: np.ndarray) -> None:
-    """Top-down view of each mesh side by side (grey by height), the points kept out of the map in red."""
+    """Top-down view of each mesh side by side (grey by height); on the belief's, the points its mask kept out, red."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -154,7 +160,7 @@ def render_meshes(path: Path, meshes: dict, removed: np.ndarray) -> None:
     for ax, name in zip(axes[0], names, strict=True):
         centres = meshes[name].triangles_center if len(meshes[name].faces) else np.zeros((0, 3))
         ax.scatter(centres[:, 0], centres[:, 1], c=centres[:, 2], cmap="gray", s=0.05, linewidths=0, rasterized=True)
-        if len(removed):
+        if name == "belief" and len(removed):
             ax.scatter(removed[:, 0], removed[:, 1], c="red", s=0.3, linewidths=0, rasterized=True)
         ax.set(title=MESH_NAMES[name], xlim=(low[0], high[0]), ylim=(low[1], high[1]), aspect="equal")
         ax.set_xlabel("x (m)")

@@ -126,10 +126,13 @@ def test_run_refuses_untrained_weights_and_missing_inputs(drive, tmp_path, monke
     assert bad_weights.exit_code == 1 and "error:" in bad_weights.output
 
 
-def test_an_earlier_run_is_kept_unless_overwrite(drive, oracle_run):
+def test_an_earlier_run_and_the_input_are_kept(drive, oracle_run):
     out, _ = oracle_run
     with pytest.raises(FileExistsError, match="--overwrite"):
         prepare_output(out, PipelineConfig())
+    with pytest.raises(DataError, match="holds scans"):
+        prepare_output(drive, PipelineConfig(), overwrite=True)
+    assert any((drive / "labels").glob("*.label"))
 
 
 def test_gt_poses_and_jump(drive, tmp_path):

@@ -133,6 +133,8 @@ def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path)
     resumed = runner.invoke(app, [*args[:-2], "--max-steps", "3", "--resume"])
     assert resumed.exit_code == 0, resumed.output
     assert torch.load(out / "train_state.pt", weights_only=False)["counters"]["step"] == 3
+    again = runner.invoke(app, args)
+    assert again.exit_code == 2 and "pass --resume" in again.output
     missing = runner.invoke(app, [*args, "--resume", "--out", str(tmp_path / "none")])
     assert missing.exit_code == 1 and "nothing to resume" in missing.output
     bad = runner.invoke(app, ["train", str(tmp_path), "--val", str(drives / "b"), "--out", str(out)])
