@@ -69,7 +69,8 @@ def test_batch_writes_what_run_writes_records_the_corrupt_drive_and_skips_finish
     rows = _rows(out)
     failed = rows[str(drives["corrupt"])]
     assert failed["status"] == "failed" and failed["attempts"] == 2  # --retries defaults to 1
-    assert failed["error"] == "no readable scan in the 3 scans of corrupt" and len(failed["errors"]) == 2
+    assert failed["error"].startswith("no readable scan in the 3 scans of corrupt (first: ")
+    assert "not a multiple of 16" in failed["error"] and len(failed["errors"]) == 2
     names = {key: rows[str(path)]["drive"] for key, path in drives.items()}
     assert names["street"] == "street" and names["corrupt"] == "corrupt"
     assert names["a"].startswith("drive-") and names["b"].startswith("drive-") and names["a"] != names["b"]
