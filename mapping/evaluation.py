@@ -5,8 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from mapping.io.semantic_kitti import is_moving, read_labels
-from mapping.pipeline import targets_of
+from mapping.io.semantic_kitti import is_moving, moving_targets, read_labels
 from mos.metrics import IoUCounts
 from mosmap_common import DataError
 
@@ -35,5 +34,5 @@ def score_label_folders(predictions: str | os.PathLike, ground_truth: str | os.P
     counts = IoUCounts()
     for stem in matched:
         gt = read_labels(truth[stem])
-        counts.add(is_moving(read_labels(predicted[stem], len(gt), truth[stem])), targets_of(gt))
+        counts.add(is_moving(read_labels(predicted[stem], len(gt), truth[stem])), moving_targets(gt))
     return {"scans": len(matched), "missing": [s for s in truth if s not in predicted], **counts.as_dict()}

@@ -38,11 +38,11 @@ from mapping.datasets import open_drive
 from mapping.io.mesh_io import save_mesh
 from mapping.io.ply import write_ply_points
 from mapping.io.poses import write_kitti_poses, write_tum_poses
-from mapping.io.semantic_kitti import STATIC, is_ignored, is_moving, write_labels, write_scan
+from mapping.io.semantic_kitti import STATIC, moving_targets, write_labels, write_scan
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.tsdf import TSDFVolume
-from mos.metrics import IGNORE, MOVING, IoUCounts
+from mos.metrics import MOVING, IoUCounts
 from mosmap_common import DataError, within_range, write_text_atomic
 
 MOVING_LABEL = 251
@@ -174,13 +174,6 @@ def load_predictor(section: MOSSection):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return ScanToMapMOS()
-
-
-def targets_of(labels: np.ndarray) -> np.ndarray:
-    """SemanticKITTI labels -> int8 MOVING / STATIC / IGNORE (classes 0-1)."""
-    targets = np.where(is_moving(labels), MOVING, 0).astype(np.int8)
-    targets[is_ignored(labels)] = IGNORE
-    return targets
 
 
 @dataclass
@@ -335,7 +328,7 @@ class StaticMapPipeline:
             return
         t = state.timed("odometry", t)
         rows = finite[result.kept]
-        targets = None if labels is None else targets_of(labels)[rows]
+        targets = None if labels is None else moving_targets(labels)[rows]
         world = result.world_points()
         if targets is not None:
             self.truth["moving"].add(world[targets == MOVING])

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from belief.voxel_hash import VoxelHash
-from mapping.io.semantic_kitti import SemanticKittiSequence, is_ignored, is_moving
+from mapping.io.semantic_kitti import SemanticKittiSequence, moving_targets
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mos.metrics import IGNORE, MOVING, STATIC
@@ -38,13 +38,6 @@ from mosmap_common import DataError, write_bytes_atomic
 CACHE_VERSION = 1
 MAP_VOTE_VOXEL = 0.5
 _MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
-
-
-def point_labels(labels: np.ndarray) -> np.ndarray:
-    """SemanticKITTI labels (N,) uint32 -> (N,) int8 training targets: MOVING, STATIC or IGNORE (classes 0-1)."""
-    targets = np.where(is_moving(labels), MOVING, STATIC).astype(np.int8)
-    targets[is_ignored(labels)] = IGNORE
-    return targets
 
 
 def cache_key(sequence: SemanticKittiSequence, config: OdometryConfig) -> str:
@@ -91,7 +84,7 @@ class ReplayedSequence:
         world_to_sensor = np.linalg.inv(self.poses[index])
         return Sample(
             scan_xyz=scan[kept].astype(np.float32),
-            scan_targets=point_labels(self.sequence.labels(index))[kept],
+            scan_targets=moving_targets(self.sequence.labels(index))[kept],
             map_xyz=transform(self.map_xyz[in_map].astype(np.float64), world_to_sensor).astype(np.float32),
             map_scan=self.map_scan[in_map].astype(np.int64),
             map_targets=self.map_targets[in_map],
@@ -119,7 +112,7 @@ def replay(
     previous_counts = np.zeros(0, np.int64)
     for index in range(n):
         scan = sequence.scan(index)
-        targets = point_labels(sequence.labels(index))
+        targets = moving_targets(sequence.labels(index))
         result = odometry.register(scan[:, :3].astype(np.float64), sequence.point_times(index))
         mask = np.zeros(len(scan), bool)
         mask[result.kept] = True

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from mapping.datasets import open_drive
-from mapping.io.semantic_kitti import read_labels, read_scan
-from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, prepare_output, targets_of
+from mapping.io.semantic_kitti import moving_targets, read_labels, read_scan
+from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, prepare_output
 from mos.metrics import IoUCounts
 from mosmap_common import atomic_path, write_text_atomic
 from tools.parity import DATA
@@ -41,7 +41,7 @@ def labelled_check(folder: Path, run: Path) -> dict:
     for kind in ("scan", "belief"):
         counts = IoUCounts()
         for frame in ("000001", "000002"):
-            truth = targets_of(read_labels(folder / "labels" / f"{frame}.label"))
+            truth = moving_targets(read_labels(folder / "labels" / f"{frame}.label"))
             counts.add(read_labels(run / "labels" / kind / f"{frame}.label") == MOVING_LABEL, truth)
         result[kind] = counts.as_dict()
     return result

@@ -135,6 +135,13 @@ def is_ignored(labels: np.ndarray) -> np.ndarray:
     return semantic_class(labels) <= 1
 
 
+def moving_targets(labels: np.ndarray) -> np.ndarray:
+    """SemanticKITTI labels (N,) -> (N,) int8 MOS targets: 1 moving, 0 static, -1 ignored (classes 0-1)."""
+    targets = is_moving(labels).astype(np.int8)
+    targets[is_ignored(labels)] = -1
+    return targets
+
+
 def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Read a KITTI calib.txt as {key: (4,4) float64}; 3x4 matrices get a [0 0 0 1] row."""
     path = existing_file(path, "calibration")
