@@ -1,12 +1,14 @@
 """Score a trained checkpoint on unseen simulated drives per sensor and ship it as mos/weights/default.pt.
 
-    python -m tools.ship_weights RUN_DIR --val DRIVE... [--every 4] [--cache DIR] [--dry-run]
+    python -m tools.ship_weights RUN_DIR --val DRIVE... [--every 4] [--cache DIR] [--dry-run] [--force]
 
 RUN_DIR is a `mosmap train` output (best.pt, config.yaml, history.jsonl). Every `--every`-th scan of each
 validation drive is predicted as the pipeline predicts it (odometry replay, local map before the scan)
-and scored per sensor, and the first 5 scans of each drive separately (short maps). Writes
+and scored per sensor, and the first 5 scans of each drive separately (short maps). The shipped
+mos/weights/default.pt is scored on the same scans and both are printed side by side; the candidate
+ships only when its mean IoU over the sensors is higher (or with --force). Shipping writes
 mos/weights/default.pt (the weights, their MOS config and provenance) and mos/weights/default.json
-(training data, steps, wall time, the validation table, the git commit); prints the table.
+(training data, steps, wall time, the validation table, the git commit).
 """
 
 import argparse
@@ -49,6 +51,18 @@ def validate(model: ScanToMapMOS, drives: list[Path], cache: Path, every: int) -
     return {name: c.as_dict() for name, c in sorted(counts.items())}
 
 
+def load_model(path: Path) -> ScanToMapMOS:
+    """The network of a mosmap checkpoint, ready to predict as the pipeline does."""
+    state_dict, config, _ = load_checkpoint(path)
+    return ScanToMapMOS(config, network_from_state_dict(state_dict, str(path)))
+
+
+def mean_iou(table: dict) -> float:
+    """Mean moving IoU over the sensors' all-scan rows: the one number that decides whether weights ship."""
+    rows = [v["iou"] for name, v in table.items() if "first" not in name]
+    return sum(rows) / len(rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", type=Path)
@@ -56,17 +70,27 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=4)
     parser.add_argument("--cache", type=Path, default=None)
     parser.add_argument("--dry-run", action="store_true", help="score and print, ship nothing")
+    parser.add_argument("--force", action="store_true", help="ship even when the shipped weights score higher")
     args = parser.parse_args()
-    state_dict, config, provenance = load_checkpoint(args.run_dir / "best.pt")
-    model = ScanToMapMOS(config, network_from_state_dict(state_dict, str(args.run_dir / "best.pt")))
-    table = validate(model, args.val, args.cache or args.run_dir / "cache", args.every)
-    print("| validation | IoU | precision | recall | static marked moving (%) |\n|---|---|---|---|---|")
+    cache = args.cache or args.run_dir / "cache"
+    table = validate(load_model(args.run_dir / "best.pt"), args.val, cache, args.every)
+    shipped = validate(load_model(DEFAULT_WEIGHTS), args.val, cache, args.every) if DEFAULT_WEIGHTS.is_file() else {}
+    print("| validation | IoU | precision | recall | static marked moving (%) | shipped IoU | shipped FP (%) |")
+    print("|---|---|---|---|---|---|---|")
     for name, v in table.items():
+        old = shipped.get(name)
+        before = f"{old['iou']:.1f} | {old['false_positive_rate']:.3f}" if old else "- | -"
         print(
-            f"| {name} | {v['iou']:.1f} | {v['precision']:.1f} | {v['recall']:.1f} | {v['false_positive_rate']:.3f} |"
+            f"| {name} | {v['iou']:.1f} | {v['precision']:.1f} | {v['recall']:.1f} | "
+            f"{v['false_positive_rate']:.3f} | {before} |"
         )
+    new_score, old_score = mean_iou(table), mean_iou(shipped) if shipped else float("-inf")
+    print(f"mean IoU over sensors: candidate {new_score:.1f}, shipped {old_score:.1f}")
     if args.dry_run:
         return
+    if new_score <= old_score and not args.force:
+        raise SystemExit("not shipped: the candidate does not beat the shipped weights (--force ships it anyway)")
+    state_dict, config, provenance = load_checkpoint(args.run_dir / "best.pt")
     run_config = yaml.safe_load((args.run_dir / "config.yaml").read_text())
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     document = {
