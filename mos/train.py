@@ -74,6 +74,8 @@ class AugmentConfig(BaseModel):
     range_noise_max: float = Field(0.03, ge=0, description="range noise sigma (m), drawn uniformly up to this")
     beam_dropout_max: float = Field(0.2, ge=0, le=1, description="share of 0.5-degree elevation rings dropped, up to")
     offset_sigma: float = Field(0.5, ge=0, description="random translation (m), sensor height and voxel phase")
+    short_map_prob: float = Field(0.2, ge=0, le=1, description="share of samples whose map keeps only recent scans")
+    short_map_max: int = Field(5, ge=1, description="such a map keeps the last 1..this many scans (a drive's start)")
 
 
 class TrainConfig(BaseModel):
@@ -103,6 +105,9 @@ def augment(sample: Sample, rng: np.random.Generator, config: AugmentConfig) -> 
     scan, scan_targets = sample.scan_xyz.astype(np.float64), sample.scan_targets
     map_xyz, map_scan, map_targets = sample.map_xyz.astype(np.float64), sample.map_scan, sample.map_targets
 
+    if rng.random() < config.short_map_prob:
+        keep = map_scan >= sample.scan_index - rng.integers(1, config.short_map_max + 1)
+        map_xyz, map_scan, map_targets = map_xyz[keep], map_scan[keep], map_targets[keep]
     if config.beam_dropout_max > 0 and len(scan):
         ring = np.floor(np.degrees(np.arctan2(scan[:, 2], np.hypot(scan[:, 0], scan[:, 1]))) / 0.5).astype(np.int64)
         rings = np.unique(ring)

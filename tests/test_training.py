@@ -91,6 +91,14 @@ def test_augmentation_keeps_labels_with_their_points(replayed):
     assert half < 1.2 * 1.5 * 25  # a box crop of about +-15 m, scaled and rotated
 
 
+def test_short_map_augmentation_keeps_only_recent_scans(replayed):
+    sample = replayed.sample(8)
+    config = AugmentConfig(short_map_prob=1.0, short_map_max=2, keep_min=1.0, crop_mean=100.0, crop_std=0.0)
+    out = augment(sample, np.random.default_rng(1), config)
+    assert 0 < len(out.map_xyz) < len(sample.map_xyz)
+    assert out.map_scan.min() >= sample.scan_index - 2 and sample.map_scan.min() < sample.scan_index - 2
+
+
 def _weights(path):
     return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
 
