@@ -113,6 +113,12 @@ def _sequences(paths: list[Path], names: str | None) -> list:
     return found
 
 
+def _shared_sequence(train_sequences: list, val_sequences: list) -> Path | None:
+    """The first training sequence folder that is also a validation one (resolved paths), else None."""
+    validation = {s.folder.resolve() for s in val_sequences}
+    return next((s.folder for s in train_sequences if s.folder.resolve() in validation), None)
+
+
 @app.command(cls=Command)
 def train(
     data: list[Path] = typer.Argument(
@@ -178,6 +184,13 @@ def train(
         fail(error)
     if not train_sequences or not val_sequences_found:
         fail("no training or no validation sequence found")
+    shared = _shared_sequence(train_sequences, val_sequences_found)
+    if shared is not None:
+        fail(
+            f"{shared} is both a training and a validation drive "
+            "(repeat --val for each validation drive: --val A --val B)",
+            status=2,
+        )
     if resume and not (out / STATE).is_file():
         fail(f"{out / STATE}: nothing to resume")
     if not resume and (out / STATE).is_file():

@@ -139,3 +139,16 @@ def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path)
     assert missing.exit_code == 1 and "nothing to resume" in missing.output
     bad = runner.invoke(app, ["train", str(tmp_path), "--val", str(drives / "b"), "--out", str(out)])
     assert bad.exit_code == 1 and "neither a SemanticKITTI root" in bad.output
+
+
+def test_cli_refuses_a_drive_that_is_both_a_training_and_a_validation_drive(drives, tmp_path):
+    out = tmp_path / "run"
+    same_drive = drives / "b" / ".." / "a"  # the root of training drive a/sequences/00, spelled another way
+    args = ["train", str(drives / "a"), "--val", str(drives / "b"), "--val", str(same_drive), "--out", str(out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2
+    assert result.stderr == (
+        f"error: {drives / 'a' / 'sequences' / '00'} is both a training and a validation drive "
+        "(repeat --val for each validation drive: --val A --val B)\n"
+    )
+    assert not out.exists()
