@@ -93,7 +93,7 @@ def simulate(
 
 def _sequences(paths: list[Path], names: str | None) -> list:
     """SemanticKittiSequence of every path: a sequence folder (DIR/velodyne) or a root (its sequences/NN)."""
-    from mapping.io.semantic_kitti import DataError, SemanticKittiSequence
+    from mapping.io.semantic_kitti import DataError, SemanticKittiSequence, root_sequences
 
     wanted = None if names is None else {n.strip().zfill(2) for n in names.split(",") if n.strip()}
     found = []
@@ -102,9 +102,7 @@ def _sequences(paths: list[Path], names: str | None) -> list:
             found.append(SemanticKittiSequence(path))
         elif (path / "sequences").is_dir():
             found += [
-                SemanticKittiSequence(path, d.name)
-                for d in sorted((path / "sequences").iterdir())
-                if (d / "velodyne").is_dir() and (wanted is None or d.name in wanted)
+                SemanticKittiSequence(path, name) for name in root_sequences(path) if wanted is None or name in wanted
             ]
         else:
             raise DataError(

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, read_scan
+from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, read_scan, root_sequences
 from mosmap_common import DataError
 
 
@@ -22,7 +22,7 @@ class SemanticKittiDrive:
     """A SemanticKITTI sequence folder (DIR/velodyne, optional labels/, poses.txt + calib.txt, times.txt)."""
 
     def __init__(self, path: str | os.PathLike, sequence: str | None = None):
-        self.sequence = SemanticKittiSequence(path, sequence, nonfinite="keep")
+        self.sequence = SemanticKittiSequence(path, sequence or _only_sequence(Path(path)), nonfinite="keep")
         self.folder = self.sequence.folder
         self.name = Path(path).name if sequence is None else f"{Path(path).name}-{self.folder.name}"
         if len(self.sequence) == 0:
@@ -63,6 +63,17 @@ class SemanticKittiDrive:
         """The simulator's ground-truth static mesh, where the drive has one."""
         path = self.folder / "static_mesh.ply"
         return path if path.is_file() else None
+
+
+def _only_sequence(path: Path) -> str | None:
+    """The sequence to open at `path` when none is named: None for a sequence folder, a root's only one;
+    a DataError listing them for a root with several (running just 00 silently would surprise)."""
+    if (path / "velodyne").is_dir():
+        return None
+    names = root_sequences(path)
+    if len(names) > 1:
+        raise DataError(f"{path} holds sequences {', '.join(names)}: pass --sequence NN")
+    return names[0] if names else None
 
 
 class KissICPDrive:

@@ -13,7 +13,7 @@ from mapping.datasets import open_drive
 from mapping.io.mesh_io import load_mesh
 from mapping.io.ply import read_ply_points
 from mapping.io.poses import read_kitti_poses
-from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels
+from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, write_sequence_scan
 from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
 from mapping.simulation import simulate
 from mosmap_common import DataError
@@ -155,3 +155,14 @@ def test_eval_scores_label_folders(drive, oracle_run, tmp_path):
     assert scan.exit_code == 0 and f"{SCANS} scans: moving IoU" in scan.output
     wrong = runner.invoke(app, ["eval", str(tmp_path), str(drive)])
     assert wrong.exit_code == 1 and "none of its .label files" in wrong.output
+
+
+def test_a_root_of_several_sequences_needs_a_sequence_and_a_root_of_one_runs_it(tmp_path):
+    for name in ("00", "01"):
+        write_sequence_scan(tmp_path / "kitti" / "sequences" / name, 0, np.ones((10, 4)))
+    write_sequence_scan(tmp_path / "one" / "sequences" / "07", 0, np.ones((10, 4)))
+    result = CliRunner().invoke(app, ["run", str(tmp_path / "kitti"), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 1
+    assert result.stderr == f"error: {tmp_path / 'kitti'} holds sequences 00, 01: pass --sequence NN\n"
+    assert open_drive(tmp_path / "kitti", sequence="01").folder == tmp_path / "kitti" / "sequences" / "01"
+    assert open_drive(tmp_path / "one").folder == tmp_path / "one" / "sequences" / "07"

@@ -28,6 +28,7 @@ __all__ = [
     "read_labels",
     "read_scan",
     "read_times",
+    "root_sequences",
     "semantic_class",
     "write_calib",
     "write_labels",
@@ -204,6 +205,12 @@ def camera_to_lidar_poses(camera_poses: np.ndarray, tr: np.ndarray) -> np.ndarra
 def lidar_to_camera_poses(lidar_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
     """LiDAR poses (K,4,4) to KITTI camera-frame poses: Tr @ P_velo @ inv(Tr)."""
     return tr @ lidar_poses @ np.linalg.inv(tr)
+
+
+def root_sequences(root: str | os.PathLike) -> list[str]:
+    """Sorted names of a SemanticKITTI root's sequences: the folders ROOT/sequences/NN that hold velodyne/."""
+    folder = Path(root) / "sequences"
+    return sorted(d.name for d in folder.iterdir() if (d / "velodyne").is_dir()) if folder.is_dir() else []
 
 
 class SemanticKittiSequence:
