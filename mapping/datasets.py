@@ -39,10 +39,10 @@ class SemanticKittiDrive:
         return points, self.sequence.point_times(index)
 
     def labels(self, index: int) -> np.ndarray | None:
-        path = self.sequence.label_file(index)
+        path, scan_file = self.sequence.label_file(index), self.sequence.scan_file(index)
         if not path.is_file():
             return None
-        return read_labels(path, None, self.sequence.scan_file(index))
+        return read_labels(path, scan_file.stat().st_size // 16, scan_file)
 
     @property
     def has_labels(self) -> bool:

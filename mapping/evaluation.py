@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
+
 from mapping.io.semantic_kitti import is_moving, moving_targets, read_labels
 from mos.metrics import IoUCounts
 from mosmap_common import DataError
@@ -17,6 +19,12 @@ def label_files(folder: Path) -> dict[str, Path]:
     if not folder.is_dir():
         raise DataError(f"{folder}: no such label folder")
     return {path.stem: path for path in sorted(folder.glob("*.label"))}
+
+
+def add_scan(counts: IoUCounts, predicted: np.ndarray, truth: np.ndarray) -> None:
+    """Count one scan's (N,) predicted labels against its (N,) ground-truth labels, every point, ground-truth
+    classes 0-1 ignored, 251-259 moving: the one rule of `mosmap eval` and the pipeline's metrics.json."""
+    counts.add(is_moving(predicted), moving_targets(truth))
 
 
 def score_label_folders(predictions: str | os.PathLike, ground_truth: str | os.PathLike) -> dict:
@@ -34,5 +42,5 @@ def score_label_folders(predictions: str | os.PathLike, ground_truth: str | os.P
     counts = IoUCounts()
     for stem in matched:
         gt = read_labels(truth[stem])
-        counts.add(is_moving(read_labels(predicted[stem], len(gt), truth[stem])), moving_targets(gt))
+        add_scan(counts, read_labels(predicted[stem], len(gt), truth[stem]), gt)
     return {"scans": len(matched), "missing": [s for s in truth if s not in predicted], **counts.as_dict()}

@@ -35,6 +35,7 @@ from belief import VolumetricBelief
 from belief.voxel_hash import VoxelHash
 from mapping.baseline import RecedingHorizonMOS
 from mapping.datasets import open_drive
+from mapping.evaluation import add_scan
 from mapping.io.mesh_io import save_mesh
 from mapping.io.ply import write_ply_points
 from mapping.io.poses import write_kitti_poses, write_tum_poses
@@ -180,7 +181,8 @@ def load_predictor(section: MOSSection):
 class PendingScan:
     """A registered scan waiting in the delay buffer: rows are the points the odometry kept.
 
-    rows (K,) index into the input scan; world (K,3) metres; scan_logits (K,); targets (K,) or None.
+    rows (K,) index into the input scan; world (K,3) metres; scan_logits (K,); targets (K,) or None;
+    labels (n_input,) the ground-truth labels of every input point, or None.
     """
 
     index: int
@@ -191,6 +193,14 @@ class PendingScan:
     pose: np.ndarray
     scan_logits: np.ndarray
     targets: np.ndarray | None
+    labels: np.ndarray | None
+
+
+def scan_labels(n_input: int, rows: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """(n_input,) uint32 labels of an input scan: MOVING_LABEL where the kept `rows` are `moving`, else STATIC."""
+    labels = np.full(n_input, STATIC, np.uint32)
+    labels[rows[moving]] = MOVING_LABEL
+    return labels
 
 
 @dataclass
@@ -208,9 +218,10 @@ class RunState:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + now - start
         return now
 
-    def score(self, row: str, predicted_moving: np.ndarray, targets: np.ndarray | None) -> None:
-        if targets is not None:
-            self.scores.setdefault(row, IoUCounts()).add(predicted_moving, targets)
+    def score(self, row: str, predicted: np.ndarray, truth: np.ndarray | None) -> None:
+        """Count a scan's predicted labels against its ground-truth labels, every input point, as `mosmap eval`."""
+        if truth is not None:
+            add_scan(self.scores.setdefault(row, IoUCounts()), predicted, truth)
 
     def count_map(self, name: str, kept: np.ndarray, targets: np.ndarray | None) -> None:
         """Static-map scores: how many static points a map kept and how many moving points it removed."""
@@ -346,7 +357,7 @@ class StaticMapPipeline:
             np.concatenate([world[seen], map_world[fused_map]]),
             np.concatenate([scan_logits[seen], map_logits[fused_map]]),
         )
-        state.score("belief without delay", self.belief.query(world) > 0, targets)
+        state.score("belief without delay", scan_labels(len(points), rows, self.belief.query(world) > 0), labels)
         self.local_map.add(result.map_points, index)
         self.local_map.prune(result.position)
         self.belief.prune(result.position)
@@ -356,16 +367,16 @@ class StaticMapPipeline:
         state.count_map("raw", np.ones(len(world), bool), targets)
         t = state.timed("tsdf", t)
         if self.baseline is not None:
-            info = (name, len(points), rows, targets)
+            info = (name, len(points), rows, targets, labels)
             for finished in self.baseline.step(index, result.points, result.map_points, result.pose, info):
                 self._finish_baseline(*finished)
             t = state.timed("baseline", t)
 
-        state.score("scan", scan_logits > 0, targets)
         self.poses.append(result.pose)
         self.times.append(float(index) if self.drive.times is None else float(self.drive.times[index]))
         state.processed += 1
-        self.waiting.append(PendingScan(index, name, len(points), rows, world, result.pose, scan_logits, targets))
+        pending = PendingScan(index, name, len(points), rows, world, result.pose, scan_logits, targets, labels)
+        self.waiting.append(pending)
         if len(self.waiting) == self.config.mos.delay:
             self._finish(self.waiting.popleft())
 
@@ -375,15 +386,20 @@ class StaticMapPipeline:
         belief_moving = self.belief.query(scan.world) > 0
         scan_moving = scan.scan_logits > 0
         static = ~belief_moving & ~scan_moving
-        self.state.score("belief with delay", belief_moving, scan.targets)
+        predicted = {
+            folder: scan_labels(scan.n_input, scan.rows, moving)
+            for folder, moving in (("belief", belief_moving), ("scan", scan_moving), ("map", ~static))
+        }
+        self.state.score("scan", predicted["scan"], scan.labels)
+        self.state.score("belief with delay", predicted["belief"], scan.labels)
         self.state.count_map("belief", static, scan.targets)
         t = self.state.timed("belief", t)
         self.volumes["belief"].integrate(scan.world[static], scan.pose[:3, 3])
         self.static_map.add(scan.world[static])
         self.removed.add(scan.world[~static])
         t = self.state.timed("tsdf", t)
-        for folder, moving in (("belief", belief_moving), ("scan", scan_moving), ("map", ~static)):
-            self._write_labels(folder, scan.name, scan.n_input, scan.rows, moving)
+        for folder, labels in predicted.items():
+            self._write_labels(folder, scan.name, labels)
         if self.config.outputs.save_static_scans:
             kept = scan.rows[static]
             sensor = transform(scan.world[static], np.linalg.inv(scan.pose))
@@ -391,16 +407,15 @@ class StaticMapPipeline:
         self.state.timed("write", t)
 
     def _finish_baseline(self, world: np.ndarray, pose: np.ndarray, moving: np.ndarray, info: tuple) -> None:
-        name, n_input, rows, targets = info
-        self.state.score("4DMOS-style", moving, targets)
+        name, n_input, rows, targets, truth = info
+        predicted = scan_labels(n_input, rows, moving)
+        self.state.score("4DMOS-style", predicted, truth)
         self.state.count_map("4dmos", ~moving, targets)
         self.volumes["4dmos"].integrate(world[~moving], pose[:3, 3])
-        self._write_labels("4dmos", name, n_input, rows, moving)
+        self._write_labels("4dmos", name, predicted)
 
-    def _write_labels(self, folder: str, name: str, n_input: int, rows: np.ndarray, moving: np.ndarray) -> None:
-        """labels/FOLDER/NAME.label: one label a point of the input scan, 251 where `moving`, else 9."""
-        labels = np.full(n_input, STATIC, np.uint32)
-        labels[rows[moving]] = MOVING_LABEL
+    def _write_labels(self, folder: str, name: str, labels: np.ndarray) -> None:
+        """labels/FOLDER/NAME.label: one label a point of the input scan (`scan_labels`)."""
         write_labels(self.out / "labels" / folder / f"{name}.label", labels)
 
     def _write_outputs(self) -> dict:

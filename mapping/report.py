@@ -1,10 +1,12 @@
 """A pipeline run's scores and report: metrics.json, report.md and its top-down figure.
 
 Moving-object rows follow the paper's Table III (scan only, belief without and with delay, 4DMOS-style)
-as moving IoU / precision / recall over every labelled point the odometry kept. Static-map rows follow
-the DynamicMap benchmark: static accuracy = share of static points kept in the map, dynamic accuracy =
-share of moving points removed, and their geometric mean. With the simulator's ground-truth static mesh,
-each mesh gets accuracy, completeness (of the reference surface the drive observed) and ghost area.
+as moving IoU / precision / recall over every labelled point of every scan, the points `mosmap eval`
+counts (`mapping.evaluation.add_scan`; points the odometry cropped are predicted static). Static-map
+rows follow the DynamicMap benchmark: static accuracy = share of static points kept in the map, dynamic
+accuracy = share of moving points removed, and their geometric mean. With the simulator's ground-truth
+static mesh, each mesh gets accuracy, completeness (of the reference surface the drive observed) and
+ghost area.
 """
 
 from __future__ import annotations

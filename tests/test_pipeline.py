@@ -13,10 +13,11 @@ from mapping.datasets import open_drive
 from mapping.io.mesh_io import load_mesh
 from mapping.io.ply import read_ply_points
 from mapping.io.poses import read_kitti_poses
-from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, write_sequence_scan
+from mapping.io.semantic_kitti import SemanticKittiSequence, moving_targets, read_labels, write_sequence_scan
+from mapping.odometry import OdometryConfig
 from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
 from mapping.simulation import simulate
-from mosmap_common import DataError
+from mosmap_common import DataError, within_range
 from tests.oracle import OraclePredictor
 
 SCANS = 14
@@ -155,6 +156,26 @@ def test_eval_scores_label_folders(drive, oracle_run, tmp_path):
     assert scan.exit_code == 0 and f"{SCANS} scans: moving IoU" in scan.output
     wrong = runner.invoke(app, ["eval", str(tmp_path), str(drive)])
     assert wrong.exit_code == 1 and "none of its .label files" in wrong.output
+
+
+def test_eval_of_a_runs_label_folders_reproduces_its_metrics(drive, oracle_run, tmp_path):
+    out, metrics = oracle_run
+    sequence = SemanticKittiSequence(drive)
+    odometry = OdometryConfig()
+    cropped = sum(
+        int((~within_range(sequence.scan(i)[:, :3], odometry.min_range, odometry.max_range)).sum())
+        for i in range(SCANS)
+    )
+    assert cropped > 0  # points the pipeline never registers still count, as predicted static
+    labelled = sum(int((moving_targets(sequence.labels(i)) >= 0).sum()) for i in range(SCANS))
+    rows = {"scan": "scan", "belief": "belief with delay", "4dmos": "4DMOS-style"}
+    for folder, row in rows.items():
+        scores = tmp_path / f"{folder}.json"
+        result = CliRunner().invoke(app, ["eval", str(out / "labels" / folder), str(drive), "--json", str(scores)])
+        assert result.exit_code == 0, result.output
+        evaluated, reported = json.loads(scores.read_text()), metrics["moving_object_segmentation"][row]
+        assert {k: evaluated[k] for k in reported} == reported, folder
+        assert reported["tp"] + reported["fp"] + reported["fn"] + reported["tn"] == labelled
 
 
 def test_a_root_of_several_sequences_needs_a_sequence_and_a_root_of_one_runs_it(tmp_path):
