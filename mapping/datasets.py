@@ -4,6 +4,7 @@
 gives (N,3) float64 sensor-frame points in file order (rows with NaN/inf included, the pipeline masks
 them) and per-point timestamps or None; `labels(i)` (SemanticKITTI only, for evaluation) the (N,)
 uint32 labels of the same rows; `poses` (K,4,4) world <- sensor ground truth where the data has it;
+`scan_time(i)` scan i's time in seconds where the data has it (after `read(i)`), else None;
 `scan_name(i)` the stem the pipeline names per-scan outputs after.
 """
 
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, read_scan, root_sequences
+from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, read_scan, read_times, root_sequences
 from mosmap_common import DataError
 
 
@@ -27,6 +28,17 @@ class SemanticKittiDrive:
         self.name = Path(path).name if sequence is None else f"{Path(path).name}-{self.folder.name}"
         if len(self.sequence) == 0:
             raise DataError(f"{self.sequence.velodyne_dir}: no .bin scans")
+        self.times = self._scan_times()
+
+    def _scan_times(self) -> np.ndarray | None:
+        """times.txt's (K,) seconds, one a scan; None without the file, a DataError when it has another count."""
+        path = self.folder / "times.txt"
+        if not path.is_file():
+            return None
+        times = read_times(path)
+        if len(times) != len(self.sequence):
+            raise DataError(f"{path}: {len(times)} times but {self.sequence.velodyne_dir} holds {len(self)} scans")
+        return times
 
     def __len__(self) -> int:
         return len(self.sequence)
@@ -54,9 +66,8 @@ class SemanticKittiDrive:
             return None
         return self.sequence.poses
 
-    @property
-    def times(self) -> np.ndarray | None:
-        return self.sequence.timestamps if (self.folder / "times.txt").is_file() else None
+    def scan_time(self, index: int) -> float | None:
+        return None if self.times is None else float(self.times[index])
 
     @property
     def static_mesh(self) -> Path | None:
@@ -110,8 +121,17 @@ class KissICPDrive:
     def labels(self, index: int) -> None:
         return None
 
+    def scan_time(self, index: int) -> float | None:
+        """The dataloader's frame timestamp of scan `index` (kitti, tum, ouster, rosbag, mcap), None without one.
+
+        Streaming readers (rosbag, mcap) append a timestamp a read, so after read(index) it is their last."""
+        frames_timestamps = getattr(self.dataset, "get_frames_timestamps", None)
+        stamps = [] if frames_timestamps is None else np.asarray(frames_timestamps(), np.float64).reshape(-1)
+        if len(stamps) == len(self):
+            return float(stamps[index])
+        return float(stamps[-1]) if len(stamps) else None
+
     has_labels = False
-    times = None
     static_mesh = None
 
     @property

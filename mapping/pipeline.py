@@ -70,6 +70,7 @@ class DataConfig(BaseModel):
     sequence: str | None = Field(None, description="sequence of a SemanticKITTI root or multi-sequence dataloader")
     first: int = Field(0, ge=0)
     n_scans: int | None = Field(None, ge=1)
+    scan_period: float = Field(0.1, gt=0, description="seconds a scan: poses_tum.txt's times where the drive has none")
     gt_poses: bool = Field(False, description="use the drive's ground-truth poses instead of KISS-ICP")
 
 
@@ -373,7 +374,8 @@ class StaticMapPipeline:
             t = state.timed("baseline", t)
 
         self.poses.append(result.pose)
-        self.times.append(float(index) if self.drive.times is None else float(self.drive.times[index]))
+        stamp = self.drive.scan_time(index)
+        self.times.append(index * self.config.data.scan_period if stamp is None else stamp)
         state.processed += 1
         pending = PendingScan(index, name, len(points), rows, world, result.pose, scan_logits, targets, labels)
         self.waiting.append(pending)

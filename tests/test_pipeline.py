@@ -12,7 +12,7 @@ from mapping.cli import app
 from mapping.datasets import open_drive
 from mapping.io.mesh_io import load_mesh
 from mapping.io.ply import read_ply_points
-from mapping.io.poses import read_kitti_poses
+from mapping.io.poses import read_kitti_poses, read_tum_poses
 from mapping.io.semantic_kitti import SemanticKittiSequence, moving_targets, read_labels, write_sequence_scan
 from mapping.odometry import OdometryConfig
 from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
@@ -141,9 +141,27 @@ def test_gt_poses_and_jump(drive, tmp_path):
     metrics = _run(drive, out, data={"gt_poses": True, "first": 4, "n_scans": 5})
     assert metrics["scans"] == 5
     assert sorted(p.stem for p in (out / "labels" / "scan").glob("*.label")) == [f"{i:06d}" for i in range(4, 9)]
-    gt = SemanticKittiSequence(drive).poses
-    expected = np.linalg.inv(gt[4]) @ gt[4:9]
+    sequence = SemanticKittiSequence(drive)
+    expected = np.linalg.inv(sequence.poses[4]) @ sequence.poses[4:9]
     assert np.allclose(read_kitti_poses(out / "poses_kitti.txt"), expected, atol=1e-6)
+    times, tum_poses = read_tum_poses(out / "poses_tum.txt")
+    assert np.allclose(times, sequence.timestamps[4:9], atol=1e-9) and np.allclose(tum_poses, expected, atol=1e-6)
+
+
+def test_poses_tum_times_are_scan_index_times_the_scan_period_without_times_txt(drive, tmp_path):
+    untimed = tmp_path / "untimed"
+    shutil.copytree(drive, untimed)
+    (untimed / "times.txt").unlink()
+    _run(untimed, tmp_path / "out", data={"first": 2, "n_scans": 3})
+    assert np.allclose(read_tum_poses(tmp_path / "out" / "poses_tum.txt")[0], [0.2, 0.3, 0.4], atol=1e-9)
+
+
+def test_a_times_txt_of_another_count_is_refused(drive, tmp_path):
+    short = tmp_path / "short"
+    shutil.copytree(drive, short)
+    (short / "times.txt").write_text("0.1\n0.2\n")
+    with pytest.raises(DataError, match=f"times.txt: 2 times but .* holds {SCANS} scans"):
+        open_drive(short)
 
 
 def test_eval_scores_label_folders(drive, oracle_run, tmp_path):
