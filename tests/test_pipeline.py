@@ -156,6 +156,12 @@ def test_poses_tum_times_are_scan_index_times_the_scan_period_without_times_txt(
     assert np.allclose(read_tum_poses(tmp_path / "out" / "poses_tum.txt")[0], [0.2, 0.3, 0.4], atol=1e-9)
 
 
+def test_a_kiss_icp_dataloaders_frame_timestamps_are_the_scan_times(drive):
+    kitti = open_drive(drive.parent.parent, dataloader="kitti", sequence="00")
+    kitti.read(3)
+    assert kitti.scan_time(3) == SemanticKittiSequence(drive).timestamps[3]
+
+
 def test_a_times_txt_of_another_count_is_refused(drive, tmp_path):
     short = tmp_path / "short"
     shutil.copytree(drive, short)
