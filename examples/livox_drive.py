@@ -1,6 +1,6 @@
 """Clean a Livox (solid-state, non-repetitive pattern) drive: the odometry settings such sensors need.
 
-    python examples/livox_drive.py DRIVE OUT
+    python examples/livox_drive.py DRIVE OUT [-n N] [--overwrite]
 
 Livox sensors have a small field of view and no sweep: KISS-ICP tracks them better with a finer map
 (0.25 m voxels) and a shorter range (50 m), and there is nothing to deskew. The local map follows the
@@ -13,16 +13,22 @@ from pathlib import Path
 from mapping.datasets import open_drive
 from mapping.odometry import OdometryConfig
 from mapping.pipeline import PipelineConfig, StaticMapPipeline, prepare_output
+from mosmap_common import DataError
 
 LIVOX_ODOMETRY = OdometryConfig(voxel_size=0.25, max_range=50.0, min_range=1.0, deskew=False)
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("drive", type=Path)
 parser.add_argument("out", type=Path)
+parser.add_argument("--overwrite", action="store_true", help="replace an earlier run's outputs in OUT")
 parser.add_argument("-n", type=int, default=None, help="process at most N scans")
 args = parser.parse_args()
 
 config = PipelineConfig.model_validate({"odometry": LIVOX_ODOMETRY.model_dump(), "data": {"n_scans": args.n}})
-prepare_output(args.out, config, overwrite=True)
-metrics = StaticMapPipeline(open_drive(args.drive), args.out, config).run()
+try:
+    drive = open_drive(args.drive)
+    prepare_output(args.out, config, overwrite=args.overwrite)
+except (FileExistsError, DataError) as error:
+    parser.exit(2, f"error: {error}\n")
+metrics = StaticMapPipeline(drive, args.out, config).run()
 print(f"{metrics['scans']} Livox scans -> {args.out / 'meshes' / 'belief.ply'}")

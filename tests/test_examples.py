@@ -22,12 +22,12 @@ def drives(tmp_path_factory):
     }
 
 
-def _example(name: str, *args) -> str:
+def _example(name: str, *args, status: int = 0) -> subprocess.CompletedProcess:
     done = subprocess.run(
         [sys.executable, str(ROOT / "examples" / name), *map(str, args)], capture_output=True, text=True, cwd=ROOT
     )
-    assert done.returncode == 0, done.stderr[-2000:]
-    return done.stdout
+    assert done.returncode == status, done.stderr[-2000:]
+    return done
 
 
 def test_clean_bin_folder_writes_a_mesh_and_labels(drives, tmp_path):
@@ -45,10 +45,14 @@ def test_mesh_for_planner_writes_an_obj_at_the_chosen_voxel(drives, tmp_path):
     _example("mesh_for_planner.py", drives["vlp32"], tmp_path, "--voxel", "0.25", "-n", 3)
     assert len(load_mesh(tmp_path / "meshes" / "belief.obj").faces) > 50
     assert "voxel_size: 0.25" in (tmp_path / "config.yaml").read_text()
+    mesh = (tmp_path / "meshes" / "belief.obj").read_bytes()
+    again = _example("mesh_for_planner.py", drives["vlp32"], tmp_path, "--voxel", "0.3", status=2)
+    assert again.stderr.startswith(f"error: {tmp_path}: holds an earlier run") and "--overwrite" in again.stderr
+    assert (tmp_path / "meshes" / "belief.obj").read_bytes() == mesh
 
 
 def test_livox_drive_uses_the_livox_odometry(drives, tmp_path):
-    out = _example("livox_drive.py", drives["livox"], tmp_path, "-n", 5)
+    out = _example("livox_drive.py", drives["livox"], tmp_path, "-n", 5).stdout
     assert "5 Livox scans" in out
     assert "voxel_size: 0.25" in (tmp_path / "config.yaml").read_text()
     label = sorted((tmp_path / "labels" / "belief").glob("*.label"))[0]
