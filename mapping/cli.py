@@ -224,24 +224,22 @@ def train(
                     fail(error)
                 bar.remove_task(task)
         task = bar.add_task("train", total=config.max_steps, info="")
-        shown = {"val": "", "loss": None}
+        shown = {"val": "", "loss": None, "step": ""}
 
         def show(update: dict) -> None:
             if "val" in update:
                 v = update["val"]
                 shown["val"] = f"val IoU scan {v['scan']['iou']:.1f} map {v['map']['iou']:.1f}"
                 bar.console.print(f"epoch {update['epoch']} step {update['step']}: {shown['val']}")
-                return
-            if update["loss"] == update["loss"]:
-                shown["loss"] = (
-                    update["loss"] if shown["loss"] is None else 0.98 * shown["loss"] + 0.02 * update["loss"]
-                )
-            loss = "-" if shown["loss"] is None else f"{shown['loss']:.4f}"
-            bar.update(
-                task,
-                completed=update["step"],
-                info=f"epoch {update['epoch']} loss {loss} {update['samples_per_s']:.1f} samples/s {shown['val']}",
-            )
+            else:
+                if update["loss"] == update["loss"]:
+                    shown["loss"] = (
+                        update["loss"] if shown["loss"] is None else 0.98 * shown["loss"] + 0.02 * update["loss"]
+                    )
+                loss = "-" if shown["loss"] is None else f"{shown['loss']:.4f}"
+                shown["step"] = f"epoch {update['epoch']} loss {loss} {update['samples_per_s']:.1f} samples/s "
+                bar.update(task, completed=update["step"])
+            bar.update(task, info=shown["step"] + shown["val"])
 
         provenance = {"source": "mosmap train", "train": document["train"], "val": document["val"]}
         record = run_training(

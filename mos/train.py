@@ -6,7 +6,9 @@ Samples come from any `SampleSource` (`len()` and `sample(i)`); mosmap's are rep
 around a random scan point, yaw / roll-pitch / flips / per-axis scale, a random offset), run the
 network on the batch, BCE-with-logits over every labelled scan and map point, Adam. Each epoch ends
 with validation (moving IoU of scan and map points through `ScanToMapMOS.predict`, no augmentation)
-and checkpoints: `last.pt`, `best.pt` (best validation scan IoU) and `train_state.pt` to resume.
+and checkpoints: `last.pt`, `best.pt` (best validation scan IoU) and `train_state.pt` to resume. Every
+checkpoint carries the latest validation with `validated_at`, the step and epoch it was measured at (a
+last.pt written mid-epoch holds newer weights than that).
 Order and augmentation derive from (seed, epoch, step), so a resumed run continues the same sequence.
 """
 
@@ -225,7 +227,7 @@ def train(
     `resume` continues from out_dir/train_state.pt (weights, optimizer, scheduler, step counters);
     `init_weights` starts from a mosmap checkpoint's weights with a fresh optimizer. `on_step` gets a
     dict after every step (step, epoch, loss of that step or nan when skipped, samples_per_s) and after
-    every validation (step, epoch, val), for progress display.
+    every validation (step, epoch, val), for progress display; on resume first the stored validation's.
     """
     config = config or TrainConfig()
     out_dir = Path(out_dir)
@@ -237,13 +239,14 @@ def train(
         network = network_from_state_dict(state_dict, str(init_weights))
     optimizer = torch.optim.Adam(network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=1, gamma=config.lr_gamma)
-    state = {"step": 0, "epoch": 0, "epoch_step": 0, "best_iou": -1.0, "wall_s": 0.0, "samples": 0}
+    state = {"step": 0, "epoch": 0, "epoch_step": 0, "best_iou": -1.0, "wall_s": 0.0, "samples": 0, "validation": None}
     if resume:
         saved = torch.load(out_dir / STATE, map_location="cpu", weights_only=False)
         network.load_state_dict(saved["network"])
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
-        state = saved["counters"]
+        state = {"validation": None, **saved["counters"]}
+        _show_validation(state["validation"], on_step)
 
     pairs = [(k, i) for k, source in enumerate(train_sources) for i in range(len(source))]
     if not pairs:
@@ -255,8 +258,9 @@ def train(
     wall_before = state["wall_s"]
     record: dict = {}
 
-    def save(best: bool, metrics: dict | None) -> None:
+    def save(best: bool) -> None:
         counters = {**state, "wall_s": wall_before + time.monotonic() - started}
+        validation = state["validation"] or {}
         info = {
             **(provenance or {}),
             "step": state["step"],
@@ -264,7 +268,8 @@ def train(
             "wall_s": counters["wall_s"],
             "samples_seen": state["samples"],
             "train_config": config.model_dump(),
-            "validation": metrics,
+            "validation": validation.get("metrics"),
+            "validated_at": {k: validation[k] for k in ("step", "epoch")} if validation else None,
         }
         save_checkpoint(out_dir / LAST, network, config.mos, info)
         if best:
@@ -315,7 +320,7 @@ def train(
                 )
             tick = time.monotonic()
             if time.monotonic() - last_checkpoint > config.checkpoint_minutes * 60:
-                save(False, None)
+                save(False)
                 last_checkpoint = time.monotonic()
         if state["epoch_step"] < steps_per_epoch:
             break
@@ -328,6 +333,7 @@ def train(
         best = not math.isnan(iou) and iou > state["best_iou"]
         if best:
             state["best_iou"] = iou
+        state["validation"] = {"step": state["step"], "epoch": state["epoch"], "metrics": metrics}
         record = {
             "epoch": state["epoch"],
             "step": state["step"],
@@ -338,12 +344,17 @@ def train(
         }
         with open(out_dir / "history.jsonl", "a") as history:
             history.write(json.dumps(record) + "\n")
-        save(best, metrics)
+        save(best)
         last_checkpoint = time.monotonic()
-        if on_step is not None:
-            on_step({"step": state["step"], "epoch": state["epoch"], "val": metrics})
-    save(False, record.get("validation"))
+        _show_validation(state["validation"], on_step)
+    save(False)
     return record
+
+
+def _show_validation(validation: dict | None, on_step: Callable[[dict], None] | None) -> None:
+    """Hand a validation ({"step", "epoch", "metrics"}) to `on_step` as its (step, epoch, val) update."""
+    if validation is not None and on_step is not None:
+        on_step({"step": validation["step"], "epoch": validation["epoch"], "val": validation["metrics"]})
 
 
 def _train_step(

@@ -1,5 +1,7 @@
 """MOS training: replayed samples match the pipeline's local map, the cache, and `mosmap train` end to end."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -13,6 +15,7 @@ from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.simulation import simulate
 from mos import MOSConfig, ScanToMapMOS
+from mos.checkpoint import load_checkpoint
 from mos.metrics import IGNORE, MOVING
 from mos.train import AugmentConfig, TrainConfig, augment, train
 
@@ -117,6 +120,16 @@ def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_pat
     assert all(torch.equal(split[k], straight[k]) for k in straight)
     state = torch.load(tmp_path / "split" / "train_state.pt", weights_only=False)
     assert state["counters"]["step"] == 4 and state["counters"]["epoch"] == 1
+    last, best = (load_checkpoint(tmp_path / "split" / name)[2] for name in ("last.pt", "best.pt"))
+    assert best["step"] == 3 and best["validated_at"] == {"step": 3, "epoch": 1}
+    assert last["step"] == 4 and last["validated_at"] == {"step": 3, "epoch": 1}  # weights newer than their score
+    assert json.dumps(last["validation"]) == json.dumps(best["validation"])  # NaN-safe equality
+    assert best["validation"]["samples"] == 1
+
+    shown = []
+    five = short.model_copy(update={"max_steps": 5})
+    train([replayed], [replayed], tmp_path / "split", five, resume=True, on_step=shown.append)
+    assert json.dumps(shown[0]) == json.dumps({"step": 3, "epoch": 1, "val": best["validation"]})  # before step 5
 
 
 def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path):
@@ -132,6 +145,7 @@ def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path)
     assert "crop_mean: 5.0" in (out / "config.yaml").read_text()
     resumed = runner.invoke(app, [*args[:-2], "--max-steps", "3", "--resume"])
     assert resumed.exit_code == 0, resumed.output
+    assert "epoch 1 step 2: val IoU scan" in resumed.output  # the resumed run's last validation, shown at once
     assert torch.load(out / "train_state.pt", weights_only=False)["counters"]["step"] == 3
     again = runner.invoke(app, args)
     assert again.exit_code == 2 and "pass --resume" in again.output
