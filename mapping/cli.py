@@ -93,7 +93,7 @@ def simulate(
 
 def _sequences(paths: list[Path], names: str | None) -> list:
     """SemanticKittiSequence of every path: a sequence folder (DIR/velodyne) or a root (its sequences/NN)."""
-    from mapping.io.semantic_kitti import DataError, SemanticKittiSequence
+    from mapping.io.semantic_kitti import DataError, SemanticKittiSequence, root_sequences
 
     wanted = None if names is None else {n.strip().zfill(2) for n in names.split(",") if n.strip()}
     found = []
@@ -102,15 +102,19 @@ def _sequences(paths: list[Path], names: str | None) -> list:
             found.append(SemanticKittiSequence(path))
         elif (path / "sequences").is_dir():
             found += [
-                SemanticKittiSequence(path, d.name)
-                for d in sorted((path / "sequences").iterdir())
-                if (d / "velodyne").is_dir() and (wanted is None or d.name in wanted)
+                SemanticKittiSequence(path, name) for name in root_sequences(path) if wanted is None or name in wanted
             ]
         else:
             raise DataError(
                 f"{path}: neither a SemanticKITTI root (ROOT/sequences/NN) nor a sequence folder (DIR/velodyne)"
             )
     return found
+
+
+def _shared_sequence(train_sequences: list, val_sequences: list) -> Path | None:
+    """The first training sequence folder that is also a validation one (resolved paths), else None."""
+    validation = {s.folder.resolve() for s in val_sequences}
+    return next((s.folder for s in train_sequences if s.folder.resolve() in validation), None)
 
 
 @app.command(cls=Command)
@@ -178,6 +182,13 @@ def train(
         fail(error)
     if not train_sequences or not val_sequences_found:
         fail("no training or no validation sequence found")
+    shared = _shared_sequence(train_sequences, val_sequences_found)
+    if shared is not None:
+        fail(
+            f"{shared} is both a training and a validation drive "
+            "(repeat --val for each validation drive: --val A --val B)",
+            status=2,
+        )
     if resume and not (out / STATE).is_file():
         fail(f"{out / STATE}: nothing to resume")
     if not resume and (out / STATE).is_file():
@@ -213,24 +224,22 @@ def train(
                     fail(error)
                 bar.remove_task(task)
         task = bar.add_task("train", total=config.max_steps, info="")
-        shown = {"val": "", "loss": None}
+        shown = {"val": "", "loss": None, "step": ""}
 
         def show(update: dict) -> None:
             if "val" in update:
                 v = update["val"]
                 shown["val"] = f"val IoU scan {v['scan']['iou']:.1f} map {v['map']['iou']:.1f}"
                 bar.console.print(f"epoch {update['epoch']} step {update['step']}: {shown['val']}")
-                return
-            if update["loss"] == update["loss"]:
-                shown["loss"] = (
-                    update["loss"] if shown["loss"] is None else 0.98 * shown["loss"] + 0.02 * update["loss"]
-                )
-            loss = "-" if shown["loss"] is None else f"{shown['loss']:.4f}"
-            bar.update(
-                task,
-                completed=update["step"],
-                info=f"epoch {update['epoch']} loss {loss} {update['samples_per_s']:.1f} samples/s {shown['val']}",
-            )
+            else:
+                if update["loss"] == update["loss"]:
+                    shown["loss"] = (
+                        update["loss"] if shown["loss"] is None else 0.98 * shown["loss"] + 0.02 * update["loss"]
+                    )
+                loss = "-" if shown["loss"] is None else f"{shown['loss']:.4f}"
+                shown["step"] = f"epoch {update['epoch']} loss {loss} {update['samples_per_s']:.1f} samples/s "
+                bar.update(task, completed=update["step"])
+            bar.update(task, info=shown["step"] + shown["val"])
 
         provenance = {"source": "mosmap train", "train": document["train"], "val": document["val"]}
         record = run_training(

@@ -4,6 +4,7 @@
 gives (N,3) float64 sensor-frame points in file order (rows with NaN/inf included, the pipeline masks
 them) and per-point timestamps or None; `labels(i)` (SemanticKITTI only, for evaluation) the (N,)
 uint32 labels of the same rows; `poses` (K,4,4) world <- sensor ground truth where the data has it;
+`scan_time(i)` scan i's time in seconds where the data has it (after `read(i)`), else None;
 `scan_name(i)` the stem the pipeline names per-scan outputs after.
 """
 
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, read_scan
+from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, read_scan, read_times, root_sequences
 from mosmap_common import DataError
 
 
@@ -22,11 +23,22 @@ class SemanticKittiDrive:
     """A SemanticKITTI sequence folder (DIR/velodyne, optional labels/, poses.txt + calib.txt, times.txt)."""
 
     def __init__(self, path: str | os.PathLike, sequence: str | None = None):
-        self.sequence = SemanticKittiSequence(path, sequence, nonfinite="keep")
+        self.sequence = SemanticKittiSequence(path, sequence or _only_sequence(Path(path)), nonfinite="keep")
         self.folder = self.sequence.folder
         self.name = Path(path).name if sequence is None else f"{Path(path).name}-{self.folder.name}"
         if len(self.sequence) == 0:
             raise DataError(f"{self.sequence.velodyne_dir}: no .bin scans")
+        self.times = self._scan_times()
+
+    def _scan_times(self) -> np.ndarray | None:
+        """times.txt's (K,) seconds, one a scan; None without the file, a DataError when it has another count."""
+        path = self.folder / "times.txt"
+        if not path.is_file():
+            return None
+        times = read_times(path)
+        if len(times) != len(self.sequence):
+            raise DataError(f"{path}: {len(times)} times but {self.sequence.velodyne_dir} holds {len(self)} scans")
+        return times
 
     def __len__(self) -> int:
         return len(self.sequence)
@@ -39,10 +51,10 @@ class SemanticKittiDrive:
         return points, self.sequence.point_times(index)
 
     def labels(self, index: int) -> np.ndarray | None:
-        path = self.sequence.label_file(index)
+        path, scan_file = self.sequence.label_file(index), self.sequence.scan_file(index)
         if not path.is_file():
             return None
-        return read_labels(path, None, self.sequence.scan_file(index))
+        return read_labels(path, scan_file.stat().st_size // 16, scan_file)
 
     @property
     def has_labels(self) -> bool:
@@ -54,15 +66,25 @@ class SemanticKittiDrive:
             return None
         return self.sequence.poses
 
-    @property
-    def times(self) -> np.ndarray | None:
-        return self.sequence.timestamps if (self.folder / "times.txt").is_file() else None
+    def scan_time(self, index: int) -> float | None:
+        return None if self.times is None else float(self.times[index])
 
     @property
     def static_mesh(self) -> Path | None:
         """The simulator's ground-truth static mesh, where the drive has one."""
         path = self.folder / "static_mesh.ply"
         return path if path.is_file() else None
+
+
+def _only_sequence(path: Path) -> str | None:
+    """The sequence to open at `path` when none is named: None for a sequence folder, a root's only one;
+    a DataError listing them for a root with several (running just 00 silently would surprise)."""
+    if (path / "velodyne").is_dir():
+        return None
+    names = root_sequences(path)
+    if len(names) > 1:
+        raise DataError(f"{path} holds sequences {', '.join(names)}: pass --sequence NN")
+    return names[0] if names else None
 
 
 class KissICPDrive:
@@ -99,8 +121,17 @@ class KissICPDrive:
     def labels(self, index: int) -> None:
         return None
 
+    def scan_time(self, index: int) -> float | None:
+        """The dataloader's frame timestamp of scan `index` (kitti, tum, ouster, rosbag, mcap), None without one.
+
+        Streaming readers (rosbag, mcap) append a timestamp a read, so after read(index) it is their last."""
+        frames_timestamps = getattr(self.dataset, "get_frames_timestamps", None)
+        stamps = [] if frames_timestamps is None else np.asarray(frames_timestamps(), np.float64).reshape(-1)
+        if len(stamps) == len(self):
+            return float(stamps[index])
+        return float(stamps[-1]) if len(stamps) else None
+
     has_labels = False
-    times = None
     static_mesh = None
 
     @property

@@ -12,11 +12,12 @@ from mapping.cli import app
 from mapping.datasets import open_drive
 from mapping.io.mesh_io import load_mesh
 from mapping.io.ply import read_ply_points
-from mapping.io.poses import read_kitti_poses
-from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels
+from mapping.io.poses import read_kitti_poses, read_tum_poses
+from mapping.io.semantic_kitti import SemanticKittiSequence, moving_targets, read_labels, write_sequence_scan
+from mapping.odometry import OdometryConfig
 from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
 from mapping.simulation import simulate
-from mosmap_common import DataError
+from mosmap_common import DataError, within_range
 from tests.oracle import OraclePredictor
 
 SCANS = 14
@@ -140,9 +141,33 @@ def test_gt_poses_and_jump(drive, tmp_path):
     metrics = _run(drive, out, data={"gt_poses": True, "first": 4, "n_scans": 5})
     assert metrics["scans"] == 5
     assert sorted(p.stem for p in (out / "labels" / "scan").glob("*.label")) == [f"{i:06d}" for i in range(4, 9)]
-    gt = SemanticKittiSequence(drive).poses
-    expected = np.linalg.inv(gt[4]) @ gt[4:9]
+    sequence = SemanticKittiSequence(drive)
+    expected = np.linalg.inv(sequence.poses[4]) @ sequence.poses[4:9]
     assert np.allclose(read_kitti_poses(out / "poses_kitti.txt"), expected, atol=1e-6)
+    times, tum_poses = read_tum_poses(out / "poses_tum.txt")
+    assert np.allclose(times, sequence.timestamps[4:9], atol=1e-9) and np.allclose(tum_poses, expected, atol=1e-6)
+
+
+def test_poses_tum_times_are_scan_index_times_the_scan_period_without_times_txt(drive, tmp_path):
+    untimed = tmp_path / "untimed"
+    shutil.copytree(drive, untimed)
+    (untimed / "times.txt").unlink()
+    _run(untimed, tmp_path / "out", data={"first": 2, "n_scans": 3})
+    assert np.allclose(read_tum_poses(tmp_path / "out" / "poses_tum.txt")[0], [0.2, 0.3, 0.4], atol=1e-9)
+
+
+def test_a_kiss_icp_dataloaders_frame_timestamps_are_the_scan_times(drive):
+    kitti = open_drive(drive.parent.parent, dataloader="kitti", sequence="00")
+    kitti.read(3)
+    assert kitti.scan_time(3) == SemanticKittiSequence(drive).timestamps[3]
+
+
+def test_a_times_txt_of_another_count_is_refused(drive, tmp_path):
+    short = tmp_path / "short"
+    shutil.copytree(drive, short)
+    (short / "times.txt").write_text("0.1\n0.2\n")
+    with pytest.raises(DataError, match=f"times.txt: 2 times but .* holds {SCANS} scans"):
+        open_drive(short)
 
 
 def test_eval_scores_label_folders(drive, oracle_run, tmp_path):
@@ -155,3 +180,34 @@ def test_eval_scores_label_folders(drive, oracle_run, tmp_path):
     assert scan.exit_code == 0 and f"{SCANS} scans: moving IoU" in scan.output
     wrong = runner.invoke(app, ["eval", str(tmp_path), str(drive)])
     assert wrong.exit_code == 1 and "none of its .label files" in wrong.output
+
+
+def test_eval_of_a_runs_label_folders_reproduces_its_metrics(drive, oracle_run, tmp_path):
+    out, metrics = oracle_run
+    sequence = SemanticKittiSequence(drive)
+    odometry = OdometryConfig()
+    cropped = sum(
+        int((~within_range(sequence.scan(i)[:, :3], odometry.min_range, odometry.max_range)).sum())
+        for i in range(SCANS)
+    )
+    assert cropped > 0  # points the pipeline never registers still count, as predicted static
+    labelled = sum(int((moving_targets(sequence.labels(i)) >= 0).sum()) for i in range(SCANS))
+    rows = {"scan": "scan", "belief": "belief with delay", "4dmos": "4DMOS-style"}
+    for folder, row in rows.items():
+        scores = tmp_path / f"{folder}.json"
+        result = CliRunner().invoke(app, ["eval", str(out / "labels" / folder), str(drive), "--json", str(scores)])
+        assert result.exit_code == 0, result.output
+        evaluated, reported = json.loads(scores.read_text()), metrics["moving_object_segmentation"][row]
+        assert {k: evaluated[k] for k in reported} == reported, folder
+        assert reported["tp"] + reported["fp"] + reported["fn"] + reported["tn"] == labelled
+
+
+def test_a_root_of_several_sequences_needs_a_sequence_and_a_root_of_one_runs_it(tmp_path):
+    for name in ("00", "01"):
+        write_sequence_scan(tmp_path / "kitti" / "sequences" / name, 0, np.ones((10, 4)))
+    write_sequence_scan(tmp_path / "one" / "sequences" / "07", 0, np.ones((10, 4)))
+    result = CliRunner().invoke(app, ["run", str(tmp_path / "kitti"), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 1
+    assert result.stderr == f"error: {tmp_path / 'kitti'} holds sequences 00, 01: pass --sequence NN\n"
+    assert open_drive(tmp_path / "kitti", sequence="01").folder == tmp_path / "kitti" / "sequences" / "01"
+    assert open_drive(tmp_path / "one").folder == tmp_path / "one" / "sequences" / "07"
