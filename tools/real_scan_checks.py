@@ -6,7 +6,8 @@ Runs `mosmap run` (KISS-ICP, local map, network, belief; no baselines) on each r
 - kitti_odometry_00_first6, frames 1-2 (real SemanticKITTI labels, one moving motorcyclist): the share
   of static points predicted moving and the motorcyclist's recall, for the scan and the belief labels;
 - kitti_city_22 and kitti_traffic_78 (real, unlabelled): the share of points predicted moving per scan,
-  plotted along each drive, and bird's-eye renders (moving in red) of a few scans.
+  plotted along each drive, bird's-eye renders (moving in red) of a few scans, and a motion-consistency
+  proxy for precision and recall (`motion_consistency`).
 Prints a table and writes OUT/real_scans.json and the PNGs.
 """
 
@@ -16,8 +17,10 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mapping.datasets import open_drive
+from mapping.io.poses import read_kitti_poses
 from mapping.io.semantic_kitti import moving_targets, read_labels, read_scan
 from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, prepare_output
 from mos.metrics import IoUCounts
@@ -51,6 +54,41 @@ def moving_share(run: Path, kind: str = "scan") -> list[float]:
     """Percent of each scan's points labelled moving."""
     files = sorted((run / "labels" / kind).glob("*.label"))
     return [100.0 * float(np.mean(read_labels(f) == MOVING_LABEL)) for f in files]
+
+
+def motion_consistency(folder: Path, run: Path, gap: int = 5, still: float = 0.15, moved: float = 0.5) -> dict:
+    """Label-free check of the scan labels on a real drive, points 3-30 m from the sensor.
+
+    With the run's poses, a point is `still` when scans `gap` before and after have a point within
+    `still` m of it (world frame), and `moved` when both are farther than `moved` m. Reports the share
+    predicted moving, the share of predictions that are still (surely false positives) and the share of
+    moved points predicted moving (a recall proxy).
+    """
+    poses = read_kitti_poses(run / "poses_kitti.txt")
+    stems = [p.stem for p in sorted((folder / "velodyne").glob("*.bin"))]
+
+    def world(i: int) -> tuple[np.ndarray, np.ndarray]:
+        xyz = read_scan(folder / "velodyne" / f"{stems[i]}.bin")[:, :3].astype(np.float64)
+        return xyz @ poses[i][:3, :3].T + poses[i][:3, 3], xyz
+
+    n = predicted = predicted_still = moved_points = moved_predicted = 0
+    for i in range(gap, len(stems) - gap, 3):
+        points, local = world(i)
+        before, _ = cKDTree(world(i - gap)[0]).query(points)
+        after, _ = cKDTree(world(i + gap)[0]).query(points)
+        near = (np.hypot(local[:, 0], local[:, 1]) > 3) & (np.hypot(local[:, 0], local[:, 1]) < 30)
+        is_still = near & (before < still) & (after < still)
+        is_moved = near & (before > moved) & (after > moved)
+        label = read_labels(run / "labels" / "scan" / f"{stems[i]}.label") == MOVING_LABEL
+        n, predicted = n + near.sum(), predicted + (label & near).sum()
+        predicted_still += (label & is_still).sum()
+        moved_points, moved_predicted = moved_points + is_moved.sum(), moved_predicted + (label & is_moved).sum()
+    return {
+        "predicted_moving": 100.0 * predicted / max(n, 1),
+        "moved": 100.0 * moved_points / max(n, 1),
+        "predictions_still": 100.0 * predicted_still / max(predicted, 1),
+        "moved_predicted": 100.0 * moved_predicted / max(moved_points, 1),
+    }
 
 
 def render(folder: Path, run: Path, names: list[str], shares: dict[str, list[float]], path: Path) -> None:
@@ -94,6 +132,7 @@ def main() -> None:
                 kind: {"median": float(np.median(v)), "max": float(np.max(v)), "per_scan": v}
                 for kind, v in shares.items()
             }
+            report[name]["motion_consistency"] = motion_consistency(DATA / name, run)
             stems = [p.stem for p in sorted((DATA / name / "velodyne").glob("*.bin"))]
             picks = [stems[int(i)] for i in np.linspace(len(stems) // 4, len(stems) - 1, 3)]
             render(DATA / name, run, picks, shares, args.out / f"{name}.png")
@@ -110,6 +149,11 @@ def main() -> None:
         print(
             f"| {name}: moving share median / max (%) | {r['scan']['median']:.2f} / {r['scan']['max']:.2f} | "
             f"{r['belief']['median']:.2f} / {r['belief']['max']:.2f} |"
+        )
+        m = r["motion_consistency"]
+        print(
+            f"| {name}, 3-30 m: predicted moving / of them still / moved points predicted moving (%) | "
+            f"{m['predicted_moving']:.2f} / {m['predictions_still']:.1f} / {m['moved_predicted']:.1f} | - |"
         )
 
 
