@@ -33,19 +33,26 @@ def _append_until_full(counts, slots, slot_scans, rows, points, scan_index):
 
 
 @numba.njit(cache=True)
-def _gather_points(counts, slots, slot_scans, rows):
+def _gather_points(counts, slots, slot_scans, row_keys, rows, scan_index):
+    """Points (M,3), scan indices (M,) and voxel keys (M,) held in `rows`, row then slot order; only those
+    of scan `scan_index` unless it is negative."""
     total = 0
     for row in rows:
-        total += counts[row]
+        for j in range(counts[row]):
+            if scan_index < 0 or slot_scans[row, j] == scan_index:
+                total += 1
     points = np.empty((total, 3), np.float64)
     scans = np.empty(total, np.int64)
+    keys = np.empty(total, np.int64)
     k = 0
     for row in rows:
         for j in range(counts[row]):
-            points[k] = slots[row, j]
-            scans[k] = slot_scans[row, j]
-            k += 1
-    return points, scans
+            if scan_index < 0 or slot_scans[row, j] == scan_index:
+                points[k] = slots[row, j]
+                scans[k] = slot_scans[row, j]
+                keys[k] = row_keys[row]
+                k += 1
+    return points, scans, keys
 
 
 class LocalMap(VoxelHashBacked):
@@ -53,7 +60,8 @@ class LocalMap(VoxelHashBacked):
 
     >>> local_map = LocalMap.from_config(odometry.config)   # MapMOS: 0.5 m, 20 points a voxel, 100 m
     >>> local_map.add(world_points, scan_index)       # (N,3) metres, world frame
-    >>> local_map.prune(sensor_position)              # (3,) metres
+    >>> local_map.prune(sensor_position)              # (3,) metres; the dropped points' voxel keys and scans
+    >>> local_map.scan_points(scan_index)             # (S,3) points of one scan, (S,) their voxel keys
     >>> local_map.points(), local_map.timestamps()    # (M,3), (M,) scan index of each point
     """
 
@@ -94,10 +102,28 @@ class LocalMap(VoxelHashBacked):
         columns = self._hash.columns
         _append_until_full(columns["count"], columns["points"], columns["scans"], rows, points, int(scan_index))
 
+    def prune(self, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`VoxelHashBacked.prune`; returns the voxel key (D,) int64 and scan index (D,) of every point dropped."""
+        rows = self._hash.rows_beyond(center, self.max_range)
+        _, scans, keys = self._gather(rows)
+        self._hash.remove(rows)
+        return keys, scans
+
     def points_and_timestamps(self) -> tuple[np.ndarray, np.ndarray]:
         """All map points (M,3) metres and the scan index of each (M,), in one pass."""
+        points, scans, _ = self._gather(self._hash.live_rows())
+        return points, scans
+
+    def scan_points(self, scan_index: int) -> tuple[np.ndarray, np.ndarray]:
+        """The map points (S,3) metres of scan `scan_index`, in the order of `points()`, and their voxel keys (S,)."""
+        points, _, keys = self._gather(self._hash.live_rows(), int(scan_index))
+        return points, keys
+
+    def _gather(self, rows: np.ndarray, scan_index: int = -1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         columns = self._hash.columns
-        return _gather_points(columns["count"], columns["points"], columns["scans"], self._hash.live_rows())
+        return _gather_points(
+            columns["count"], columns["points"], columns["scans"], self._hash.row_keys, rows, scan_index
+        )
 
     def points(self) -> np.ndarray:
         """(M,3) world-frame metres."""

@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -107,13 +108,12 @@ def replay(
     votes = VoxelHash(MAP_VOTE_VOXEL, {"vote": ((), np.int64)})
     n = len(sequence)
     kept_bits, kept_offsets = [], [0]
-    added_xyz, added_targets, alive = [], [], []
-    until: list[np.ndarray] = []
-    previous_counts = np.zeros(0, np.int64)
+    added_xyz, added_keys, added_targets, dropped = [], [], [], []
     for index in range(n):
         scan = sequence.scan(index)
         targets = moving_targets(sequence.labels(index))
-        result = odometry.register(scan[:, :3].astype(np.float64), sequence.point_times(index))
+        times = sequence.point_times(index) if config.deskew else None  # only deskewing reads them
+        result = odometry.register(scan[:, :3].astype(np.float64), times)
         mask = np.zeros(len(scan), bool)
         mask[result.kept] = True
         kept_bits.append(np.packbits(mask))
@@ -121,60 +121,115 @@ def replay(
 
         scan_world = result.world_points()
         scan_targets = targets[result.kept]
-        labelled = scan_targets != IGNORE
-        rows = votes.find_or_insert(votes.keys(scan_world[labelled]))
-        np.add.at(votes.columns["vote"], rows, np.where(scan_targets[labelled] == MOVING, 1, -1))
-
         local_map.add(result.map_points, index)
-        local_map.prune(result.position)
-        points, stamps = local_map.points_and_timestamps()
-        accepted = points[stamps == index]
-        _, nearest = cKDTree(scan_world).query(accepted)
+        dropped.append(local_map.prune(result.position))
+        accepted, keys = local_map.scan_points(index)
         added_xyz.append(accepted)
-        added_targets.append(scan_targets[nearest])
-        alive.append(np.ones(len(accepted), bool))
-        until.append(np.full(len(accepted), n, np.int32))
-
-        counts = np.bincount(stamps, minlength=index + 1)
-        for shrunk in np.flatnonzero(counts[: len(previous_counts)] < previous_counts):
-            still = _rows_in(added_xyz[shrunk], points[stamps == shrunk])
-            gone = alive[shrunk] & ~still
-            until[shrunk][gone] = index
-            alive[shrunk] &= still
-        previous_counts = counts
+        added_keys.append(keys)
+        if exact_map_labels:
+            added_targets.append(scan_targets[_nearest(scan_world, accepted)])
+        else:
+            _vote(votes, scan_world, scan_targets)
         if progress is not None:
             progress(index + 1, n)
 
-    map_xyz = np.concatenate(added_xyz) if added_xyz else np.zeros((0, 3))
-    map_targets = np.concatenate(added_targets).astype(np.int8)
-    if not exact_map_labels:
-        vote_rows = votes.find(votes.keys(map_xyz))
-        vote = np.where(vote_rows >= 0, votes.columns["vote"][np.maximum(vote_rows, 0)], 0)
-        map_targets = np.where(vote > 0, MOVING, STATIC).astype(np.int8)
+    map_xyz = np.concatenate(added_xyz)
+    map_scan = np.concatenate([np.full(len(a), i, np.int32) for i, a in enumerate(added_xyz)])
     return {
         "poses": odometry.poses,
         "kept_bits": np.concatenate(kept_bits),
         "kept_offsets": np.asarray(kept_offsets, np.int64),
         "map_xyz": map_xyz.astype(np.float32),
-        "map_scan": np.concatenate([np.full(len(a), i, np.int32) for i, a in enumerate(added_xyz)]),
-        "map_until": np.concatenate(until),
-        "map_targets": map_targets,
+        "map_scan": map_scan,
+        "map_until": _until(map_scan, np.concatenate(added_keys), dropped, n),
+        "map_targets": np.concatenate(added_targets).astype(np.int8) if exact_map_labels else _voted(votes, map_xyz),
     }
 
 
-def _rows_in(candidates: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """(C,) bool: which rows of (C,3) float64 `candidates` occur in (P,3) `present` (exact copies).
+def _vote(votes: VoxelHash, points: np.ndarray, targets: np.ndarray) -> None:
+    """Add +1 for each moving and -1 for each static labelled point of (N,3) `points` to its voxel's vote."""
+    labelled = targets != IGNORE
+    rows = votes.find_or_insert(votes.keys(points[labelled]))
+    np.add.at(votes.columns["vote"], rows, np.where(targets[labelled] == MOVING, 1, -1))
 
-    Rows are compared by a 64-bit mix of their coordinates' bits (a collision among the few million
-    points of a drive is vanishingly unlikely), so the search is one integer sort.
+
+def _voted(votes: VoxelHash, points: np.ndarray) -> np.ndarray:
+    """(N,) int8 targets of (N,3) `points`: moving where their voxel's vote is positive, else static."""
+    rows = votes.find(votes.keys(points))
+    vote = np.where(rows >= 0, votes.columns["vote"][np.maximum(rows, 0)], 0)
+    return np.where(vote > 0, MOVING, STATIC).astype(np.int8)
+
+
+def _until(
+    map_scan: np.ndarray, map_keys: np.ndarray, dropped: list[tuple[np.ndarray, np.ndarray]], n: int
+) -> np.ndarray:
+    """(P,) int32: the scan whose prune dropped each map point, n for points the map kept to the end.
+
+    map_scan / map_keys (P,): each point's scan and voxel key; dropped[t]: the voxel keys and scans of the
+    points scan t's prune dropped. A voxel goes with all its points and a scan adds points once, so the
+    pair (scan, voxel key) names a point's drop.
     """
-    return np.isin(_row_hash(candidates), _row_hash(present))
+    dropped_keys = np.concatenate([keys for keys, _ in dropped])
+    dropped_at = np.repeat(np.arange(len(dropped), dtype=np.int32), [len(keys) for keys, _ in dropped])
+    _, voxel_ids = np.unique(np.concatenate([map_keys, dropped_keys]), return_inverse=True)  # dense, < P + D
+    scans = np.concatenate([map_scan, *(scans for _, scans in dropped)]).astype(np.int64)
+    pairs = scans * (len(voxel_ids) + 1) + voxel_ids
+    map_pairs, dropped_pairs = pairs[: len(map_keys)], pairs[len(map_keys) :]
+    order = np.argsort(dropped_pairs)
+    sorted_pairs = np.append(dropped_pairs[order], np.iinfo(np.int64).max)
+    sorted_at = np.append(dropped_at[order], n)
+    at = np.searchsorted(sorted_pairs, map_pairs)
+    return np.where(sorted_pairs[at] == map_pairs, sorted_at[at], n).astype(np.int32)
 
 
-def _row_hash(points: np.ndarray) -> np.ndarray:
-    bits = np.ascontiguousarray(points, dtype=np.float64).view(np.uint64).reshape(-1, 3)
-    with np.errstate(over="ignore"):
-        return bits[:, 0] * _MIX[0] ^ bits[:, 1] * _MIX[1] ^ bits[:, 2] * _MIX[2]
+def _nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(Q,) index of the row of (N,3) `points` nearest each of (Q,3) `queries`, cKDTree's answer: a query
+    that is a copy of exactly one point (the map's downsampled points are copies of their scan's) is looked
+    up, the tree searches for the rest."""
+    bits = _bits(points)
+    index = _copy_rows(bits, _bits(queries), (2 * len(bits) + 1).bit_length())
+    missing = np.flatnonzero(index < 0)
+    if len(missing):
+        index[missing] = cKDTree(points).query(queries[missing])[1]
+    return index
+
+
+def _bits(points: np.ndarray) -> np.ndarray:
+    """(N,3) float64 metres -> (N,3) uint64 bit patterns, -0 made +0: equal coordinates, equal bits."""
+    return (np.asarray(points, np.float64) + 0.0).view(np.uint64)
+
+
+@numba.njit(cache=True)
+def _copy_rows(points, queries, slot_bits):
+    """(Q,) index of the one row of (N,3) `points` equal to each row of (Q,3) `queries`, -1 where none or
+    several are; uint64 bits (`_bits`), looked up in an open-addressing table of 2**slot_bits slots."""
+    shift = np.uint64(64 - slot_bits)
+    mask = (1 << slot_bits) - 1
+    table = np.full(mask + 1, -1, np.int64)
+    repeated = np.zeros(points.shape[0], np.bool_)
+    for i in range(points.shape[0]):
+        slot = _probe(table, points, points[i], shift, mask)
+        if table[slot] >= 0:
+            repeated[table[slot]] = True
+        else:
+            table[slot] = i
+    index = np.empty(queries.shape[0], np.int64)
+    for q in range(queries.shape[0]):
+        row = table[_probe(table, points, queries[q], shift, mask)]
+        index[q] = -1 if row < 0 or repeated[row] else row
+    return index
+
+
+@numba.njit(cache=True, inline="always")
+def _probe(table, points, row, shift, mask):
+    """The slot holding the point equal to `row` (3,) uint64, or the empty slot where it would go."""
+    slot = np.int64((row[0] * _MIX[0] ^ row[1] * _MIX[1] ^ row[2] * _MIX[2]) >> shift)
+    while table[slot] >= 0:
+        other = points[table[slot]]
+        if other[0] == row[0] and other[1] == row[1] and other[2] == row[2]:
+            break
+        slot = (slot + 1) & mask
+    return slot
 
 
 def load_replayed(

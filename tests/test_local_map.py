@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from belief.voxel_hash import unpack_keys
 from mapping.local_map import LocalMap
 from mapping.odometry import OdometryConfig
 from tests.ring_sensor import assert_plateau, ring_drive
@@ -25,9 +26,11 @@ class DictLocalMap:
                 stored.append((tuple(p), scan_index))
 
     def prune(self, center):
+        dropped = []
         for v in list(self.voxels):
             if np.linalg.norm((np.array(v) + 0.5) * self.voxel_size - center) >= self.max_range:
-                del self.voxels[v]
+                dropped += [(v, scan) for _, scan in self.voxels.pop(v)]
+        return dropped
 
 
 def grouped(local_map: LocalMap, ref: DictLocalMap):
@@ -48,9 +51,14 @@ def test_add_and_prune_match_dict_reference_over_a_drive():
         points = center + rng.normal(0, 4.0, (2000, 3))
         local_map.add(points, scan)
         ref.add(points, scan)
-        local_map.prune(center)
-        ref.prune(center)
+        keys, scans = local_map.prune(center)
+        dropped = list(zip(map(tuple, unpack_keys(keys).tolist()), scans.tolist(), strict=True))
+        assert sorted(dropped) == sorted(ref.prune(center))
         assert grouped(local_map, ref) == ref.voxels
+        points, stamps = local_map.points_and_timestamps()
+        added, added_keys = local_map.scan_points(scan)
+        np.testing.assert_array_equal(added, points[stamps == scan])
+        assert list(map(tuple, unpack_keys(added_keys).tolist())) == [ref.voxel(p) for p in added]
         assert local_map.n_voxels == len(ref.voxels)
         assert len(local_map) == sum(len(v) for v in ref.voxels.values())
 

@@ -40,10 +40,11 @@ def _same_points(a: np.ndarray, b: np.ndarray) -> bool:
     return max(cKDTree(b).query(a)[0].max(), cKDTree(a).query(b)[0].max()) < 1e-3
 
 
-def test_samples_hold_the_local_map_as_the_pipeline_has_it_before_each_scan(drives, replayed):
-    sequence = SemanticKittiSequence(drives / "a")
-    odometry, config = Odometry(), OdometryConfig()
-    local_map = LocalMap.from_config(config)
+@pytest.mark.parametrize("drive, max_range", [("a", 100.0), ("b", 20.0)])  # 20 m: prunes drop earlier scans' points
+def test_samples_hold_the_local_map_as_the_pipeline_has_it_before_each_scan(drives, tmp_path, drive, max_range):
+    sequence, config = SemanticKittiSequence(drives / drive), OdometryConfig(max_range=max_range)
+    replayed = training_data.load_replayed(sequence, tmp_path, config)
+    odometry, local_map = Odometry(config), LocalMap.from_config(config)
     for index in range(len(sequence)):
         scan = sequence.scan(index)
         result = odometry.register(scan[:, :3])
@@ -66,6 +67,16 @@ def test_map_targets_are_the_labels_of_the_points_they_came_from(replayed):
     moving_scan = [replayed.sample(i) for i in range(len(replayed) - 1)]
     moving_share = np.mean(np.concatenate([s.scan_targets == MOVING for s in moving_scan]))
     assert 0.2 * moving_share < np.mean(sample.map_targets == MOVING) < 5 * moving_share
+
+
+def test_nearest_scan_point_is_the_kd_trees_for_copies_duplicates_and_other_points():
+    rng = np.random.default_rng(6)
+    points = rng.uniform(-50, 50, (2000, 3))
+    points[:2] = [[0.0, 1.0, 2.0], [-0.0, 1.0, 2.0]]  # equal coordinates, different bits
+    points[5] = points[4]
+    queries = np.concatenate([points[rng.choice(2000, 500)], points[:6], rng.uniform(-50, 50, (100, 3))])
+    expected = cKDTree(points).query(queries)[1]
+    assert np.array_equal(training_data._nearest(points, queries), expected)
 
 
 def test_cache_is_reused_and_rebuilt_when_a_label_file_changes(drives, tmp_path, monkeypatch):
