@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+import torch
 
 from tools.parity import DATA
 
@@ -13,3 +14,12 @@ def shared_data() -> Path:
     if not DATA.is_dir():
         pytest.skip(f"real scans not found at {DATA} (set MOSMAP_DATA, or keep them in ../shared/data)")
     return DATA
+
+
+@pytest.fixture
+def one_thread():
+    """torch on one thread, as the pipeline runs the network: where inference takes the fused conv."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -1,16 +1,19 @@
 """MapMOS's MinkUNet14: exact size, trainable, batch-separable and equivariant to stride-16 shifts."""
 
+import pytest
 import torch
 
 from mos.network import MinkUNet14, count_parameters
 from mos.predictor import point_logits
+from mos.sparse import conv
 
 
-def random_scene(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(n, 4) float64 [x, y, z, t] points at 0.1 m voxel centres, scan/map times, (n, 1) ages in [1, 2]."""
+def random_scene(n: int, seed: int, half_width: int = 30, heights: tuple[int, int] = (-5, 10)):
+    """(n, 4) float64 [x, y, z, t] points at 0.1 m voxel centres in |x|, |y| < half_width voxels and z in
+    `heights`, scan/map times, (n, 1) ages in [1, 2]."""
     g = torch.Generator().manual_seed(seed)
-    xy = torch.randint(-30, 30, (n, 2), generator=g)
-    z = torch.randint(-5, 10, (n, 1), generator=g)
+    xy = torch.randint(-half_width, half_width, (n, 2), generator=g)
+    z = torch.randint(*heights, (n, 1), generator=g)
     cells = torch.cat([xy, z], 1)
     t = -(torch.rand(n, 1, generator=g) < 0.6).double()
     return torch.cat([(cells + 0.5) * 0.1, t], 1), (1 + torch.rand(n, 1, generator=g) * (-t)).float()
@@ -55,3 +58,34 @@ def test_shift_by_sixteen_voxels_changes_nothing():
         before = point_logits(net, points, ages, 0.1)
         after = point_logits(net, shifted, ages, 0.1)
     assert torch.allclose(before, after, atol=1e-5)
+
+
+@pytest.fixture
+def fused_calls(monkeypatch) -> list:
+    """Counts the fused inference convs run (conv._fused_conv, wrapped)."""
+    calls, fused = [], conv._fused_conv
+    monkeypatch.setattr(conv, "_fused_conv", lambda *args: calls.append(1) or fused(*args))
+    return calls
+
+
+def test_fused_inference_equals_the_autograd_path_on_a_kitti_sized_scene(one_thread, fused_calls):
+    """~160k voxels with ~16 of 81 neighbours each, as scan + local map: the same logits either way."""
+    torch.manual_seed(0)
+    net = MinkUNet14().eval()
+    points, ages = random_scene(200_000, 5, half_width=120, heights=(-2, 2))
+    with torch.no_grad():
+        fused = point_logits(net, points, ages, 0.1)
+    assert len(fused_calls) == 17  # every submanifold conv of the network
+    reference = point_logits(net, points, ages, 0.1)
+    assert reference.requires_grad and len(fused_calls) == 17
+    assert fused.abs().max() > 0.1 and (fused - reference).abs().max() < 1e-4
+
+
+def test_training_at_one_thread_keeps_the_autograd_path(one_thread, fused_calls):
+    torch.manual_seed(0)
+    net = MinkUNet14().train()
+    points, ages = random_scene(1500, 1)
+    point_logits(net, points, ages, 0.1).sum().backward()
+    assert not fused_calls
+    for name, p in net.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name

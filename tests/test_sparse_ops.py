@@ -8,6 +8,7 @@ import torch.nn.functional as F
 
 from mos.sparse import (
     CoordinateSet,
+    conv,
     downsampling,
     kernel_map,
     kernel_offsets,
@@ -16,7 +17,7 @@ from mos.sparse import (
     submanifold_map,
     transposed_conv,
 )
-from mos.sparse.conv import IM2COL_MAX_COLUMNS
+from mos.sparse.conv import IM2COL_MAX_COLUMNS, PAIRED_MIN_COUT
 
 GRID = (7, 6, 5)  # dense x, y, z extent of the random test voxels
 TIMES = 3
@@ -87,6 +88,21 @@ def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin):
     w = torch.randn(k, cin, 4, dtype=torch.float64, generator=g, requires_grad=True)
     out = submanifold_conv(x, w, submanifold_map(cs, kernel_size))
     assert_same_values_and_gradients(out, dense_submanifold(coords, x, w, kernel_size), (x, w))
+
+
+@pytest.mark.parametrize(
+    "kernel_size, cin", [((3, 3, 3, 3), 4), ((5, 5, 5, 1), 1), ((3, 1, 5, 3), 6), ((1, 1, 1, 1), 3)]
+)
+@pytest.mark.parametrize("cout", [4, PAIRED_MIN_COUT, PAIRED_MIN_COUT + 1])
+def test_fused_inference_conv_matches_dense_conv3d(kernel_size, cin, cout, one_thread):
+    """Without gradients the conv runs the numba kernel: one row or two rows a step, any Cin remainder."""
+    cs, _ = CoordinateSet.from_coords(random_coords(0))
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(len(cs), cin, dtype=torch.float64, generator=g)
+    w = torch.randn(math.prod(kernel_size), cin, cout, dtype=torch.float64, generator=g)
+    with torch.no_grad():
+        out = conv._fused_conv(x, w, submanifold_map(cs, kernel_size))
+    assert torch.allclose(out, dense_submanifold(cs.coords, x, w, kernel_size), atol=1e-12)
 
 
 def test_kernel_offsets_are_x_fastest():

@@ -1,11 +1,13 @@
 """Sparse convolutions on feature matrices: submanifold (any odd kernel), stride-2 and transposed.
 
 Weights are (K, Cin, Cout) with K kernel slots in MinkowskiEngine's order (see kernel_map). All
-functions are device-agnostic and differentiable.
+functions are device-agnostic and differentiable; a submanifold conv that needs no gradient, on the CPU
+at one torch thread, runs a fused numba kernel instead.
 """
 
 from __future__ import annotations
 
+import numba
 import torch
 
 from mos.sparse.kernel_map import Downsampling, KernelMap
@@ -13,6 +15,8 @@ from mos.sparse.kernel_map import Downsampling, KernelMap
 # Below this many input columns (Cin * K) a submanifold conv gathers all taps into one matrix and does
 # one GEMM (the 5x5x5x1 stem on one feature); above it, it loops over slots, one GEMM each.
 IM2COL_MAX_COLUMNS = 256
+# Below this many output channels the fused kernel's weight rows are too short for two pairs to gain.
+PAIRED_MIN_COUT = 16
 
 
 def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
@@ -20,9 +24,81 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
     num_slots, cin, _ = weight.shape
     if len(kernel_map.in_rows) != num_slots:
         raise ValueError(f"kernel map has {len(kernel_map.in_rows)} slots, weight {num_slots}")
+    if _fused_applies(x, weight):
+        return _fused_conv(x, weight, kernel_map)
     if cin * num_slots <= IM2COL_MAX_COLUMNS:
         return _im2col_conv(x, weight, kernel_map)
     return _SlotLoopConv.apply(x, weight, kernel_map)
+
+
+def _fused_applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """The fused kernel is serial numba for inference: CPU, one torch thread (else BLAS threads win), no grad."""
+    needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+    on_one_cpu_thread = x.device.type == "cpu" and torch.get_num_threads() == 1
+    return not needs_grad and on_one_cpu_thread and x.dtype == weight.dtype
+
+
+def _fused_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """Inference: the centre slot as one GEMM, then every stored pair and its mirror accumulated in place."""
+    x, weight = x.contiguous(), weight.detach().contiguous()
+    out = x @ weight[kernel_map.center]
+    src, dst = kernel_map.pairs.numpy()
+    _accumulate_pairs(x.numpy(), weight.numpy(), src, dst, kernel_map.bounds.numpy(), out.numpy())
+    return out
+
+
+@numba.njit(cache=True, fastmath=True)
+def _accumulate_pairs(x, weight, src, dst, bounds, out):  # pragma: no cover
+    """For slot k's pairs p in bounds[k]:bounds[k + 1], out[dst[p]] += x[src[p]] @ weight[k] and, the
+    mirrored slot, out[src[p]] += x[dst[p]] @ weight[K-1-k]. x (N, Cin), weight (K, Cin, Cout), out (N, Cout).
+
+    From PAIRED_MIN_COUT output channels on, two pairs share each load of the weights.
+    """
+    last, paired = weight.shape[0] - 1, weight.shape[2] >= PAIRED_MIN_COUT
+    for k in range(bounds.shape[0] - 1):
+        w, w_mirrored = weight[k], weight[last - k]
+        p, end = bounds[k], bounds[k + 1]
+        while paired and p + 1 < end:
+            a, b = src[p], src[p + 1]
+            c, d = dst[p], dst[p + 1]
+            _add_two_row_products(x[a], x[b], w, out[c], out[d])
+            _add_two_row_products(x[c], x[d], w_mirrored, out[a], out[b])
+            p += 2
+        for q in range(p, end):
+            _add_row_product(x[src[q]], w, out[dst[q]])
+            _add_row_product(x[dst[q]], w_mirrored, out[src[q]])
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _add_row_product(row, w, acc):  # pragma: no cover
+    """acc (Cout,) += row (Cin,) @ w (Cin, Cout), four input channels a step: one acc load per four FMAs."""
+    cin, cout = w.shape
+    main = cin - cin % 4
+    for i in range(0, main, 4):
+        a0, a1, a2, a3 = row[i], row[i + 1], row[i + 2], row[i + 3]
+        for o in range(cout):
+            acc[o] += a0 * w[i, o] + a1 * w[i + 1, o] + a2 * w[i + 2, o] + a3 * w[i + 3, o]
+    for i in range(main, cin):
+        for o in range(cout):
+            acc[o] += row[i] * w[i, o]
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _add_two_row_products(row_a, row_b, w, acc_a, acc_b):  # pragma: no cover
+    """`_add_row_product` for two rows at once: each weight load feeds both."""
+    cin, cout = w.shape
+    main = cin - cin % 4
+    for i in range(0, main, 4):
+        a0, a1, a2, a3 = row_a[i], row_a[i + 1], row_a[i + 2], row_a[i + 3]
+        b0, b1, b2, b3 = row_b[i], row_b[i + 1], row_b[i + 2], row_b[i + 3]
+        for o in range(cout):
+            w0, w1, w2, w3 = w[i, o], w[i + 1, o], w[i + 2, o], w[i + 3, o]
+            acc_a[o] += a0 * w0 + a1 * w1 + a2 * w2 + a3 * w3
+            acc_b[o] += b0 * w0 + b1 * w1 + b2 * w2 + b3 * w3
+    for i in range(main, cin):
+        for o in range(cout):
+            acc_a[o] += row_a[i] * w[i, o]
+            acc_b[o] += row_b[i] * w[i, o]
 
 
 def _im2col_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:

@@ -8,7 +8,7 @@ A submanifold conv computes out[c] = sum_slots x[c + d_slot] @ W[slot] on the in
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -34,12 +34,27 @@ class KernelMap:
     """Per kernel slot k, the pairs (in_rows[k][p] -> out_rows[k][p]); the centre slot is the identity.
 
     Within one slot every output row appears at most once, which lets the conv accumulate a slot's
-    products with `index_copy_` instead of a scatter-add.
+    products with `index_copy_` instead of a scatter-add. Slot K-1-k mirrors slot k (offset -d, the same
+    pairs swapped), so only the positive half is stored: `pairs` (2, P) in and out rows, slot k's at
+    bounds[k]:bounds[k + 1] (`bounds` (K + 1,) on the CPU, empty for the centre and the negative half).
     """
 
-    in_rows: list[torch.Tensor]
-    out_rows: list[torch.Tensor]
-    center: int
+    pairs: torch.Tensor
+    bounds: torch.Tensor
+    num_rows: int
+    in_rows: list[torch.Tensor] = field(init=False)
+    out_rows: list[torch.Tensor] = field(init=False)
+    center: int = field(init=False)
+
+    def __post_init__(self):
+        num_slots = len(self.bounds) - 1
+        self.center = num_slots // 2
+        bounds = self.bounds.tolist()
+        src, dst = self.pairs
+        stored = [(src[start:end], dst[start:end]) for start, end in zip(bounds[:-1], bounds[1:], strict=True)]
+        own_or_mirrored = [p if p[0].numel() else stored[num_slots - 1 - k][::-1] for k, p in enumerate(stored)]
+        self.in_rows, self.out_rows = (list(rows) for rows in zip(*own_or_mirrored, strict=True))
+        self.in_rows[self.center] = self.out_rows[self.center] = torch.arange(self.num_rows, device=self.pairs.device)
 
 
 @dataclass
@@ -80,7 +95,7 @@ def _merge_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     one pointer walks the sorted keys once per column of the positive half (`_positive_pairs`).
     """
     offsets = kernel_offsets(kernel_size)
-    num_slots, center = len(offsets), len(offsets) // 2
+    num_slots = len(offsets)
     radii = np.array([k // 2 for k in kernel_size], dtype=np.int64)
     columns = np.array(
         sorted({tuple(offsets[slot][:2].tolist()) for slot in _positive_slots(offsets)}), dtype=np.int64
@@ -92,15 +107,8 @@ def _merge_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     starts = np.cumsum(counts) - counts
     pairs = np.empty((2, int(counts.sum())), dtype=np.int64)
     _positive_pairs(keys, strides, radii, sizes, columns, np.zeros_like(counts), starts, pairs[0], pairs[1], True)
-    src, dst = torch.from_numpy(pairs)
-    rows = torch.arange(len(coords))
-    in_rows: list = [rows] * num_slots
-    out_rows: list = [rows] * num_slots
-    for slot in _positive_slots(offsets):
-        found = slice(int(starts[slot]), int(starts[slot] + counts[slot]))
-        in_rows[slot], out_rows[slot] = src[found], dst[found]
-        in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = dst[found], src[found]
-    return KernelMap(in_rows, out_rows, center)
+    bounds = torch.from_numpy(np.append(starts, pairs.shape[1]))
+    return KernelMap(torch.from_numpy(pairs), bounds, len(coords))
 
 
 @numba.njit(cache=True)
@@ -109,16 +117,15 @@ def _positive_pairs(keys, strides, radii, sizes, columns, counts, starts, src, d
 
     keys (N,) sorted packed keys, strides (5,) of the packing (t step 1), radii and sizes (4,) of the
     kernel, columns (C, 2) the (dx, dy) of the positive half. Slot k's pairs go to
-    src/dst[starts[k] + j]; counts[k] counts them. A key in the window decodes to dz, dt by the z step.
+    src/dst[starts[k] + j]; counts[k] counts them. A key's offset in the window names its slot.
     """
     n = keys.shape[0]
-    rx, ry, rz, rt = radii[0], radii[1], radii[2], radii[3]
     z_step = strides[3]
-    reach = 2 * rz * z_step + 2 * rt
     for c in range(columns.shape[0]):
         dx, dy = columns[c, 0], columns[c, 1]
-        origin = dx * strides[1] + dy * strides[2] - rz * z_step - rt
-        first_slot = (dx + rx) + sizes[0] * (dy + ry)
+        origin = dx * strides[1] + dy * strides[2] - radii[2] * z_step - radii[3]
+        slot_at = _window_slots(dx, dy, radii, sizes, z_step)
+        reach = slot_at.shape[0] - 1
         j = 0
         for i in range(n):
             low = keys[i] + origin
@@ -126,14 +133,26 @@ def _positive_pairs(keys, strides, radii, sizes, columns, counts, starts, src, d
                 j += 1
             m = j
             while m < n and keys[m] - low <= reach:
-                z, t = divmod(keys[m] - low, z_step)
-                if t <= 2 * rt and (dx != 0 or dy != 0 or z > rz or (z == rz and t > rt)):
-                    slot = first_slot + sizes[0] * sizes[1] * (z + sizes[2] * t)
+                slot = slot_at[keys[m] - low]
+                if slot >= 0:
                     if fill:
                         src[starts[slot] + counts[slot]] = m
                         dst[starts[slot] + counts[slot]] = i
                     counts[slot] += 1
                 m += 1
+
+
+@numba.njit(cache=True)
+def _window_slots(dx, dy, radii, sizes, z_step):  # pragma: no cover
+    """(2 rz z_step + 2 rt + 1,) slot of each key offset dz' z_step + dt' in the (dx, dy) column's window
+    (dz' = dz + rz, dt' = dt + rt), -1 for offsets of no slot or of a slot outside the positive half."""
+    rx, ry, rz, rt = radii[0], radii[1], radii[2], radii[3]
+    slot_at = np.full(2 * rz * z_step + 2 * rt + 1, -1, dtype=np.int64)
+    for z in range(2 * rz + 1):
+        for t in range(2 * rt + 1):
+            if dx != 0 or dy != 0 or z > rz or (z == rz and t > rt):
+                slot_at[z * z_step + t] = (dx + rx) + sizes[0] * ((dy + ry) + sizes[1] * (z + sizes[2] * t))
+    return slot_at
 
 
 def _positive_slots(offsets: torch.Tensor) -> list[int]:
@@ -144,15 +163,11 @@ def _positive_slots(offsets: torch.Tensor) -> list[int]:
 def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap:
     positive = _positive_slots(kernel_offsets(kernel_size))
     offsets = kernel_offsets(kernel_size).tolist()
-    num_slots = len(offsets)
-    center = num_slots // 2
-    rows = torch.arange(len(coords), device=coords.device)
     runs = _Runs(coords, time_padding=kernel_size[3] // 2)
     needed = {tuple(offsets[slot][:3]) for slot in positive}
     neighbour_runs = _cached_neighbour_runs(coords, runs, needed)
-    in_rows: list = [None] * num_slots
-    out_rows: list = [None] * num_slots
-    in_rows[center] = out_rows[center] = rows
+    empty = torch.empty(2, 0, dtype=torch.int64, device=coords.device)
+    found_pairs: list = [empty] * len(offsets)
     for offset in sorted(needed):
         candidates, base = runs.rows_base(neighbour_runs[offset])
         for slot in positive:
@@ -160,10 +175,9 @@ def _build_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
                 continue
             neighbour = runs.table.index_select(0, base + offsets[slot][3])
             found = (neighbour >= 0).nonzero().squeeze(1)
-            found_rows, found_neighbours = candidates.index_select(0, found), neighbour.index_select(0, found)
-            in_rows[slot], out_rows[slot] = found_neighbours, found_rows
-            in_rows[num_slots - 1 - slot], out_rows[num_slots - 1 - slot] = found_rows, found_neighbours
-    return KernelMap(in_rows, out_rows, center)
+            found_pairs[slot] = torch.stack([neighbour.index_select(0, found), candidates.index_select(0, found)])
+    counts = torch.tensor([0] + [p.shape[1] for p in found_pairs])
+    return KernelMap(torch.cat(found_pairs, 1), torch.cumsum(counts, 0), len(coords))
 
 
 class _Runs:
