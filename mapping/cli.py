@@ -46,6 +46,7 @@ def version() -> None:
 
 
 SENSOR_NAMES = ("hdl64", "vlp32", "os1-128", "livox-mid40", "livox-avia")
+LAYOUT_NAMES = ("grid", "angled", "curved", "arterial")
 
 
 @app.command(cls=Command)
@@ -59,12 +60,15 @@ def simulate(
         "--overwrite",
         help="Replace a sequence in OUT that simulate did not write (an earlier simulated drive is always replaced).",
     ),
+    layout: str = typer.Option(
+        None, "--layout", help=f"Street layout: {', '.join(LAYOUT_NAMES)} (default: drawn from the seed)."
+    ),
 ) -> None:
     """Simulate a labelled drive through a procedural street scene with moving and parked agents."""
     from mapping.simulation.drive import check_arguments
 
     try:
-        check_arguments(out, sensor, scans, seed, overwrite)
+        check_arguments(out, sensor, scans, seed, overwrite, layout)
     except FileExistsError as error:
         fail(f"{error} (pass --overwrite to replace it)", status=2)
     except ValueError as error:
@@ -85,6 +89,7 @@ def simulate(
                 seed,
                 progress=lambda done, _total: bar.update(task, completed=done),
                 overwrite=overwrite,
+                layout=layout,
             )
         except OSError as error:
             fail(error)

@@ -1,4 +1,5 @@
-"""A simulated drive: layout, loaders, poses against scans and mesh, labels against agent boxes, determinism."""
+"""A simulated drive in every street layout: files, loaders, poses against scans and mesh, labels against agent
+boxes, determinism."""
 
 import json
 from pathlib import Path
@@ -13,20 +14,34 @@ from mapping.io.poses import interpolate_poses, read_kitti_poses
 from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, read_calib, semantic_class
 from mapping.simulation.drive import build_world
 from mapping.simulation.geometry import poses_from, rotation_matrices
+from mapping.simulation.layouts import LAYOUTS
 from mapping.simulation.sensors import SENSORS
 from mapping.simulation.trajectory import Trajectory
+from tests.street_scenes import in_lanes
 
 SCANS = 5
 PERIOD = 0.1
 
 
+@pytest.fixture(scope="module", params=LAYOUTS)
+def layout(request) -> str:
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def drive(tmp_path_factory) -> Path:
-    """`mosmap simulate OUT --sensor hdl64 --scans 5 --seed 0`, run through the CLI."""
+def drive(tmp_path_factory, layout) -> Path:
+    """`mosmap simulate OUT --sensor hdl64 --scans 5 --seed 0 --layout LAYOUT`, run through the CLI."""
     out = tmp_path_factory.mktemp("drive")
-    result = CliRunner().invoke(app, ["simulate", str(out), "--sensor", "hdl64", "--scans", str(SCANS), "--seed", "0"])
+    arguments = ["simulate", str(out), "--sensor", "hdl64", "--scans", str(SCANS), "--seed", "0", "--layout", layout]
+    result = CliRunner().invoke(app, arguments)
     assert result.exit_code == 0, result.output
     return out
+
+
+@pytest.fixture(scope="module")
+def world(layout):
+    """The world the drive was cast in."""
+    return build_world(SENSORS["hdl64"], SCANS, 0, layout)
 
 
 @pytest.fixture(scope="module")
@@ -84,12 +99,11 @@ def test_kiss_icp_kitti_loader_reads_the_drive(drive, sequence):
     np.testing.assert_allclose(dataset.gt_poses, sequence.poses, atol=1e-5)
 
 
-def test_poses_txt_is_in_the_camera_frame_and_tr_turns_it_into_the_true_lidar_poses(drive, sequence):
+def test_poses_txt_is_in_the_camera_frame_and_tr_turns_it_into_the_true_lidar_poses(drive, sequence, world):
     folder = drive / "sequences" / "00"
     tr = read_calib(folder / "calib.txt")["Tr"]
     assert not np.allclose(tr, np.eye(4), atol=0.1), "KITTI-like, non-identity Tr"
     camera = read_kitti_poses(folder / "poses.txt")
-    world = build_world(SENSORS["hdl64"], SCANS, 0)
     state = world.ego.sample((np.arange(SCANS) + 1) * PERIOD)
     truth = poses_from(state["position"], state["yaw"], state["pitch"], state["roll"])
     np.testing.assert_allclose(np.linalg.inv(tr) @ camera @ tr, truth, atol=1e-6)
@@ -109,6 +123,14 @@ def test_deskewed_static_points_lie_on_the_static_mesh(world_points, mesh_scene,
         assert np.percentile(skewed_distance, 90) > 1.5 * np.percentile(distance, 90), (
             "scans carry the motion within the sweep"
         )
+
+
+def test_no_static_point_stands_over_a_driving_lane(world_points, world):
+    for points, world_xyz, labels, _ in world_points:
+        static = (semantic_class(labels) == 9) & (np.linalg.norm(points, axis=1) > 3.0)  # the carrier car aside
+        # a few mixed pixels (a corner pole's edge against a facade across a junction) float over the cross street;
+        # a wall, pole or parked car standing in a lane would give hundreds
+        assert in_lanes(world, world_xyz[static]).sum() <= 20, "agents and clutter only"
 
 
 def test_consecutive_scans_align_with_the_true_poses(world_points):
@@ -170,10 +192,9 @@ def test_static_points_are_not_on_moving_agents(world_points, sequence):
             assert not (in_box(local, agent["box"], -0.15) & (speed > 0.1)).any()
 
 
-def test_agents_file_reads_back_the_simulated_agents(sequence):
+def test_agents_file_reads_back_the_simulated_agents(sequence, world):
     from mapping.simulation.agents import read_agents
 
-    world = build_world(SENSORS["hdl64"], SCANS, 0)
     agents = read_agents(sequence.folder / "agents.json")
     assert [(a.id, a.kind, a.behaviour, a.length) for a in agents] == [
         (a.id, a.kind, a.behaviour, a.length) for a in world.agents
@@ -183,10 +204,9 @@ def test_agents_file_reads_back_the_simulated_agents(sequence):
         np.testing.assert_array_equal(mine.trajectory.yaw, truth.trajectory.yaw)
 
 
-def test_static_mesh_holds_parked_cars(sequence):
+def test_static_mesh_holds_parked_cars(sequence, world):
     static_mesh = load_mesh(sequence.folder / "static_mesh.ply")
     vertices, triangles = static_mesh.vertices, static_mesh.faces
-    world = build_world(SENSORS["hdl64"], SCANS, 0)
     np.testing.assert_array_equal(triangles, world.static_mesh.triangles)
     np.testing.assert_allclose(vertices, world.static_mesh.vertices, atol=1e-6)
     from mapping.simulation.meshes import MATERIAL_ID

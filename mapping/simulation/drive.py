@@ -32,15 +32,17 @@ import numpy as np
 
 from mapping.io.mesh_io import mesh_from_arrays, save_mesh
 from mapping.io.semantic_kitti import write_calib, write_sequence_poses, write_sequence_scan, write_times
-from mapping.simulation.agents import MOVING_SPEED, SAMPLE_DT, Agent, AgentFactory, EgoMotion
+from mapping.simulation.agents import MOVING_SPEED, SAMPLE_DT, Agent, EgoMotion
 from mapping.simulation.geometry import poses_from
+from mapping.simulation.layouts import LAYOUTS, Layout, generate_layout
 from mapping.simulation.meshes import Mesh
 from mapping.simulation.raycast import AgentAtlas, SweepCaster
-from mapping.simulation.routes import Path as RoutePath
-from mapping.simulation.routes import grid_route, junctions_along, lane_corners
+from mapping.simulation.routes import Route, junctions_along, plan_route
 from mapping.simulation.sensors import SENSORS, Sensor
 from mapping.simulation.static_scene import NEAR_ROUTE, StaticSceneBuilder
-from mapping.simulation.streets import EGO_STREET_OFFSET, LANE_WIDTH, StreetGrid, Terrain
+from mapping.simulation.streets import StreetNetwork
+from mapping.simulation.terrain import Terrain
+from mapping.simulation.traffic import AgentFactory
 from mapping.simulation.trajectory import SpeedPlan, Stop, Trajectory, plan_motion
 from mosmap_common import atomic_path, write_text_atomic
 
@@ -55,46 +57,68 @@ KITTI_TR = np.array(
 )
 KITTI_P0 = np.array([[718.856, 0.0, 607.1928, 0.0], [0.0, 718.856, 185.2157, 0.0], [0.0, 0.0, 1.0, 0.0]])
 EGO_BACKWARD = 80.0  # metres of ego path behind the origin (room for followers)
+EGO_FREE_FROM = EGO_BACKWARD + 45.0  # metres of ego path before its first turn, stop or speed change
 EGO_DT = 0.01
 
 
 @dataclass
 class World:
-    """Everything one drive needs: the ego's trajectory, the static scene, the agents."""
+    """Everything one drive needs: the layout, the ego's trajectory, the static scene, the agents."""
 
     sensor: Sensor
     scans: int
-    grid: StreetGrid
+    layout: str
+    network: StreetNetwork
     terrain: Terrain
     ego: Trajectory
     static_mesh: Mesh
     agents: list[Agent]
 
 
-def ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, period: float) -> EgoMotion:
-    """The ego's route and arc length over time: constant speed through the origin at the end of sweep 0,
-    then speed changes, slow-downs in turns and stops before some junctions."""
-    start_speed = float(rng.uniform(6.0, 10.0))
-    length = EGO_BACKWARD + 14.0 * (duration + 12.0) + 100.0
-    waypoints = grid_route(
-        grid, rng, np.array([-EGO_BACKWARD, EGO_STREET_OFFSET]), np.array([1.0, 0.0]), length, 0.45, EGO_BACKWARD + 45.0
+def route_length(duration: float) -> float:
+    """Metres of ego route planned for a drive of `duration` seconds (more than it can drive)."""
+    return EGO_BACKWARD + 14.0 * (duration + 12.0) + 100.0
+
+
+def place_ego(layout: Layout, rng: np.random.Generator, duration: float) -> Route:
+    """The ego's route through `layout`, in the world frame: the layout is moved so that the ego's lane is at the
+    origin, heading +x, `EGO_BACKWARD` metres along the route (where the first sweep ends)."""
+    network = StreetNetwork(layout.streets)
+    start = layout.ego_s - EGO_BACKWARD
+    route = plan_route(
+        network, rng, layout.ego_street, start, 1, route_length(duration), layout.turn_probability, EGO_FREE_FROM
     )
-    path = RoutePath.from_polyline(lane_corners(waypoints, LANE_WIDTH / 2))
-    free_from = EGO_BACKWARD + 45.0
+    x, y, heading = route.path(lambda street: street.lane_offset(layout.ego_lane)).at(EGO_BACKWARD)
+    c, s = np.cos(-heading), np.sin(-heading)
+    moved = network.transformed(-float(heading), -np.array([[c, -s], [s, c]]) @ np.array([x, y]))
+    return Route(moved, route.legs)
+
+
+def ego_motion(
+    rng: np.random.Generator, route: Route, lane: int, duration: float, period: float, dense: bool = False
+) -> EgoMotion:
+    """The ego's lane path along `route` and its arc length over time: constant speed through the origin at the
+    end of sweep 0, then speed changes, slow-downs in turns and stops before some junctions (more and longer in
+    `dense` traffic)."""
+    start_speed = float(rng.uniform(6.0, 10.0))
+    path = route.path(lambda street: street.lane_offset(lane))
     cruise = np.full(len(path.s), start_speed)
-    position = free_from
+    position = EGO_FREE_FROM
     while position < path.length:
         span = rng.uniform(40, 120)
-        cruise[(path.s >= position) & (path.s < position + span)] = rng.uniform(6.0, 13.9)
+        cruise[(path.s >= position) & (path.s < position + span)] = rng.uniform(4.0 if dense else 6.0, 13.9)
         position += span
     candidates = [
-        s_junction - 14.0 for _, s_junction, _ in junctions_along(path, grid) if s_junction - 14.0 > free_from
+        s_junction - 14.0
+        for _, s_junction, _ in junctions_along(path, route.network)
+        if s_junction - 14.0 > EGO_FREE_FROM
     ]
-    chosen = [s_stop for s_stop in candidates if rng.random() < 0.4]
-    reachable = [s_stop for s_stop in candidates if s_stop < free_from + 6.0 * duration]
-    if reachable and not any(s_stop < free_from + 6.0 * duration for s_stop in chosen):
+    chosen = [s_stop for s_stop in candidates if rng.random() < (0.6 if dense else 0.4)]
+    reachable = [s_stop for s_stop in candidates if s_stop < EGO_FREE_FROM + 6.0 * duration]
+    if reachable and not any(s_stop < EGO_FREE_FROM + 6.0 * duration for s_stop in chosen):
         chosen.append(reachable[0])
-    stops = [Stop(s_stop, float(rng.uniform(1.0, 4.0))) for s_stop in sorted(chosen)]
+    dwell = (2.0, 8.0) if dense else (1.0, 4.0)
+    stops = [Stop(s_stop, float(rng.uniform(*dwell))) for s_stop in sorted(chosen)]
     times = np.arange(0.0, duration + 10.0, EGO_DT)
     s, _ = plan_motion(
         path,
@@ -102,7 +126,7 @@ def ego_motion(rng: np.random.Generator, grid: StreetGrid, duration: float, peri
         times,
         EGO_BACKWARD - start_speed * period,
     )
-    return EgoMotion(path, times, s, start_speed, waypoints)
+    return EgoMotion(times, s, start_speed, path, route, lane)
 
 
 def _ego_trajectory(motion: EgoMotion, terrain: Terrain, mount_height: float) -> Trajectory:
@@ -113,27 +137,37 @@ def _ego_trajectory(motion: EgoMotion, terrain: Terrain, mount_height: float) ->
     return Trajectory(0.0, EGO_DT, position, heading, pitch, roll, speed, motion.s - motion.s[0])
 
 
-def build_world(sensor: Sensor, scans: int, seed: int) -> World:
-    """Generate the street scene, the ego drive and the agents for `scans` sweeps of `sensor`."""
+def draw_layout(seed: int) -> str:
+    """The layout a seed's drive takes place in (one of LAYOUTS)."""
+    return str(LAYOUTS[np.random.default_rng(np.random.SeedSequence([seed, 3])).integers(len(LAYOUTS))])
+
+
+def build_world(sensor: Sensor, scans: int, seed: int, layout: str | None = None) -> World:
+    """Generate the street scene, the ego drive and the agents for `scans` sweeps of `sensor`, in `layout` (one of
+    LAYOUTS; default: the seed's, `draw_layout`)."""
     layout_rng, agent_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     duration = scans * sensor.period
-    grid = StreetGrid.generate(layout_rng, EGO_BACKWARD + 14.0 * (duration + 12.0) + 300.0)
-    motion = ego_motion(layout_rng, grid, duration, sensor.period)
-    terrain = Terrain.generate(layout_rng, grid, -sensor.mount_height)
+    name = layout or draw_layout(seed)
+    plan = generate_layout(layout_rng, name, route_length(duration) + 200.0)
+    route = place_ego(plan, layout_rng, duration)
+    motion = ego_motion(layout_rng, route, plan.ego_lane, duration, sensor.period, plan.dense)
+    network = route.network
+    terrain = Terrain.generate(layout_rng, network, -sensor.mount_height)
     driven = motion.path.s <= float(np.interp(duration + 1.0, motion.times, motion.s)) + 40.0
     route_xy = motion.path.xy[driven & (motion.path.s >= EGO_BACKWARD - 40.0)]
     low, high = route_xy.min(axis=0) - NEAR_ROUTE, route_xy.max(axis=0) + NEAR_ROUTE
-    scene = StaticSceneBuilder(layout_rng, grid, terrain, route_xy).build((low[0], high[0], low[1], high[1]))
-    factory = AgentFactory(agent_rng, grid, terrain, motion, duration)
+    scene = StaticSceneBuilder(layout_rng, network, terrain, route_xy).build((low[0], high[0], low[1], high[1]))
+    factory = AgentFactory(agent_rng, network, terrain, motion, duration, plan.dense)
     factory.add_ego_lane_companions()
-    factory.add_oncoming(3 + int(duration / 3))
+    factory.add_oncoming((3 + int(duration / 3)) * (2 if plan.dense else 1))
+    if plan.dense:
+        factory.add_lane_queues(1 + int(duration / 15))
     factory.add_cross_traffic(2)
     factory.add_cyclists(1 + int(duration / 8))
     factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
     factory.add_pedestrians(2 + int(duration / 3), 2)
-    return World(
-        sensor, scans, grid, terrain, _ego_trajectory(motion, terrain, sensor.mount_height), scene.mesh, factory.agents
-    )
+    ego = _ego_trajectory(motion, terrain, sensor.mount_height)
+    return World(sensor, scans, name, network, terrain, ego, scene.mesh, factory.agents)
 
 
 def _agents_document(world: World, seed: int) -> dict:
@@ -144,6 +178,7 @@ def _agents_document(world: World, seed: int) -> dict:
         "sensor": sensor,
         "scans": world.scans,
         "scan_period": world.sensor.period,
+        "layout": world.layout,
         "frame": (
             "world = LiDAR frame of pose 0; "
             "agent pose = Rz(yaw) Ry(pitch) Rx(roll) about the ground point under the box centre"
@@ -203,13 +238,15 @@ def simulate(
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
     overwrite: bool = False,
+    layout: str | None = None,
 ) -> Path:
-    """Simulate a labelled drive into the SemanticKITTI root `out`; returns the sequence folder.
+    """Simulate a labelled drive into the SemanticKITTI root `out` (in `layout`, default the seed's); returns the
+    sequence folder.
 
     Bad arguments raise ValueError before anything is written (`check_arguments`); a failure while
     simulating leaves no folder behind that it created.
     """
-    check_arguments(out, sensor, scans, seed, overwrite)
+    check_arguments(out, sensor, scans, seed, overwrite, layout)
     out = Path(out)
     model = SENSORS[sensor]
     folder = out / "sequences" / "00"
@@ -217,7 +254,7 @@ def simulate(
         folder.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=".00.partial-", dir=folder.parent))
         try:
-            _write_drive(staging, model, scans, seed, progress)
+            _write_drive(staging, model, scans, seed, progress, layout)
             _move_into(staging, folder)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
@@ -225,12 +262,16 @@ def simulate(
     return folder
 
 
-def check_arguments(out: str | os.PathLike, sensor: str, scans: int, seed: int, overwrite: bool = False) -> None:
-    """ValueError with a one-line reason for arguments `simulate` cannot use: an unknown sensor, scans < 1,
-    a negative seed (numpy's seeds are non-negative), or an `out` that is, or lies under, a file; and
+def check_arguments(
+    out: str | os.PathLike, sensor: str, scans: int, seed: int, overwrite: bool = False, layout: str | None = None
+) -> None:
+    """ValueError with a one-line reason for arguments `simulate` cannot use: an unknown sensor or layout,
+    scans < 1, a negative seed (numpy's seeds are non-negative), or an `out` that is, or lies under, a file; and
     FileExistsError where `out` holds a sequence simulate did not write and `overwrite` is off."""
     if sensor not in SENSORS:
         raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
+    if layout is not None and layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
     if scans < 1:
         raise ValueError(f"scans must be at least 1, got {scans}")
     if seed < 0:
@@ -257,12 +298,17 @@ def _removed_on_failure(out: Path, *inside: Path) -> Iterator[None]:
 
 
 def _write_drive(
-    folder: Path, model: Sensor, scans: int, seed: int, progress: Callable[[int, int], None] | None
+    folder: Path,
+    model: Sensor,
+    scans: int,
+    seed: int,
+    progress: Callable[[int, int], None] | None,
+    layout: str | None,
 ) -> None:
     """Simulate and write every file of the sequence folder."""
-    world = build_world(model, scans, seed)
+    world = build_world(model, scans, seed, layout)
     calibration = model.calibrate(np.random.default_rng(np.random.SeedSequence([seed, 2])))
-    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(world.agents), world.grid, calibration)
+    caster = SweepCaster(model, world.static_mesh, world.agents, AgentAtlas(world.agents), world.network, calibration)
     noise_seeds = np.random.SeedSequence([seed, 1]).spawn(scans)
     for k in range(scans):
         sweep = caster.cast(world.ego, k * model.period, k, np.random.default_rng(noise_seeds[k]))

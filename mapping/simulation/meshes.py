@@ -6,6 +6,7 @@ dropout; `SPECULAR`, `TRANSMISSION`, `POROUS` and `RETROREFLECTIVE` name the mat
 otherwise (see `mapping.simulation.optics`).
 """
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -141,11 +142,16 @@ def cylinder(radius: float, height: float, segments: int = 10, material: str = "
     return Mesh(vertices, triangles, np.full(len(triangles), MATERIAL_ID[material], dtype=np.int32))
 
 
+@functools.cache
 def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit icosphere (vertices, triangles), built once per subdivision level and shared read-only."""
     import trimesh
 
     sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
-    return np.asarray(sphere.vertices), np.asarray(sphere.faces, dtype=np.int64)
+    vertices, triangles = np.array(sphere.vertices), np.array(sphere.faces, dtype=np.int64)
+    vertices.setflags(write=False)
+    triangles.setflags(write=False)
+    return vertices, triangles
 
 
 def blob(

@@ -32,7 +32,7 @@ from mapping.simulation.people import (
 )
 from mapping.simulation.sensors import Calibration, Sensor
 from mapping.simulation.shapes import ego_body_mesh
-from mapping.simulation.streets import StreetGrid
+from mapping.simulation.streets import StreetNetwork
 from mapping.simulation.trajectory import Trajectory
 from mapping.simulation.vehicles import vehicle_mesh
 
@@ -111,12 +111,12 @@ class SweepCaster:
         static_mesh: Mesh,
         agents: list[Agent],
         atlas: AgentAtlas,
-        grid: StreetGrid | None = None,
+        network: StreetNetwork | None = None,
         calibration: Calibration | None = None,
     ) -> None:
         self.sensor = sensor
         self.calibration = calibration
-        self.grid = grid
+        self.network = network
         self.static_materials = np.asarray(static_mesh.materials)
         self.static_scene = _scene(static_mesh)
         self.atlas = atlas
@@ -143,10 +143,10 @@ class SweepCaster:
 
         t_hit, primitive, normal = _cast(self.static_scene, ray_origins, flat_dirs)
         material = self.static_materials[np.minimum(primitive, len(self.static_materials) - 1)]
-        if self.grid is not None:
+        if self.network is not None:
             road = np.isfinite(t_hit) & (material == MATERIAL_ID["asphalt"])
             where = ray_origins[road] + flat_dirs[road] * t_hit[road, None]
-            material[np.nonzero(road)[0][self.grid.on_marking(where[:, 0], where[:, 1])]] = MATERIAL_ID["marking"]
+            material[np.nonzero(road)[0][self.network.on_marking(where[:, 0], where[:, 1])]] = MATERIAL_ID["marking"]
         labels = np.full(len(t_hit), STATIC, dtype=np.uint32)
         centre = local_dirs.mean(axis=1)
         centre /= np.linalg.norm(centre, axis=1, keepdims=True)

@@ -1,9 +1,12 @@
 """Everything that never moves during a drive: rough ground, buildings with facade detail, trees, bushes,
 hedges, grass verges, street lamps, signs, traffic lights, walls, fences, small clutter (`clutter`), car
-parks and parked cars, near the ego's route.
+parks and parked cars, near the ego's route, laid out along each street (straight or curved) between the
+mouths of its junctions.
 
 Parking lanes are cut into 6 m spots. Runs of three free spots are kept for the agents that park or
-leave during the drive (their middle spot), so manoeuvres never clip a parked car.
+leave during the drive (their middle spot), so manoeuvres never clip a parked car. Buildings, car parks and
+the walls between them stand behind the sidewalks: one that would reach a road or sidewalk of any street,
+or into a building placed before, is left out (or built half as wide).
 """
 
 from dataclasses import dataclass
@@ -11,11 +14,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mapping.simulation.agents import PARKED_MIX, PARKING_OFFSET, ParkingSpot, draw_kind
+from mapping.simulation.agents import PARKED_MIX, ParkingSpot, draw_kind
 from mapping.simulation.clutter import clutter_item
 from mapping.simulation.meshes import MATERIAL_ID, Mesh, boxes, cylinder
 from mapping.simulation.shapes import bush_mesh, hedge_mesh, tree_mesh
-from mapping.simulation.streets import Street, StreetGrid, Terrain
+from mapping.simulation.streets import Junction, Street, StreetNetwork
+from mapping.simulation.terrain import Terrain
 from mapping.simulation.vehicles import sample_vehicle, vehicle_mesh
 
 SPOT_LENGTH = 6.0
@@ -23,6 +27,8 @@ NEAR_ROUTE = 130.0  # metres: objects farther from the route are left out
 CAR_PARK_DEPTH, CAR_PARK_BAY, CAR_PARK_OCCUPANCY = 17.0, 2.6, 0.7  # metres, metres, share of bays taken
 CLUTTER_NEAR = 70.0  # metres: small clutter farther from the route is left out
 CLUTTER_SPACING = (4.0, 12.0)  # metres between clutter items along a footway
+LOT_CLEARANCE = 0.2  # metres a footprint keeps behind the back of every sidewalk
+FOOTPRINT_STEP = 2.0  # metres between the points a footprint is checked at
 
 
 @dataclass
@@ -31,28 +37,16 @@ class StaticScene:
     free_spots: list[ParkingSpot]  # middle spots of reserved free runs near the route
 
 
-def _frame(axis: int, along: np.ndarray, across: np.ndarray) -> np.ndarray:
-    """(N,2) world xy of positions given along a street of `axis` and across it."""
-    return np.stack([along, across], axis=1) if axis == 0 else np.stack([across, along], axis=1)
-
-
-def _segments(grid: StreetGrid, street: Street, margin: float) -> list[tuple[float, float]]:
-    """Stretches (start, end) of a street between cross streets, `margin` metres clear of each junction."""
-    cross = sorted(grid.streets(1 - street.axis), key=lambda s: s.offset)
-    return [
-        (a.offset + a.half_width + margin, b.offset - b.half_width - margin)
-        for a, b in zip(cross[:-1], cross[1:], strict=True)
-        if b.offset - b.half_width - a.offset - a.half_width > 2 * margin + 5
-    ]
-
-
 class StaticSceneBuilder:
-    def __init__(self, rng: np.random.Generator, grid: StreetGrid, terrain: Terrain, route_xy: np.ndarray) -> None:
+    def __init__(
+        self, rng: np.random.Generator, network: StreetNetwork, terrain: Terrain, route_xy: np.ndarray
+    ) -> None:
         self.rng = rng
-        self.grid = grid
+        self.network = network
         self.terrain = terrain
         self.route = cKDTree(route_xy[:: max(1, len(route_xy) // 4000)])
         self.parts: list[Mesh] = []
+        self.footprints: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (corner, along * width, inward * depth)
 
     def near(self, xy: np.ndarray, distance: float = NEAR_ROUTE) -> np.ndarray:
         return self.route.query(np.atleast_2d(xy))[0] < distance
@@ -65,27 +59,52 @@ class StaticSceneBuilder:
     def build(self, bounds: tuple[float, float, float, float]) -> StaticScene:
         self.parts.append(self.terrain.mesh(*bounds, rng=self.rng))
         free = []
-        for street in self.grid.x_streets + self.grid.y_streets:
-            for start, end in _segments(self.grid, street, 0.0):
-                for side in (-1.0, 1.0):
-                    self._street_side(street, start, end, side)
-                    self._clutter(street, start, end, side)
-                    if street.parking:
-                        free += self._parking(street, start + 8.0, end - 8.0, side)
-            self._junction_furniture(street)
-        self._blocks()
+        stretches = [(k, street, *span) for k, street in enumerate(self.network.streets) for span in self._stretches(k)]
+        for index, street, start, end in stretches:
+            for side in (-1.0, 1.0):
+                self._street_side(street, start, end, side)
+                self._clutter(street, start, end, side)
+                if street.parking:
+                    free += self._parking(index, start + 8.0, end - 8.0, side)
+        for junction in self.network.junctions:
+            self._traffic_lights(junction)
+        for _, street, start, end in stretches:
+            for side in (-1.0, 1.0):
+                self._frontage(street, start, end, side)
         return StaticScene(Mesh.concatenate(self.parts), free)
 
+    def _stretches(self, index: int) -> list[tuple[float, float]]:
+        """(start, end) arc lengths of the stretches of street `index` between its junctions' mouths (where the
+        other street's half width crosses this one's) that come within `NEAR_ROUTE` of the route."""
+        street = self.network.streets[index]
+        samples = np.arange(0.0, street.length, 2.0)
+        near = self.near(street.point(samples, np.zeros(len(samples))), NEAR_ROUTE + street.half_width)
+        if not near.any():
+            return []
+        low, high = samples[near][0], samples[near][-1] + 2.0
+        edges = [0.0]
+        for s, junction in self.network.junctions_of(index):
+            other = self.network.streets[junction.other(index)[0]]
+            sine = max(self.network.crossing_sine(junction), 0.3)
+            half = (other.half_width + street.half_width * np.sqrt(1 - sine**2)) / sine
+            edges += [s - half, s + half]
+        edges.append(street.length)
+        return [
+            (max(a, low), min(b, high))
+            for a, b in zip(edges[::2], edges[1::2], strict=True)
+            if min(b, high) - max(a, low) > 5.0
+        ]
+
     def _street_side(self, street: Street, start: float, end: float, side: float) -> None:
-        """Trees, lamps and signs on the curb side of a sidewalk, away from the junction corners; along a grass
+        """Trees, lamps and signs on the kerb side of a sidewalk, away from the junction corners; along a grass
         verge, a regular row of trees in it."""
-        across = street.offset + side * (street.half_road + (street.verge / 2 if street.verge else 0.6))
-        facing = (0.0 if street.axis == 0 else np.pi / 2) + (np.pi / 2 if side < 0 else -np.pi / 2)
+        across = side * (street.half_road + (street.verge / 2 if street.verge else 0.6))
         tree_share, spacing = (0.75, (7.0, 11.0)) if street.verge else (0.45, (7.0, 16.0))
         position = start + 6.0 + self.rng.uniform(0, 6)
         while position < end - 6.0:
-            xy = _frame(street.axis, np.array([position]), np.array([across]))[0]
+            xy = street.point(np.array([position]), np.array([across]))[0]
             if self.near(xy)[0]:
+                facing = float(street.heading(np.array([position]))[0]) - side * np.pi / 2
                 roll = self.rng.random()
                 if roll < tree_share:
                     self.place(tree_mesh(self.rng, self.rng.uniform(5, 10), self.rng.uniform(1.5, 3.0)), xy, 0.0)
@@ -103,20 +122,22 @@ class StaticSceneBuilder:
         kerb = street.half_road + street.verge + 0.45
         position = start + self.rng.uniform(1, 6)
         while position < end - 2.0:
-            across = street.offset + side * (kerb if self.rng.random() < 0.6 else street.half_width - 0.5)
-            xy = _frame(street.axis, np.array([position]), np.array([across]))[0]
+            across = side * (kerb if self.rng.random() < 0.6 else street.half_width - 0.5)
+            xy = street.point(np.array([position]), np.array([across]))[0]
             if self.near(xy, CLUTTER_NEAR)[0]:
-                self.place(clutter_item(self.rng), xy, (0.0 if street.axis == 0 else np.pi / 2))
+                self.place(clutter_item(self.rng), xy, float(street.heading(np.array([position]))[0]))
             position += self.rng.uniform(*CLUTTER_SPACING)
 
-    def _parking(self, street: Street, start: float, end: float, side: float) -> list[ParkingSpot]:
-        """Fill a parking lane with parked cars; returns the spots kept free for parking agents."""
+    def _parking(self, index: int, start: float, end: float, side: float) -> list[ParkingSpot]:
+        """Fill a parking lane of street `index` with parked cars; returns the spots kept free for parking agents."""
+        street = self.network.streets[index]
         count = int((end - start) // SPOT_LENGTH)
+        if count < 1:
+            return []
         centres = start + SPOT_LENGTH * (np.arange(count) + 0.5)
-        across = street.offset + side * PARKING_OFFSET
-        xy = _frame(street.axis, centres, np.full(count, across))
-        direction = np.zeros(2)
-        direction[street.axis] = -side if street.axis == 0 else side
+        xy = street.point(centres, np.full(count, side * street.parking_offset))
+        heading = street.heading(centres) + (np.pi if side > 0 else 0.0)  # the lanes left of the centre run back
+        direction = np.stack([np.cos(heading), np.sin(heading)], axis=1)
         reserved = np.zeros(count, dtype=bool)
         free = []
         near = self.near(xy, 60.0)
@@ -124,81 +145,96 @@ class StaticSceneBuilder:
         while k < count - 1:
             if near[k] and self.rng.random() < 0.12:
                 reserved[k - 1 : k + 2] = True
-                free.append(ParkingSpot(xy[k], direction.copy(), street.axis))
+                free.append(ParkingSpot(xy[k], direction[k], index, float(centres[k]), side))
                 k += 4
             else:
                 k += 1
-        heading = float(np.arctan2(direction[1], direction[0]))
         for k in range(count):
             if reserved[k] or not self.near(xy[k])[0] or self.rng.random() > 0.6:
                 continue
-            jitter = self.rng.uniform(-0.4, 0.4) * np.array([np.cos(heading), np.sin(heading)])
+            jitter = self.rng.uniform(-0.4, 0.4) * direction[k]
             self.place(
                 vehicle_mesh(sample_vehicle(self.rng, draw_kind(self.rng, PARKED_MIX))),
                 xy[k] + jitter,
-                heading + self.rng.normal(0, 0.03),
+                heading[k] + self.rng.normal(0, 0.03),
                 self.terrain.hills(*xy[k]),
             )
         return free
 
-    def _junction_furniture(self, street: Street) -> None:
-        """Traffic lights on the corners where this street meets the cross streets."""
-        for cross in self.grid.streets(1 - street.axis):
-            for a in (-1, 1):
-                for b in (-1, 1):
-                    along = cross.offset + a * (cross.half_road + 0.5)
-                    across = street.offset + b * (street.half_road + 0.5)
-                    xy = _frame(street.axis, np.array([along]), np.array([across]))[0]
-                    if self.near(xy, 90.0)[0] and self.rng.random() < 0.35:
-                        self.place(_traffic_light(), xy, float(self.rng.uniform(0, 2 * np.pi)))
+    def _traffic_lights(self, junction: Junction) -> None:
+        """Traffic lights on the corners of a junction, half a metre behind both kerbs."""
+        a, b = (self.network.streets[k] for k in junction.streets)
+        normals = np.array(
+            [
+                [-np.sin(h), np.cos(h)]
+                for h in (a.heading(np.array([junction.s[0]]))[0], b.heading(np.array([junction.s[1]]))[0])
+            ]
+        )
+        for sign_a in (-1, 1):
+            for sign_b in (-1, 1):
+                offsets = np.array([sign_a * (a.half_road + 0.5), sign_b * (b.half_road + 0.5)])
+                xy = junction.centre + np.linalg.solve(normals, offsets)
+                if self.near(xy, 90.0)[0] and self.network.locate(*xy[:, None]).walk[0] and self.rng.random() < 0.35:
+                    self.place(_traffic_light(), xy, float(self.rng.uniform(0, 2 * np.pi)))
 
-    def _blocks(self) -> None:
-        """Buildings along the edges of each block, gaps closed by walls, fences or hedges."""
-        for low_y, high_y in zip(self.grid.x_streets[:-1], self.grid.x_streets[1:], strict=True):
-            for low_x, high_x in zip(self.grid.y_streets[:-1], self.grid.y_streets[1:], strict=True):
-                x0, x1 = low_x.offset + low_x.half_width, high_x.offset - high_x.half_width
-                y0, y1 = low_y.offset + low_y.half_width, high_y.offset - high_y.half_width
-                if x1 - x0 < 20 or y1 - y0 < 20:
-                    continue
-                style = {
-                    "height": self.rng.uniform(6, 22),
-                    "setback": self.rng.uniform(0, 3),
-                    "light": self.rng.random() < 0.5,
-                    "hedges": self.rng.random() < 0.6,
-                }
-                edges = [
-                    (np.array([x0, y0]), np.array([1.0, 0.0]), x1 - x0),
-                    (np.array([x1, y1]), np.array([-1.0, 0.0]), x1 - x0),
-                    (np.array([x1, y0]), np.array([0.0, 1.0]), y1 - y0),
-                    (np.array([x0, y1]), np.array([0.0, -1.0]), y1 - y0),
-                ]
-                for origin, along, length in edges:
-                    self._frontage(origin, along, length, style)
-
-    def _frontage(self, origin: np.ndarray, along: np.ndarray, length: float, style: dict) -> None:
-        """Buildings (behind a hedge where set back), gap fillers and car parks along one block edge, which
-        starts at `origin` (the back of the sidewalk) and runs `length` metres along the unit `along`."""
-        inward = np.array([-along[1], along[0]])
-        yaw = float(np.arctan2(along[1], along[0]))
-        position = self.rng.uniform(0, 4)
-        while position < length - 6:
+    def _frontage(self, street: Street, start: float, end: float, side: float) -> None:
+        """Buildings (behind a hedge where set back), gap fillers and car parks along one side of a stretch, facing
+        the street from behind its sidewalk."""
+        style = {
+            "height": self.rng.uniform(6, 22),
+            "setback": self.rng.uniform(0, 3),
+            "light": self.rng.random() < 0.5,
+            "hedges": self.rng.random() < 0.6,
+        }
+        position = start + self.rng.uniform(0, 4)
+        while position < end - 6:
             roll = self.rng.random()
-            car_park = roll >= 0.9 and length - position > 20
-            width = min(self.rng.uniform(20, 45) if car_park else self.rng.uniform(8, 25), length - position)
-            edge = origin + along * (position + width / 2)
+            car_park = roll >= 0.9 and end - position > 20
+            width = min(self.rng.uniform(20, 45) if car_park else self.rng.uniform(8, 25), end - position)
+            middle = position + width / 2
+            heading = float(street.heading(np.array([middle]))[0])
+            along = side * np.array([np.cos(heading), np.sin(heading)])
+            inward = np.array([-along[1], along[0]])  # away from the street
+            edge = street.point(np.array([middle]), np.array([side * street.half_width]))[0]
             front = edge + inward * style["setback"]
+            yaw = float(np.arctan2(along[1], along[0]))
             if self.near(front)[0]:
                 if car_park:
-                    self._car_park(edge, along, inward, width)
+                    if self._claim(edge, along, inward, width, CAR_PARK_DEPTH):
+                        self._car_park(edge, along, inward, width)
                 elif roll < 0.76:
                     depth = self.rng.uniform(9, 16)
                     height = float(np.clip(style["height"] * self.rng.uniform(0.7, 1.3), 4, 30))
-                    self._building(front, along, inward, width, depth, height, style["light"])
-                    if style["setback"] > 1.3 and style["hedges"]:
-                        self.place(hedge_mesh(self.rng, width - 0.6), edge + inward * 0.6, yaw)
-                else:
+                    for built in (width, width / 2):
+                        if self._claim(edge, along, inward, built, style["setback"] + depth):
+                            self._building(front, along, inward, built, depth, height, style["light"])
+                            if style["setback"] > 1.3 and style["hedges"]:
+                                self.place(hedge_mesh(self.rng, built - 0.6), edge + inward * 0.6, yaw)
+                            break
+                elif self._claim(front, along, inward, width, 0.3):
                     self._gap_filler(front, along, width)
             position += width + (self.rng.uniform(2, 6) if self.rng.random() < 0.3 else 0.0)
+
+    def _claim(self, edge: np.ndarray, along: np.ndarray, inward: np.ndarray, width: float, depth: float) -> bool:
+        """Reserve the footprint `width` metres along `along` (centred on `edge`) and `depth` metres `inward` from
+        it, unless any of it lies on a road or sidewalk (within `LOT_CLEARANCE`) or in a footprint reserved before."""
+        u = np.linspace(-width / 2, width / 2, max(2, int(np.ceil(width / FOOTPRINT_STEP)) + 1))
+        v = np.linspace(
+            LOT_CLEARANCE + 0.1, max(depth, LOT_CLEARANCE + 0.1), max(2, int(np.ceil(depth / FOOTPRINT_STEP)) + 1)
+        )
+        points = edge + u[:, None, None] * along + v[None, :, None] * inward
+        points = points.reshape(-1, 2)
+        if (self.network.locate(points[:, 0], points[:, 1]).back < LOT_CLEARANCE).any():
+            return False
+        corner = edge - along * width / 2
+        for other_corner, other_along, other_inward in self.footprints:
+            local = points - other_corner
+            a = local @ other_along / (other_along @ other_along)
+            b = local @ other_inward / (other_inward @ other_inward)
+            if ((a > 0) & (a < 1) & (b > 0) & (b < 1)).any():
+                return False
+        self.footprints.append((corner, along * width, inward * depth))
+        return True
 
     def _car_park(self, edge: np.ndarray, along: np.ndarray, inward: np.ndarray, width: float) -> None:
         """An asphalt lot `width` metres along the street, `CAR_PARK_DEPTH` deep from `edge` (the middle of its

@@ -1,213 +1,306 @@
-"""The street grid and the ground: roads with curbs, sidewalks, lots, on gently rolling terrain.
+"""Streets and the network they form: where any point lies in it (road, sidewalk, lot; which street, how far
+along and across it), the junctions, the painted lines.
 
-Streets are straight and axis-aligned: `Street(axis=0, offset=Y)` runs along x at y = Y, `axis=1` runs
-along y at x = X. Each has two 3.5 m lanes, optional 2.3 m parking lanes, a 15 cm curb and a sidewalk.
-The world frame is the LiDAR frame of the first pose: the ego starts at the origin heading +x in the
-right lane of the street at y = 1.75, and the ground there is flat at z = -mount height.
+A street is a centre line (`paths.Path`, straight or curved) with `lanes` 3.5 m lanes a direction, an
+optional 2.3 m parking lane on each side, a 15 cm kerb and a sidewalk (part of it a grass verge). Traffic
+keeps right: the lanes right of the centre line run along the arc length, those left of it against it.
+Coordinates are metres in the world frame; `d` is the signed offset left of a centre line.
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from mapping.simulation.geometry import smoothstep
-from mapping.simulation.ground import GRASS, ROAD, WALK, ground_texture
-from mapping.simulation.meshes import MATERIAL_ID, Mesh
+from mapping.simulation.ground import GRASS, ROAD, WALK
+from mapping.simulation.paths import SAMPLE_SPACING, Path
 
 LANE_WIDTH = 3.5
 PARKING_WIDTH = 2.3
+KERB_MARGIN = 0.4  # metres of asphalt between the outer lane and the kerb where there is no parking lane
 CURB_HEIGHT = 0.15
-EGO_STREET_OFFSET = LANE_WIDTH / 2
 VERGE_SHARE = 0.35  # streets with a grass verge (and trees along it)
+LINE_HALF_WIDTH = 0.06  # painted lines are 12 cm wide
+DASH = 3.0  # metres painted, then as much left blank
+INDEX_CELL = 4.0  # metres: cells of the lookup of the streets near a point
+SLOTS = 2  # streets a lookup cell remembers (two meet at a junction)
 
 
 @dataclass(frozen=True)
 class Street:
-    """One straight street; `offset` is its centre line's y (axis 0) or x (axis 1) in metres."""
+    """One street: its centre line and cross-section (metres)."""
 
-    axis: int
-    offset: float
+    centre: Path
     parking: bool
     sidewalk: float
-    verge: float = 0.0  # metres of grass between the kerb and the footway (part of the sidewalk width)
+    verge: float = 0.0  # grass between the kerb and the footway (part of the sidewalk width)
+    lanes: int = 1  # a direction
+
+    @property
+    def length(self) -> float:
+        return self.centre.length
 
     @property
     def half_road(self) -> float:
-        """Centre line to curb, metres."""
-        return LANE_WIDTH + (PARKING_WIDTH if self.parking else 0.4)
+        """Centre line to kerb, metres."""
+        return self.lanes * LANE_WIDTH + (PARKING_WIDTH if self.parking else KERB_MARGIN)
 
     @property
     def half_width(self) -> float:
         """Centre line to the back of the sidewalk, metres."""
         return self.half_road + self.sidewalk
 
+    @property
+    def parking_offset(self) -> float:
+        """Centre line to the middle of a parking lane, metres."""
+        return self.lanes * LANE_WIDTH + PARKING_WIDTH / 2
+
+    def lane_offset(self, lane: int) -> float:
+        """Centre line to the middle of lane `lane` (0 next to the centre line; beyond the last: the last), metres."""
+        return (min(lane, self.lanes - 1) + 0.5) * LANE_WIDTH
+
+    def point(self, s: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """(N,2) world xy at arc length `s` and offset `d` left of the centre line."""
+        return self.centre.beside(s, d)
+
+    def heading(self, s: np.ndarray) -> np.ndarray:
+        """Heading (radians) of the centre line at arc length `s`."""
+        return self.centre.at(s)[2]
+
+    @cached_property
+    def _tree(self) -> cKDTree:
+        return cKDTree(self.centre.xy)
+
+    def project(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s, d) of points (N,2) from this street's nearest centre-line sample (s < 0 or > length beyond its ends)."""
+        xy = np.atleast_2d(xy)
+        _, index = self._tree.query(xy)
+        heading = self.centre.heading[index]
+        offset = xy - self.centre.xy[index]
+        along = offset[:, 0] * np.cos(heading) + offset[:, 1] * np.sin(heading)
+        across = offset[:, 1] * np.cos(heading) - offset[:, 0] * np.sin(heading)
+        return self.centre.s[index] + along, across
+
+    def transformed(self, angle: float, shift: np.ndarray) -> "Street":
+        return Street(self.centre.transformed(angle, shift), self.parking, self.sidewalk, self.verge, self.lanes)
+
+
+@dataclass(frozen=True)
+class Junction:
+    """Where two streets' centre lines cross (or one ends on the other): centre (2,), the streets' indices and the
+    arc length of the crossing on each."""
+
+    centre: np.ndarray
+    streets: tuple[int, int]
+    s: tuple[float, float]
+
+    def other(self, street: int) -> tuple[int, float]:
+        """(index, arc length here) of the street that is not `street`."""
+        k = 1 if self.streets[0] == street else 0
+        return self.streets[k], self.s[k]
+
+    def arc_length(self, street: int) -> float:
+        return self.s[0] if self.streets[0] == street else self.s[1]
+
 
 @dataclass
-class StreetGrid:
-    """Streets along x (`x_streets`, sorted by y) and along y (`y_streets`, sorted by x)."""
+class Place:
+    """Where points (N,) lie: the street whose road reaches nearest (`street`, -1 far from all), the arc length `s`
+    and offset `d` (left) on it and its unit tangent (N,2); `kerb` = |d| - half road there (negative on its road,
+    inf far away), `back` the least |d| - half width over the streets near (negative on a road or sidewalk), and
+    `covering` how many streets' half widths cover the point (2 inside a junction)."""
 
-    x_streets: list[Street]
-    y_streets: list[Street]
+    street: np.ndarray
+    s: np.ndarray
+    d: np.ndarray
+    tangent: np.ndarray
+    kerb: np.ndarray
+    back: np.ndarray
+    covering: np.ndarray
 
-    @staticmethod
-    def generate(rng: np.random.Generator, extent: float) -> "StreetGrid":
-        """A grid reaching `extent` metres from the origin in every direction, ego street at y = 1.75."""
+    @property
+    def road(self) -> np.ndarray:
+        return self.kerb < 0
 
-        def offsets(first: float) -> list[float]:
-            forward, backward = [first], [first - rng.uniform(70, 130)]
-            while forward[-1] < extent:
-                forward.append(forward[-1] + rng.uniform(70, 130))
-            while backward[-1] > -extent:
-                backward.append(backward[-1] - rng.uniform(70, 130))
-            return sorted(backward + forward)
+    @property
+    def walk(self) -> np.ndarray:
+        return (self.back < 0) & (self.kerb >= 0)
 
-        def street(axis: int, offset: float) -> Street:
-            sidewalk = float(rng.uniform(3.0, 4.5))
-            verge = float(rng.uniform(1.2, 0.45 * sidewalk)) if rng.random() < VERGE_SHARE else 0.0
-            return Street(axis, offset, bool(rng.random() < 0.75), sidewalk, verge)
 
-        x_offsets = offsets(EGO_STREET_OFFSET)
-        y_offsets = offsets(float(rng.uniform(45, 90)))
-        x_streets = [street(0, y) for y in x_offsets]
-        ego = x_offsets.index(EGO_STREET_OFFSET)
-        x_streets[ego] = Street(0, EGO_STREET_OFFSET, True, x_streets[ego].sidewalk, x_streets[ego].verge)
-        return StreetGrid(x_streets, [street(1, x) for x in y_offsets])
+class StreetNetwork:
+    """Streets, their junctions and a lookup of the streets near any point."""
 
-    def streets(self, axis: int) -> list[Street]:
-        return self.x_streets if axis == 0 else self.y_streets
+    def __init__(self, streets: list[Street], junctions: list[Junction] | None = None) -> None:
+        self.streets = streets
+        self.junctions = _junctions(streets, self._index) if junctions is None else junctions
+        self._attributes = {  # one value a street, and a 0 at index -1 for points near no street
+            name: np.array([getattr(street, name) for street in streets] + [0], dtype=np.float64)
+            for name in ("half_road", "half_width", "verge", "lanes", "parking")
+        }
 
-    def on_marking(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Boolean mask of road points on painted lines: the dashed centre line (3 m on, 3 m off, 12 cm wide)
-        and the solid lines at the parking lanes' edge, outside junctions."""
-        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-        marked = np.zeros(x.shape, dtype=bool)
-        for axis, across, along in ((0, y, x), (1, x, y)):
-            street = self._nearest(axis, across)
-            offset = np.abs(across - np.array([s.offset for s in self.streets(axis)])[street])
-            parking = np.array([s.parking for s in self.streets(axis)])[street]
-            cross = self._nearest(1 - axis, along)
-            cross_offsets = np.array([s.offset for s in self.streets(1 - axis)])
-            cross_widths = np.array([s.half_width for s in self.streets(1 - axis)])
-            outside_junction = np.abs(along - cross_offsets[cross]) > cross_widths[cross]
-            dashed = (offset < 0.06) & (np.mod(along, 6.0) < 3.0)
-            edge = parking & (np.abs(offset - LANE_WIDTH) < 0.06)
-            marked |= (dashed | edge) & outside_junction
-        return marked
-
-    def _nearest(self, axis: int, coordinate: np.ndarray) -> np.ndarray:
-        """Index of the street of `axis` whose centre line is nearest each coordinate (streets are sorted)."""
-        offsets = np.array([s.offset for s in self.streets(axis)])
-        right = np.clip(np.searchsorted(offsets, coordinate), 1, len(offsets) - 1)
-        return np.where(
-            np.abs(coordinate - offsets[right - 1]) <= np.abs(coordinate - offsets[right]), right - 1, right
+    def transformed(self, angle: float, shift: np.ndarray) -> "StreetNetwork":
+        """The network turned by `angle` radians about the origin, then moved by `shift` (2,) metres."""
+        c, s = np.cos(angle), np.sin(angle)
+        rotation = np.array([[c, -s], [s, c]])
+        return StreetNetwork(
+            [street.transformed(angle, shift) for street in self.streets],
+            [Junction(rotation @ j.centre + shift, j.streets, j.s) for j in self.junctions],
         )
 
-    def classify(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Boolean masks (road, sidewalk) for points (x, y)."""
-        road = np.zeros(np.shape(x), dtype=bool)
-        walk = np.zeros(np.shape(x), dtype=bool)
-        for streets, coordinate in ((self.x_streets, y), (self.y_streets, x)):
-            for street in streets:
-                distance = np.abs(coordinate - street.offset)
-                road |= distance < street.half_road
-                walk |= distance < street.half_width
-        return road, walk & ~road
+    def junctions_of(self, street: int) -> list[tuple[float, Junction]]:
+        """(arc length on `street`, junction) of the junctions on `street`, in arc-length order."""
+        return sorted(((j.arc_length(street), j) for j in self.junctions if street in j.streets), key=lambda x: x[0])
+
+    def crossing_sine(self, junction: Junction) -> float:
+        """|sin| of the angle between the two streets at `junction`."""
+        (a, b), (sa, sb) = junction.streets, junction.s
+        return float(abs(np.sin(self.streets[a].heading(sa) - self.streets[b].heading(sb))))
+
+    @cached_property
+    def _index(self) -> "_StreetIndex":
+        return _StreetIndex(self.streets)
+
+    def locate(self, x: np.ndarray, y: np.ndarray) -> Place:
+        """Where points (x, y) (arrays of one shape, flattened) lie in the network."""
+        xy = np.stack([np.ravel(x), np.ravel(y)], axis=1).astype(np.float64)
+        candidates = self._index.candidates(xy)
+        half_road, half_width = self._attributes["half_road"], self._attributes["half_width"]
+        kerb = np.where(candidates["valid"], np.abs(candidates["d"]) - half_road[candidates["street"]], np.inf)
+        back = np.where(candidates["valid"], np.abs(candidates["d"]) - half_width[candidates["street"]], np.inf)
+        best = np.argmin(kerb, axis=0)
+        rows = np.arange(len(xy))
+        pick = {name: value[best, rows] for name, value in candidates.items()}
+        return Place(
+            np.where(pick["valid"], pick["street"], -1),
+            pick["s"],
+            pick["d"],
+            pick["tangent"],
+            kerb[best, rows],
+            back.min(axis=0),
+            (back < 0).sum(axis=0),
+        )
 
     def surface_kind(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """`ground.ROAD`, `ground.WALK` or `ground.GRASS` (lots and verges) for points (x, y)."""
-        road, walk = self.classify(x, y)
-        verge = np.zeros(np.shape(x), dtype=bool)
-        for streets, coordinate in ((self.x_streets, y), (self.y_streets, x)):
-            for street in streets:
-                distance = np.abs(coordinate - street.offset)
-                verge |= (distance >= street.half_road) & (distance < street.half_road + street.verge)
-        return np.where(road, ROAD, np.where(walk & ~verge, WALK, GRASS))
+        return self.kind(self.locate(x, y)).reshape(np.shape(x))
+
+    def kind(self, place: Place) -> np.ndarray:
+        """`ground.ROAD`, `ground.WALK` or `ground.GRASS` (lots and verges) for located points."""
+        verge = place.kerb < self._attributes["verge"][place.street]
+        return np.where(place.road, ROAD, np.where(place.walk & ~verge, WALK, GRASS))
+
+    def on_marking(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Boolean mask of road points on painted lines, outside junctions: the centre line (dashed on one-lane
+        streets, solid between two or more lanes a direction), dashed lines between lanes and solid lines at
+        the road's edge (parking lanes, multi-lane roads); 3 m on, 3 m off, 12 cm wide."""
+        place = self.locate(x, y)
+        lanes = self._attributes["lanes"][place.street]
+        offset = np.abs(place.d)
+        dashed = np.mod(place.s, 2 * DASH) < DASH
+        line = np.rint(offset / LANE_WIDTH)
+        on_line = np.abs(offset - line * LANE_WIDTH) < LINE_HALF_WIDTH
+        centre = on_line & (line == 0) & (dashed | (lanes > 1))
+        between = on_line & (line >= 1) & (line < lanes) & dashed
+        edge = on_line & (line == lanes) & ((self._attributes["parking"][place.street] > 0) | (lanes > 1))
+        marked = place.road & (place.covering == 1) & (centre | between | edge)
+        return marked.reshape(np.shape(x))
 
 
-@dataclass
-class Terrain:
-    """Rolling hills (a few long sinusoids, slopes of a few per cent) plus curbs, flat near the origin."""
+class _StreetIndex:
+    """A raster of `INDEX_CELL` cells, each remembering up to `SLOTS` streets whose half width (plus a cell) reaches
+    it and a centre-line sample of each near the cell; points refine that sample by two steps along the tangent."""
 
-    grid: StreetGrid
-    base: float
-    directions: np.ndarray  # (K,2) unit vectors
-    wavenumbers: np.ndarray  # (K,) radians per metre
-    amplitudes: np.ndarray  # (K,) metres
-    phases: np.ndarray  # (K,)
-    flat_radius: float = 8.0
+    def __init__(self, streets: list[Street]) -> None:
+        self.xy = np.concatenate([street.centre.xy for street in streets])
+        heading = np.concatenate([street.centre.heading for street in streets])
+        self.tangent = np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        self.s = np.concatenate([street.centre.s for street in streets])
+        counts = np.array([len(street.centre.s) for street in streets])
+        self.first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self.last = self.first + counts - 1
+        self.length = np.array([street.length for street in streets])
+        reach = max(street.half_width for street in streets) + 2 * INDEX_CELL
+        self.origin = self.xy.min(axis=0) - reach
+        self.shape = tuple(np.ceil((self.xy.max(axis=0) + reach - self.origin) / INDEX_CELL).astype(int) + 1)
+        self.street = np.full((SLOTS, self.shape[0] * self.shape[1]), -1, dtype=np.int32)
+        self.sample = np.zeros((SLOTS, self.shape[0] * self.shape[1]), dtype=np.int64)
+        for index, street in enumerate(streets):
+            self._add(index, street)
 
-    @staticmethod
-    def generate(rng: np.random.Generator, grid: StreetGrid, base: float, waves: int = 3) -> "Terrain":
-        angles = rng.uniform(0, 2 * np.pi, waves)
-        return Terrain(
-            grid,
-            base,
-            np.stack([np.cos(angles), np.sin(angles)], axis=1),
-            2 * np.pi / rng.uniform(150, 400, waves),
-            rng.uniform(0.4, 1.6, waves),
-            rng.uniform(0, 2 * np.pi, waves),
-        )
+    def _cell(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(flat cell index, inside the raster) of points (N,2)."""
+        cell = np.floor((xy - self.origin) / INDEX_CELL).astype(np.int64)
+        inside = (cell >= 0).all(axis=1) & (cell[:, 0] < self.shape[0]) & (cell[:, 1] < self.shape[1])
+        cell = np.clip(cell, 0, np.array(self.shape) - 1)
+        return cell[:, 0] * self.shape[1] + cell[:, 1], inside
 
-    def hills(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Smooth ground height (metres) without curbs: zero within `flat_radius` of the origin."""
-        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-        along = x[..., None] * self.directions[:, 0] + y[..., None] * self.directions[:, 1]
-        waves = (self.amplitudes * (np.sin(self.wavenumbers * along + self.phases) - np.sin(self.phases))).sum(axis=-1)
-        window = smoothstep((np.hypot(x, y) - self.flat_radius) / 25.0)
-        return self.base + window * waves
+    def _add(self, index: int, street: Street) -> None:
+        """Mark the cells the street's half width reaches (plus a cell), by sampling it in its own frame."""
+        step = INDEX_CELL / 2
+        s = np.append(np.arange(0.0, street.length, step), street.length)
+        reach = street.half_width + INDEX_CELL
+        d = np.linspace(-reach, reach, int(np.ceil(2 * reach / step)) + 1)
+        ss, dd = np.meshgrid(s, d, indexing="ij")
+        cell, inside = self._cell(street.point(ss.ravel(), dd.ravel()))
+        sample = self.first[index] + np.rint(ss.ravel() / SAMPLE_SPACING).astype(np.int64)
+        cell, first = np.unique(cell[inside], return_index=True)
+        sample = np.minimum(sample[inside][first], self.last[index])
+        for slot in range(SLOTS):
+            free = self.street[slot, cell] < 0
+            self.street[slot, cell[free]] = index
+            self.sample[slot, cell[free]] = sample[free]
+            cell, sample = cell[~free], sample[~free]
 
-    def surface(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Ground height with curbs: roads at `hills`, sidewalks and lots a curb higher, lots slightly bumpy."""
-        road, walk = self.grid.classify(x, y)
-        lot = ~road & ~walk
-        bumps = 0.05 * np.sin(1.7 * x + 0.3) * np.sin(2.1 * y + 1.1)
-        return self.hills(x, y) + np.where(road, 0.0, CURB_HEIGHT) + np.where(lot, bumps, 0.0)
+    def candidates(self, xy: np.ndarray) -> dict[str, np.ndarray]:
+        """Per slot and point (SLOTS, N): street, valid (a street there and the point within its ends), s, d,
+        tangent (SLOTS, N, 2)."""
+        cell, inside = self._cell(xy)
+        street = np.where(inside, self.street[:, cell], -1)
+        sample = self.sample[:, cell]
+        known = street >= 0
+        first, last = self.first[np.maximum(street, 0)], self.last[np.maximum(street, 0)]
+        for _ in range(2):
+            along = np.einsum("knj,knj->kn", xy - self.xy[sample], self.tangent[sample])
+            sample = np.clip(sample + np.rint(along / SAMPLE_SPACING).astype(np.int64), first, last)
+        offset = xy - self.xy[sample]
+        tangent = self.tangent[sample]
+        s = self.s[sample] + np.einsum("knj,knj->kn", offset, tangent)
+        d = tangent[..., 0] * offset[..., 1] - tangent[..., 1] * offset[..., 0]
+        valid = known & (s >= 0) & (s <= self.length[np.maximum(street, 0)])
+        return {"street": np.maximum(street, 0), "valid": valid, "s": s, "d": d, "tangent": tangent}
 
-    def slope_angles(
-        self, x: np.ndarray, y: np.ndarray, heading: np.ndarray, half_base: float = 1.2
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(pitch, roll) radians of a body of half wheelbase `half_base` metres resting on the hills."""
-        c, s = np.cos(heading), np.sin(heading)
-        front = self.hills(x + half_base * c, y + half_base * s) - self.hills(x - half_base * c, y - half_base * s)
-        left = self.hills(x - half_base * s, y + half_base * c) - self.hills(x + half_base * s, y - half_base * c)
-        return -np.arctan2(front, 2 * half_base), np.arctan2(left, 2 * half_base)
 
-    def mesh(
-        self,
-        xmin: float,
-        xmax: float,
-        ymin: float,
-        ymax: float,
-        rng: np.random.Generator | None = None,
-        step: float = 1.0,
-    ) -> Mesh:
-        """The ground as a grid mesh with extra grid lines 2 cm either side of every curb (near-vertical steps),
-        roughened by `ground.ground_texture` where `rng` is given."""
-
-        def lines(low: float, high: float, streets: list[Street]) -> np.ndarray:
-            regular = np.arange(low, high + step, step)
-            curbs = [
-                street.offset + sign * street.half_road + eps
-                for street in streets
-                for sign in (-1, 1)
-                for eps in (-0.01, 0.01)
-            ]
-            curbs = [c for c in curbs if low < c < high]
-            return np.unique(np.concatenate([regular, curbs]))
-
-        xs = lines(xmin, xmax, self.grid.y_streets)
-        ys = lines(ymin, ymax, self.grid.x_streets)
-        gx, gy = np.meshgrid(xs, ys, indexing="ij")
-        height = self.surface(gx, gy)
-        if rng is not None:
-            height = height + ground_texture(rng, gx, gy, self.grid.surface_kind(gx, gy))
-        vertices = np.stack([gx, gy, height], axis=-1).reshape(-1, 3)
-        nx, ny = len(xs), len(ys)
-        index = np.arange(nx * ny).reshape(nx, ny)
-        a, b, c, d = index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]
-        triangles = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
-        cx = ((xs[:-1] + xs[1:]) / 2)[:, None] * np.ones(ny - 1)
-        cy = np.ones(nx - 1)[:, None] * ((ys[:-1] + ys[1:]) / 2)
-        kind = self.grid.surface_kind(cx, cy)
-        material = np.array([MATERIAL_ID["asphalt"], MATERIAL_ID["sidewalk"], MATERIAL_ID["grass"]])[kind].reshape(-1)
-        return Mesh(vertices, triangles, np.concatenate([material, material]).astype(np.int32))
+def _junctions(streets: list[Street], index: "_StreetIndex") -> list[Junction]:
+    """Every crossing of two centre lines (a change of side along one, in the other's frame), and every end of a
+    centre line lying on another; found through `index` from 2 m samples of each centre line."""
+    found: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    for b, street in enumerate(streets):
+        samples = np.unique(np.append(np.arange(0, len(street.centre.s), 8), len(street.centre.s) - 1))
+        s_b = street.centre.s[samples]
+        near = index.candidates(street.centre.xy[samples])
+        for slot in range(SLOTS):
+            a, d, s_a = near["street"][slot], near["d"][slot], near["s"][slot]
+            valid = near["valid"][slot] & (a != b) & (np.abs(d) < 3.0)  # a far bend can flip the side: keep near
+            crossing = valid[:-1] & valid[1:] & (a[:-1] == a[1:]) & (np.sign(d[:-1]) != np.sign(d[1:]))
+            for k in np.nonzero(crossing & (a[:-1] < b))[0]:
+                f = d[k] / (d[k] - d[k + 1])
+                found.setdefault((int(a[k]), b), []).append(
+                    (s_a[k] + f * (s_a[k + 1] - s_a[k]), s_b[k] + f * (s_b[k + 1] - s_b[k]))
+                )
+            for k in (0, len(samples) - 1):  # this street ends on street a
+                if valid[k] and abs(d[k]) < 1.0:
+                    key = (int(a[k]), b) if a[k] < b else (b, int(a[k]))
+                    pair = (s_a[k], s_b[k]) if a[k] < b else (s_b[k], s_a[k])
+                    found.setdefault(key, []).append(pair)
+    out = []
+    for (a, b), pairs in sorted(found.items()):
+        kept: list[tuple[float, float]] = []
+        for pair in sorted(pairs):
+            if not any(abs(pair[0] - other[0]) < 5.0 for other in kept):
+                kept.append(pair)
+        out += [
+            Junction(streets[a].point(np.array([sa]), np.zeros(1))[0], (a, b), (float(sa), float(sb)))
+            for sa, sb in kept
+        ]
+    return out

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapping.simulation.routes import Path
+from mapping.simulation.paths import Path
 
 PLAN_STEP = 0.5
 
@@ -72,6 +72,21 @@ def plan_motion(path: Path, plan: SpeedPlan, times: np.ndarray, s_start: float =
         begin, v_first = end, 0.0
     table_t, table_s, table_v = np.array(table_t), np.array(table_s), np.array(table_v)
     return np.interp(times, table_t, table_s), np.interp(times, table_t, table_v)
+
+
+@dataclass
+class Motion:
+    """A mover's arc length along its path over time: `s` (K,) metres at `times` (K,) seconds, extrapolated
+    before `times[0]` at `start_speed` m/s (so others can follow it with a lag)."""
+
+    times: np.ndarray
+    s: np.ndarray
+    start_speed: float
+
+    def s_at(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=np.float64)
+        before = self.s[0] + self.start_speed * (t - self.times[0])
+        return np.where(t < self.times[0], before, np.interp(t, self.times, self.s))
 
 
 @dataclass
