@@ -36,6 +36,7 @@ ROWS = {
     "car_points_7_13m": ("points on a car-sized cluster at 7-13 m", "{:,.0f}"),
     "empty_pixels": ("empty range-image pixels", "{:.1%}"),
     "empty_run_length": ("mean run of empty pixels along a ring", "{:.2f}"),
+    "empty_in_long_runs": ("empty pixels in runs of >= 5 along a ring", "{:.0%}"),
     "ego_returns": ("returns within 2 m (ego body)", "{:.3%}"),
     "ring_spacing_std_deg": ("ring spacing std, deg", "{:.3f}"),
     "ring_elevation_spread_deg": ("elevation spread within a ring, deg", "{:.3f}"),

@@ -20,6 +20,7 @@ CLUSTER_RANGE, CLUSTER_VOXEL, CLUSTER_MIN_POINTS = 40.0, 0.25, 20
 CAR_RANGE = (7.0, 13.0)
 CAR_BOX = ((3.0, 6.0), (1.3, 2.5), (1.0, 2.3))  # (min, max) length, width, height of a car-like cluster
 EGO_RADIUS = 2.0
+LONG_RUN = 5  # range-image columns: empty runs at least this long count as long
 
 
 def ground_plane(xyz: np.ndarray, rng: np.random.Generator, hypotheses: int = 200) -> np.ndarray:
@@ -132,8 +133,9 @@ def rings_of(xyz: np.ndarray, beams: int) -> np.ndarray:
 
 
 def range_image_statistics(xyz: np.ndarray, beams: int, columns: int) -> dict[str, float]:
-    """Empty share of the (ring, azimuth column) image, mean length of empty runs along a ring, ring geometry
-    (degrees)."""
+    """Empty share of the (ring, azimuth column) image, mean length of empty runs along a ring and the share of
+    empty pixels in runs of `LONG_RUN` or more (single empty pixels are independent losses or azimuth aliasing,
+    long runs dark paint, glass, sky), ring geometry (degrees)."""
     ring = rings_of(xyz, beams)
     azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
     column = np.clip(((azimuth + np.pi) / (2 * np.pi) * columns).astype(np.int64), 0, columns - 1)
@@ -157,6 +159,7 @@ def range_image_statistics(xyz: np.ndarray, beams: int, columns: int) -> dict[st
     return {
         "empty_pixels": float(empty.mean()),
         "empty_run_length": float(np.mean(runs)),
+        "empty_in_long_runs": float(runs[runs >= LONG_RUN].sum() / max(runs.sum(), 1)),
         "ring_spacing_std_deg": float(np.std(np.diff(np.sort(centres)))),
         "ring_elevation_spread_deg": float(np.median(spread)),
     }

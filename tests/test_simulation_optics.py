@@ -59,8 +59,9 @@ def test_ego_body_points_are_static_near_the_sensor_and_few(tmp_path):
     for k in range(3):
         points, labels = sequence.scan(k), sequence.labels(k)
         distance = np.linalg.norm(points[:, :3], axis=1)
-        assert np.all(labels[distance < 2.5] & 0xFFFF == STATIC)
-        near += (distance < 2.0).sum()
+        world = labels >> 16 == 0  # not on an agent (a cyclist being overtaken passes close)
+        assert np.all(labels[world & (distance < 2.5)] & 0xFFFF == STATIC)
+        near += (world & (distance < 2.0)).sum()
         total += len(points)
     assert 0 < near < 0.001 * total, "a few returns from the carrier car, as on KITTI (0.02-0.04 % within 2 m)"
 
@@ -110,3 +111,34 @@ def test_retro_reflectors_are_bright_and_kitti_road_intensity_falls_with_range()
     far = optics.intensity(sensor, np.full(500, 60.0), road, np.full(500, 0.03), rng)
     sign = optics.intensity(sensor, np.full(500, 20.0), np.full(500, MATERIAL_ID["sign"]), np.full(500, 0.5), rng)
     assert 0.2 < np.median(near) < 0.32 and np.median(far) < 0.5 * np.median(near) and np.median(sign) > 0.9
+
+
+def empty_runs(empty: np.ndarray) -> np.ndarray:
+    """Lengths of the runs of True along each row of `empty` (rows: lasers, columns: firings)."""
+    edges = np.diff(np.pad(empty.astype(np.int8), ((0, 0), (1, 1))), axis=1)
+    return np.nonzero(edges == -1)[1] - np.nonzero(edges == 1)[1]
+
+
+def test_dropouts_come_in_runs_along_a_ring_at_the_same_rate():
+    draws = optics.ring_uniform((2083, 64), np.random.default_rng(0))
+    assert 0.48 < draws.mean() < 0.52 and 0.28 < (draws < 0.3).mean() < 0.32, "uniform: the rates stay"
+    lost = (draws > 0.7).T  # a surface returning 70 % of the rays
+    independent = 1 / 0.7  # mean run of losses drawn independently
+    assert empty_runs(lost).mean() > 2.5 * independent, "runs along the ring"
+    neighbours = np.corrcoef(draws[:, :-1].ravel(), draws[:, 1:].ravel())[0, 1]
+    assert abs(neighbours) < 0.02, "lasers drop out independently of each other"
+
+
+def test_empty_pixels_of_a_scan_come_in_runs_like_kittis(tmp_path):
+    from benchmarks.realism_statistics import range_image_statistics
+    from mapping.io.semantic_kitti import SemanticKittiSequence
+    from mapping.simulation import simulate
+
+    simulate(tmp_path, "hdl64", 2, seed=5, layout="grid")
+    sequence = SemanticKittiSequence(tmp_path)
+    for k in range(2):
+        stats = range_image_statistics(sequence.scan(k)[:, :3].astype(np.float64), 64, 2083)
+        # KITTI: 14-21 % empty, mean run 2.95-4.63, 64-78 % of empty pixels in runs of 5 or more; independent
+        # dropouts gave a mean run of 1.9-2.1 and 39-47 %
+        assert 0.14 < stats["empty_pixels"] < 0.23
+        assert stats["empty_run_length"] > 2.4 and stats["empty_in_long_runs"] > 0.55

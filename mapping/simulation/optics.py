@@ -3,9 +3,15 @@
 Inputs are per ray: the hit distance `t` (R,) metres along the unit direction, the hit material (R,)
 (index of `meshes.MATERIALS`) and `cos_incidence` (R,) between the ray and the surface normal. Outputs
 are per ray too, so the caster can keep labels, times and directions aligned.
+
+Whether a ray returns or passes through is decided by values that are uniform for each ray but correlated
+from one firing of a laser to the next (`ring_uniform`): lost returns come in runs along a ring, as on real
+scans (a dark car, a window, a stretch of glass), not as scattered single pixels.
 """
 
 import numpy as np
+from scipy.signal import lfilter
+from scipy.special import ndtr
 
 from mapping.simulation.meshes import MATERIAL_ID, MATERIALS, POROUS, RETROREFLECTIVE, SPECULAR, TRANSMISSION
 from mapping.simulation.sensors import Sensor
@@ -20,12 +26,24 @@ _DEPTH[[MATERIAL_ID[m] for m in POROUS]] = list(POROUS.values())
 POROUS_PASS = 0.2  # share of rays entering foliage that leave it without a return
 SIGNAL_SCALE = 0.03  # signal at which a return survives with probability 1 - 1/e
 MIXED_JUMP, MIXED_SHARE = 0.5, 0.35  # metres between neighbouring hits that makes a mixed pixel, and how often
+RING_CORRELATION = 0.95  # correlation of the return/pass draws of a laser's consecutive firings
 NEAR_FIELD_POWER = 5  # how sharply returns fade inside the near field
 KITTI_FULL_RANGE = 30.0  # metres: beyond this the uncalibrated KITTI-style intensity falls as 1/range
 
 
-def penetrate(t: np.ndarray, material: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Hit distances moved into porous volumes by an exponential depth, and a mask of rays that pass through unseen.
+def ring_uniform(shape: tuple[int, int], rng: np.random.Generator, correlation: float = RING_CORRELATION) -> np.ndarray:
+    """(G,B) values uniform in [0, 1): for each laser (column) a Gaussian AR(1) series over its G firings with
+    lag-one `correlation`, through the normal CDF."""
+    noise = rng.standard_normal(shape)
+    noise[0] /= np.sqrt(1 - correlation**2)  # start in the stationary distribution
+    return ndtr(lfilter([np.sqrt(1 - correlation**2)], [1.0, -correlation], noise, axis=0))
+
+
+def penetrate(
+    t: np.ndarray, material: np.ndarray, rng: np.random.Generator, chance: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hit distances moved into porous volumes by an exponential depth, and a mask of rays that pass through unseen
+    (where `chance`, uniform values (R,), default fresh draws, falls below the material's pass share).
 
     A fresh draw each scan: foliage returns speckle that changes from scan to scan, while glass lets
     most rays through (they return nothing).
@@ -34,7 +52,8 @@ def penetrate(t: np.ndarray, material: np.ndarray, rng: np.random.Generator) -> 
     porous = depth > 0
     t = t.copy()
     t[porous] += np.minimum(rng.exponential(1.0, int(porous.sum())), 3.0) * depth[porous]
-    passes = rng.random(len(t)) < np.where(porous, POROUS_PASS, _TRANSMISSION[material])
+    chance = rng.random(len(t)) if chance is None else chance
+    passes = chance < np.where(porous, POROUS_PASS, _TRANSMISSION[material])
     return t, passes
 
 

@@ -8,8 +8,8 @@ Three Open3D RaycastingScenes do the work, each hit by one `cast_rays` call a sc
   atlas entry of its gait pose), so agent motion within the sweep is exact per ray, not sliced.
 - the carrier car's body, in the sensor frame, blocks the steepest rays and returns some as static points.
 The nearest hit wins; `mapping.simulation.optics` turns hits into returns (speckle, glass, dropout, noise,
-mixed pixels, intensity). Hits from the atlas farther than the sensor's range are ignored, which is why
-atlas entries sit further apart than any range.
+mixed pixels, intensity), losing returns in runs along each ring. Hits from the atlas farther than the sensor's
+range are ignored, which is why atlas entries sit further apart than any range.
 """
 
 from dataclasses import dataclass
@@ -159,11 +159,12 @@ class SweepCaster:
         self._cast_ego_body(emitters.reshape(-1, 3), local, rotation, t_hit, normal, material, labels)
 
         cos_incidence = np.abs(np.einsum("ij,ij->i", normal, flat_dirs))
-        t_hit, passes = optics.penetrate(t_hit, material, rng)
+        t_hit, passes = optics.penetrate(t_hit, material, rng, optics.ring_uniform((groups, beams), rng).reshape(-1))
         mixable = ((labels == STATIC) & ~near_agent).reshape(groups, beams)
         t_hit = optics.mix_edges(t_hit.reshape(groups, beams), mixable[:-1] & mixable[1:], rng).reshape(-1)
         hit = np.isfinite(t_hit) & (t_hit >= sensor.min_range) & (t_hit <= sensor.max_range) & ~passes
-        keep = hit & (rng.random(len(t_hit)) < optics.keep_probability(sensor, t_hit, material, cos_incidence))
+        chance = optics.ring_uniform((groups, beams), rng).reshape(-1)
+        keep = hit & (chance < optics.keep_probability(sensor, t_hit, material, cos_incidence))
         keep = np.nonzero(keep.reshape(groups, beams).T.reshape(-1))[0]
         keep = (keep % groups) * beams + keep // groups
         ranges = t_hit[keep] + optics.range_noise(sensor, t_hit[keep], cos_incidence[keep], rng)
