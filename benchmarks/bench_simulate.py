@@ -1,11 +1,12 @@
 """Simulation speed: seconds and points per scan for every sensor, and the 100-scan hdl64 drive.
 
-    python -m benchmarks.bench_simulate [--scans 20] [--drive-scans 100]      # from the repository root
+    python -m benchmarks.bench_simulate [--scans 20] [--drive-scans 100] [--sensors hdl64 ...] [--layouts grid ...]
 
 Per sensor it simulates a short drive and reports the median time between consecutive scans written
 (ray casting, labels, noise, writing) and the median points per scan; then it times a whole
-`simulate(out, "hdl64", 100, seed)` call (scene generation included) against the 60 s target.
-Prints a JSON object, then a table.
+`simulate(out, "hdl64", 100, seed)` call (scene generation included) in each street layout against the
+60 s target, in wall and in CPU seconds (the process's own: on a machine shared with other jobs, what a
+quiet core would take). Prints a JSON object, then a table.
 """
 
 import argparse
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.simulation import SENSORS, simulate
+from mapping.simulation.layouts import LAYOUTS
 
 DRIVE_TARGET_S = 60.0
 # points per scan of the real sensors in a street scene (issue 2)
@@ -53,20 +55,21 @@ def main() -> None:
     parser.add_argument("--scans", type=int, default=20, help="scans a sensor for the per-scan figures")
     parser.add_argument("--drive-scans", type=int, default=100, help="scans of the timed hdl64 drive")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sensors", nargs="*", default=list(SENSORS), help="sensors of the per-scan figures")
+    parser.add_argument("--layouts", nargs="+", default=list(LAYOUTS), help="layouts of the timed hdl64 drive")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-simulate-") as tmp:
-        sensors = {name: sensor_figures(Path(tmp) / name, name, args.scans, args.seed) for name in SENSORS}
-        start = time.perf_counter()
-        simulate(Path(tmp) / "drive", "hdl64", args.drive_scans, args.seed)
-        drive_seconds = time.perf_counter() - start
+        sensors = {name: sensor_figures(Path(tmp) / name, name, args.scans, args.seed) for name in args.sensors}
+        drives = {}
+        for layout in args.layouts:
+            start, cpu = time.perf_counter(), time.process_time()
+            simulate(Path(tmp) / layout, "hdl64", args.drive_scans, args.seed, layout=layout)
+            seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu
+            ratio = seconds / DRIVE_TARGET_S
+            drives[layout] = {"seconds": seconds, "cpu_seconds": cpu_seconds, "ratio_to_target": ratio}
     result = {
         "sensors": sensors,
-        "hdl64_drive": {
-            "scans": args.drive_scans,
-            "seconds": drive_seconds,
-            "target_seconds": DRIVE_TARGET_S,
-            "ratio_to_target": drive_seconds / DRIVE_TARGET_S,
-        },
+        "hdl64_drive": {"scans": args.drive_scans, "target_seconds": DRIVE_TARGET_S, "layouts": drives},
     }
     print(json.dumps(result, indent=2))
     print(f"\n{'sensor':<12} {'s/scan':>8} {'points/scan':>12} {'min':>8} {'max':>8} {'real range':>16} {'setup s':>8}")
@@ -76,10 +79,11 @@ def main() -> None:
             f"{name:<12} {row['seconds_per_scan']:>8.3f} {row['points_per_scan']:>12,} {row['points_min']:>8,} "
             f"{row['points_max']:>8,} {real:>16} {row['setup_seconds']:>8.2f}"
         )
-    print(
-        f"\nhdl64 drive of {args.drive_scans} scans: {drive_seconds:.1f} s "
-        f"(target < {DRIVE_TARGET_S:.0f} s, ratio {drive_seconds / DRIVE_TARGET_S:.2f})"
-    )
+    for layout, row in drives.items():
+        print(
+            f"hdl64 drive of {args.drive_scans} scans, {layout}: {row['seconds']:.1f} s wall, "
+            f"{row['cpu_seconds']:.1f} s CPU (target < {DRIVE_TARGET_S:.0f} s, ratio {row['ratio_to_target']:.2f})"
+        )
 
 
 if __name__ == "__main__":

@@ -128,9 +128,9 @@ def test_deskewed_static_points_lie_on_the_static_mesh(world_points, mesh_scene,
 def test_no_static_point_stands_over_a_driving_lane(world_points, world):
     for points, world_xyz, labels, _ in world_points:
         static = (semantic_class(labels) == 9) & (np.linalg.norm(points, axis=1) > 3.0)  # the carrier car aside
-        # a few mixed pixels (a corner pole's edge against a facade across a junction) float over the cross street;
-        # a wall, pole or parked car standing in a lane would give hundreds
-        assert in_lanes(world, world_xyz[static]).sum() <= 20, "agents and clutter only"
+        # a few mixed pixels (a corner pole's edge against a facade across a junction, the carrier car's edge against
+        # the road) float over a lane (none without them); a wall, pole or parked car standing in one gives hundreds
+        assert in_lanes(world, world_xyz[static]).sum() <= 3e-4 * static.sum(), "agents and clutter only"
 
 
 def test_consecutive_scans_align_with_the_true_poses(world_points):
@@ -180,7 +180,7 @@ def test_moving_labels_lie_on_agents_moving_at_that_instant(world_points, sequen
             assert in_box(local, agent["box"], slack).all(), f"agent {agent['id']} points outside its box"
             classes = semantic_class(labels[mine])
             np.testing.assert_array_equal(classes, np.where(speed > 0.1, agent["moving_class"], agent["static_class"]))
-    assert moving_total > 1000
+    assert moving_total > 200
 
 
 def test_static_points_are_not_on_moving_agents(world_points, sequence):

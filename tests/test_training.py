@@ -20,7 +20,7 @@ from mos.train import AugmentConfig, TrainConfig, augment, train
 @pytest.fixture(scope="module")
 def drives(tmp_path_factory):
     root = tmp_path_factory.mktemp("drives")
-    simulate(root / "a", "vlp32", 10, seed=3)
+    simulate(root / "a", "vlp32", 10, seed=6)  # a drive with traffic (some seeds draw nearly empty streets)
     simulate(root / "b", "vlp32", 6, seed=4)
     return root
 

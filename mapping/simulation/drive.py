@@ -59,6 +59,8 @@ KITTI_P0 = np.array([[718.856, 0.0, 607.1928, 0.0], [0.0, 718.856, 185.2157, 0.0
 EGO_BACKWARD = 80.0  # metres of ego path behind the origin (room for followers)
 EGO_FREE_FROM = EGO_BACKWARD + 45.0  # metres of ego path before its first turn, stop or speed change
 EGO_DT = 0.01
+BUSY = (0.4, 2.0)  # range of a drive's traffic level (1: the expected numbers of agents) in light-traffic layouts
+QUIET = (0.12, 0.1)  # share of those drives on nearly empty streets, and their highest traffic level
 
 
 @dataclass
@@ -129,6 +131,12 @@ def ego_motion(
     return EgoMotion(times, s, start_speed, path, route, lane)
 
 
+def _traffic_level(rng: np.random.Generator) -> float:
+    """A light-traffic drive's traffic level: nearly empty streets (`QUIET`) or anything up to busy ones."""
+    share, highest = QUIET
+    return float(rng.uniform(0.0, highest) if rng.random() < share else rng.uniform(*BUSY))
+
+
 def _ego_trajectory(motion: EgoMotion, terrain: Terrain, mount_height: float) -> Trajectory:
     x, y, heading = motion.path.at(motion.s)
     pitch, roll = terrain.slope_angles(x, y, heading, 1.4)
@@ -157,15 +165,16 @@ def build_world(sensor: Sensor, scans: int, seed: int, layout: str | None = None
     route_xy = motion.path.xy[driven & (motion.path.s >= EGO_BACKWARD - 40.0)]
     low, high = route_xy.min(axis=0) - NEAR_ROUTE, route_xy.max(axis=0) + NEAR_ROUTE
     scene = StaticSceneBuilder(layout_rng, network, terrain, route_xy).build((low[0], high[0], low[1], high[1]))
-    factory = AgentFactory(agent_rng, network, terrain, motion, duration, plan.dense)
+    busy = 1.0 if plan.dense else _traffic_level(agent_rng)
+    factory = AgentFactory(agent_rng, network, terrain, motion, duration, plan.dense, busy)
     factory.add_ego_lane_companions()
-    factory.add_oncoming((3 + int(duration / 3)) * (2 if plan.dense else 1))
+    factory.add_oncoming(busy * (1 + duration / 4) * (2 if plan.dense else 1))
     if plan.dense:
         factory.add_lane_queues(1 + int(duration / 15))
-    factory.add_cross_traffic(2)
-    factory.add_cyclists(1 + int(duration / 8))
-    factory.add_parking_manoeuvres(scene.free_spots, 1 + int(duration / 20))
-    factory.add_pedestrians(2 + int(duration / 3), 2)
+    factory.add_cross_traffic(busy * 1.5)
+    factory.add_cyclists(busy * (0.5 + duration / 10))
+    factory.add_parking_manoeuvres(scene.free_spots, busy * (0.7 + duration / 20))
+    factory.add_pedestrians(busy * (1 + duration / 4), busy * 1.2)
     ego = _ego_trajectory(motion, terrain, sensor.mount_height)
     return World(sensor, scans, name, network, terrain, ego, scene.mesh, factory.agents)
 

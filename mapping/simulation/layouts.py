@@ -4,10 +4,11 @@ streets at angles, and a multi-lane arterial with dense stop-and-go traffic.
 Each generator lays its streets out in its own frame around the point where the ego is at the end of the first
 sweep (on `ego_street` at arc length `ego_s`, driving along the arc length); `drive` moves the layout so that
 point is the world origin. Streets reach `extent` metres from it. Parallel streets are 70-130 m apart (60-150
-along the curving road); streets never meet at less than 35 degrees or run close at a shallow angle.
+along the curving road); streets never meet at less than 35 degrees or run close at a shallow angle. The ego's
+street has parking lanes (the arterial half the time).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -71,7 +72,7 @@ def _grid(rng: np.random.Generator, extent: float) -> Layout:
     crossings = _offsets(rng, float(rng.uniform(*FIRST_CROSSING)), extent, SPACING)
     along_y = [_street(rng, _line(np.array([x, 0.0]), np.pi / 2, extent)) for x in crossings]
     ego = next(k for k, street in enumerate(along_x) if abs(street.centre.xy[0, 1]) < 1e-9)
-    along_x[ego] = Street(along_x[ego].centre, True, along_x[ego].sidewalk, along_x[ego].verge)
+    along_x[ego] = replace(along_x[ego], parking=True)
     return Layout("grid", along_x + along_y, ego, extent, 0, 0.45, False)
 
 
@@ -85,6 +86,7 @@ def _angled(rng: np.random.Generator, extent: float) -> Layout:
     crossings = _offsets(rng, float(rng.uniform(*FIRST_CROSSING)), extent, spacing)
     other = [_street(rng, _line(np.array([x, 0.0]), angle, extent)) for x in crossings]
     ego = next(k for k, street in enumerate(family) if abs(street.centre.xy[0, 1]) < 1e-9)
+    family[ego] = replace(family[ego], parking=True)
     return Layout("angled", family + other, ego, extent, 0, 0.45, False)
 
 
@@ -145,7 +147,7 @@ def _clear_of(candidate: Street, streets: list[Street]) -> bool:
 def _curved(rng: np.random.Generator, extent: float) -> Layout:
     """A meandering main road (arcs of 40-120 m radius turning 35-75 degrees) crossed by side streets at angles."""
     centre = _meander(rng, extent, (40.0, 120.0), (np.deg2rad(35), np.deg2rad(75)))
-    main = _street(rng, centre, parking=0.6)
+    main = _street(rng, centre, parking=1.0)
     streets = [main] + _side_streets(rng, main, extent, extent, (60.0, 150.0))
     return Layout("curved", streets, 0, extent, 0, 0.3, False)
 
@@ -154,6 +156,6 @@ def _arterial(rng: np.random.Generator, extent: float) -> Layout:
     """A gently curving arterial of 2-3 lanes a direction, crossed by one-lane streets; dense traffic."""
     lanes = int(rng.integers(2, 4))
     centre = _meander(rng, extent, (250.0, 700.0), (np.deg2rad(8), np.deg2rad(25)))
-    main = _street(rng, centre, lanes, parking=0.3)
+    main = _street(rng, centre, lanes, parking=0.5)
     streets = [main] + _side_streets(rng, main, extent, extent, (90.0, 200.0))
     return Layout("arterial", streets, 0, extent, int(rng.integers(0, lanes)), 0.1, True)

@@ -18,7 +18,7 @@ from mapping.simulation.agents import PARKED_MIX, ParkingSpot, draw_kind
 from mapping.simulation.clutter import clutter_item
 from mapping.simulation.meshes import MATERIAL_ID, Mesh, boxes, cylinder
 from mapping.simulation.shapes import bush_mesh, hedge_mesh, tree_mesh
-from mapping.simulation.streets import Junction, Street, StreetNetwork
+from mapping.simulation.streets import LANE_WIDTH, Junction, Street, StreetNetwork
 from mapping.simulation.terrain import Terrain
 from mapping.simulation.vehicles import sample_vehicle, vehicle_mesh
 
@@ -152,14 +152,20 @@ class StaticSceneBuilder:
         for k in range(count):
             if reserved[k] or not self.near(xy[k])[0] or self.rng.random() > 0.6:
                 continue
-            jitter = self.rng.uniform(-0.4, 0.4) * direction[k]
-            self.place(
-                vehicle_mesh(sample_vehicle(self.rng, draw_kind(self.rng, PARKED_MIX))),
-                xy[k] + jitter,
-                heading[k] + self.rng.normal(0, 0.03),
-                self.terrain.hills(*xy[k]),
-            )
+            centre = xy[k] + self.rng.uniform(-0.4, 0.4) * direction[k]
+            body = sample_vehicle(self.rng, draw_kind(self.rng, PARKED_MIX))
+            yaw = heading[k] + self.rng.normal(0, 0.03)
+            if self._clear_of_lanes(street, centre, yaw, body.length, body.width):
+                self.place(vehicle_mesh(body), centre, yaw, self.terrain.hills(*xy[k]))
         return free
+
+    def _clear_of_lanes(self, street: Street, centre: np.ndarray, yaw: float, length: float, width: float) -> bool:
+        """Whether a box `length` x `width` metres at `centre` turned by `yaw` stays out of `street`'s lanes (a wide
+        truck, or a long one on a bend, would reach into them)."""
+        corners = np.array([[a * length / 2, b * width / 2] for a in (-1, 1) for b in (-1, 1)])
+        c, s = np.cos(yaw), np.sin(yaw)
+        xy = centre + corners @ np.array([[c, s], [-s, c]])
+        return bool((np.abs(street.project(xy)[1]) >= street.lanes * LANE_WIDTH).all())
 
     def _traffic_lights(self, junction: Junction) -> None:
         """Traffic lights on the corners of a junction, half a metre behind both kerbs."""

@@ -33,11 +33,17 @@ from mapping.simulation.terrain import Terrain
 from mapping.simulation.trajectory import Motion, SpeedPlan, Stop, plan_motion
 
 CYCLE_EDGE = 0.35  # metres inside the kerbside lane's right edge that cyclists ride
-PLATOON_SHARE = 0.3  # oncoming vehicles that lead a queue of 2-5 more
+PLATOONS = {False: (0.25, (1, 5)), True: (0.6, (2, 7))}  # light, dense traffic: share of the oncoming vehicles
+# that lead a platoon, and its (min, max + 1) size
 GROUP_SHARE = 0.35  # walkers who walk with 1-3 others
 LEAD_IN = 3.0  # metres a pedestrian's path starts before the point it is placed at
 QUEUE_GAP = {False: (7.0, 20.0), True: (1.5, 5.0)}  # metres between bumpers at rest: light, dense traffic
 LOOKAHEAD = 40.0  # seconds of motion planned past the drive for vehicles that others follow
+
+
+def cycle_line(street: Street) -> float:
+    """Offset of the line cyclists ride along, metres right of the centre line: just inside the road's lane edge."""
+    return street.lanes * LANE_WIDTH - CYCLE_EDGE
 
 
 def kerbside(street: Street) -> float:
@@ -46,7 +52,8 @@ def kerbside(street: Street) -> float:
 
 
 class AgentFactory:
-    """Builds agents for one drive; every candidate is checked against the ego and the agents accepted so far."""
+    """Builds agents for one drive; every candidate is checked against the ego and the agents accepted so far.
+    `dense`: multi-lane stop-and-go traffic; `busy` scales the chance of companions in the ego lane."""
 
     def __init__(
         self,
@@ -56,8 +63,10 @@ class AgentFactory:
         ego: EgoMotion,
         duration: float,
         dense: bool = False,
+        busy: float = 1.0,
     ) -> None:
         self.rng = rng
+        self.busy = busy
         self.network = network
         self.terrain = terrain
         self.ego = ego
@@ -165,7 +174,7 @@ class AgentFactory:
         """Vehicles ahead of the ego (a queue of 1-3, in dense traffic 2-6) and behind it (1, dense 1-4), in its
         lane, stopping and going with it."""
         for sign in (1, -1):
-            if not self.dense and self.rng.random() > 0.55:
+            if not self.dense and self.rng.random() > 0.4 * self.busy:
                 continue
             count = int(self.rng.integers(1, 4) if sign > 0 else 1) + (
                 int(self.rng.integers(1, 4)) if self.dense else 0
@@ -174,7 +183,7 @@ class AgentFactory:
             self.add_queue(self.ego.path, self.ego, kinds, ["lead" if sign > 0 else "follow"] * count, sign)
 
     def add_lane_queues(self, per_lane: int) -> None:
-        """On a multi-lane start street, queues of 3-8 vehicles in each other lane of the ego's direction, each
+        """On a multi-lane start street, queues of 2-6 vehicles in each other lane of the ego's direction, each
         led by its own stop-and-go (stops at the junctions' stop lines) and near the ego during the drive."""
         first = self.ego.route.legs[0]
         street = self.network.streets[first.street]
@@ -186,19 +195,20 @@ class AgentFactory:
             path = Path.from_points(street.point(s, np.full(len(s), -street.lane_offset(lane))))
             for _ in range(per_lane):
                 cruise = float(self.rng.uniform(6.0, 12.0))
-                s_leader = float(self.ego.s_at(0.0)) + first.start - start + float(self.rng.uniform(-20.0, 120.0))
+                s_leader = float(self.ego.s_at(0.0)) + first.start - start + float(self.rng.uniform(10.0, 150.0))
                 stops = tuple(
                     Stop(s_junction - 14.0, float(self.rng.uniform(2.0, 8.0)))
                     for _, s_junction, _ in junctions_along(path, self.network)
                     if s_junction - 14.0 > s_leader and self.rng.random() < 0.6
                 )
                 leader = self._planned(path, SpeedPlan(cruise, start_speed=cruise, stops=stops), s_leader)
-                count = int(self.rng.integers(3, 9))
+                count = int(self.rng.integers(2, 7))
                 self.add_queue(path, leader, self._traffic_kinds(count), ["alongside"] * count, lead=True)
 
-    def add_oncoming(self, count: int) -> None:
+    def add_oncoming(self, expected: float) -> None:
         """Vehicles (in any oncoming lane) and cyclists coming the other way along the ego's streets, meeting the
-        ego during the drive; some lead a platoon that stops and goes behind them."""
+        ego during the drive, a Poisson number of them (`expected` on average); some lead a platoon that stops and
+        goes behind them."""
         route = self.ego.route.reversed()
         lanes = max(self.network.streets[leg.street].lanes for leg in route.legs)
         paths: dict[object, Path] = {}
@@ -208,18 +218,16 @@ class AgentFactory:
                 paths[lane] = route.path(lateral)
             return paths[lane]
 
-        platoons = PLATOON_SHARE if not self.dense else 0.8
-        for _ in range(count):
+        share, sizes = PLATOONS[self.dense]
+        for _ in range(self.rng.poisson(expected)):
             cyclist = self.rng.random() < (0.2 if not self.dense else 0.05)
             if cyclist:
-                path = lane_path("cycle", lambda street: street.lanes * LANE_WIDTH - CYCLE_EDGE)
+                path = lane_path("cycle", cycle_line)
             else:
                 lane = int(self.rng.integers(lanes))
                 path = lane_path(lane, lambda street, lane=lane: street.lane_offset(lane))
             meet = self.rng.uniform(-5.0, self.duration + 5.0)
-            platoon = (
-                0 if cyclist or self.rng.random() > platoons else int(self.rng.integers(2, 6 if not self.dense else 9))
-            )
+            platoon = 0 if cyclist or self.rng.random() > share else int(self.rng.integers(*sizes))
             cruise = self.rng.uniform(4.0, 7.0) if cyclist else self.rng.uniform(5.0 if platoon else 7.0, 13.0)
             s_meet = path.length - self.ego.s_at(meet) + self.rng.uniform(-20, 40)
             s_start = float(np.clip(s_meet - cruise * meet, 0, path.length - 50))
@@ -237,9 +245,11 @@ class AgentFactory:
                 path, self._planned(path, plan, s_start), kinds, ["oncoming"] + ["queue"] * platoon, lead=True
             )
 
-    def add_cyclists(self, count: int) -> None:
-        """Cyclists riding ahead of the ego at the right edge of the kerbside lane, overtaken during the drive."""
-        path = self.ego.route.path(lambda street: street.lanes * LANE_WIDTH - CYCLE_EDGE)
+    def add_cyclists(self, expected: float) -> None:
+        """Cyclists (a Poisson number of them, `expected` on average) riding ahead of the ego at the right edge of the
+        kerbside lane, overtaken during the drive."""
+        path = self.ego.route.path(cycle_line)
+        count = int(self.rng.poisson(expected))
         for _ in range(count):
             passed = self.rng.uniform(0.2, 1.0) * self.duration
             cruise = self.rng.uniform(3.5, 6.5)
@@ -258,14 +268,15 @@ class AgentFactory:
             out.append((junction, s, a, b) if along_a >= along_b else (junction, s, b, a))
         return out
 
-    def add_cross_traffic(self, per_junction: int) -> None:
-        """Vehicles on the cross streets of the ego's junctions, passing near the time the ego gets there."""
+    def add_cross_traffic(self, per_junction: float) -> None:
+        """Vehicles (a Poisson number, `per_junction` on average) on the cross streets of the ego's junctions,
+        passing near the time the ego gets there."""
         for junction, s_junction, _, cross in self.junctions_on_route():
             t_junction = self.ego_time_for(s_junction)
             if t_junction > self.duration + 8:
                 continue
             street, s_cross = self.network.streets[cross], junction.arc_length(cross)
-            for _ in range(per_junction):
+            for _ in range(self.rng.poisson(per_junction)):
                 direction = int(self.rng.choice([-1, 1]))
                 cruise = self.rng.uniform(6.0, 12.0)
                 arrive = t_junction + self.rng.uniform(-6, 6)
@@ -284,8 +295,10 @@ class AgentFactory:
                     SpeedPlan(cruise, start_speed=cruise, stops=tuple(s for s in stops if s.s > 5)),
                 )
 
-    def add_parking_manoeuvres(self, spots: list[ParkingSpot], count: int) -> None:
-        """Cars that drive up and park in a free spot during the drive, and parked cars that pull out and leave."""
+    def add_parking_manoeuvres(self, spots: list[ParkingSpot], expected: float) -> None:
+        """Cars that drive up and park in a free spot during the drive, and parked cars that pull out and leave: a
+        Poisson number (`expected` on average) of each."""
+        count = self.rng.poisson(expected)
         order = self.rng.permutation(len(spots))
         used = 0
         for index in order:
@@ -309,10 +322,10 @@ class AgentFactory:
             if agent is not None and abs(ahead) < 150:
                 used += 1
 
-    def add_pedestrians(self, walkers: int, crossers_per_junction: int) -> None:
+    def add_pedestrians(self, walkers: float, crossers_per_junction: float) -> None:
         """People walking along the ego's sidewalks (some standing first, some pausing) and crossing its streets at
-        junctions along the cross streets' sidewalks."""
-        for _ in range(walkers):
+        junctions along the cross streets' sidewalks, Poisson numbers of them with these means."""
+        for _ in range(self.rng.poisson(walkers)):
             t = self.rng.uniform(0, self.duration)
             x, y, _ = self.ego.path.at(np.array([self.ego.s_at(t) + self.rng.uniform(-30, 90)]))
             place = self.network.locate(x, y)
@@ -328,7 +341,7 @@ class AgentFactory:
         for junction, s_junction, along, cross in self.junctions_on_route():
             if self.ego_time_for(s_junction) > self.duration + 10:
                 continue
-            self._crossers(junction, self.network.streets[along], cross, crossers_per_junction)
+            self._crossers(junction, self.network.streets[along], cross, self.rng.poisson(crossers_per_junction))
 
     def _crossers(self, junction, along: Street, cross: int, count: int) -> None:
         """`count` pedestrians walking along a sidewalk of street `cross` over the street `along` at `junction`,
