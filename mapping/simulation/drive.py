@@ -12,11 +12,12 @@
     calib.txt                KITTI's P0-P3 and its (non-identity) Tr
     times.txt                the time of each pose: end of sweep k = (k + 1) * period seconds
     static_mesh.ply          everything that never moves (parked cars included), world frame
-    agents.json              sensor, agents, classes, boxes and trajectories (samples every 0.05 s, to be
+    agents.json              sensor, layout, agents, classes, boxes and trajectories (samples every 0.05 s, to be
                              interpolated linearly: pose = Rz(yaw) Ry(pitch) Rx(roll), position = ground
                              point under the box centre)
 and `out/poses/00.txt` (a copy of poses.txt where kiss-icp's KITTI loader looks for it).
-The world frame is the LiDAR frame of pose 0. Same seed, same bytes.
+The world frame is the LiDAR frame of pose 0. The street layout is the seed's (`draw_layout`) unless given.
+Same seed, same bytes.
 """
 
 import contextlib
