@@ -8,8 +8,8 @@ Three Open3D RaycastingScenes do the work, each hit by one `cast_rays` call a sc
   atlas entry of its gait pose), so agent motion within the sweep is exact per ray, not sliced.
 - the carrier car's body, in the sensor frame, blocks the steepest rays and returns some as static points.
 The nearest hit wins; `mapping.simulation.optics` turns hits into returns (speckle, glass, dropout, noise,
-mixed pixels, intensity). Hits from the atlas farther than the sensor's range are ignored, which is why
-atlas entries sit further apart than any range.
+mixed pixels, intensity), losing returns in runs along each ring. Hits from the atlas farther than the sensor's
+range are ignored, which is why atlas entries sit further apart than any range.
 """
 
 from dataclasses import dataclass
@@ -32,7 +32,7 @@ from mapping.simulation.people import (
 )
 from mapping.simulation.sensors import Calibration, Sensor
 from mapping.simulation.shapes import ego_body_mesh
-from mapping.simulation.streets import StreetGrid
+from mapping.simulation.streets import StreetNetwork
 from mapping.simulation.trajectory import Trajectory
 from mapping.simulation.vehicles import vehicle_mesh
 
@@ -111,12 +111,12 @@ class SweepCaster:
         static_mesh: Mesh,
         agents: list[Agent],
         atlas: AgentAtlas,
-        grid: StreetGrid | None = None,
+        network: StreetNetwork | None = None,
         calibration: Calibration | None = None,
     ) -> None:
         self.sensor = sensor
         self.calibration = calibration
-        self.grid = grid
+        self.network = network
         self.static_materials = np.asarray(static_mesh.materials)
         self.static_scene = _scene(static_mesh)
         self.atlas = atlas
@@ -143,10 +143,10 @@ class SweepCaster:
 
         t_hit, primitive, normal = _cast(self.static_scene, ray_origins, flat_dirs)
         material = self.static_materials[np.minimum(primitive, len(self.static_materials) - 1)]
-        if self.grid is not None:
+        if self.network is not None:
             road = np.isfinite(t_hit) & (material == MATERIAL_ID["asphalt"])
             where = ray_origins[road] + flat_dirs[road] * t_hit[road, None]
-            material[np.nonzero(road)[0][self.grid.on_marking(where[:, 0], where[:, 1])]] = MATERIAL_ID["marking"]
+            material[np.nonzero(road)[0][self.network.on_marking(where[:, 0], where[:, 1])]] = MATERIAL_ID["marking"]
         labels = np.full(len(t_hit), STATIC, dtype=np.uint32)
         centre = local_dirs.mean(axis=1)
         centre /= np.linalg.norm(centre, axis=1, keepdims=True)
@@ -159,11 +159,12 @@ class SweepCaster:
         self._cast_ego_body(emitters.reshape(-1, 3), local, rotation, t_hit, normal, material, labels)
 
         cos_incidence = np.abs(np.einsum("ij,ij->i", normal, flat_dirs))
-        t_hit, passes = optics.penetrate(t_hit, material, rng)
+        t_hit, passes = optics.penetrate(t_hit, material, rng, optics.ring_uniform((groups, beams), rng).reshape(-1))
         mixable = ((labels == STATIC) & ~near_agent).reshape(groups, beams)
         t_hit = optics.mix_edges(t_hit.reshape(groups, beams), mixable[:-1] & mixable[1:], rng).reshape(-1)
         hit = np.isfinite(t_hit) & (t_hit >= sensor.min_range) & (t_hit <= sensor.max_range) & ~passes
-        keep = hit & (rng.random(len(t_hit)) < optics.keep_probability(sensor, t_hit, material, cos_incidence))
+        chance = optics.ring_uniform((groups, beams), rng).reshape(-1)
+        keep = hit & (chance < optics.keep_probability(sensor, t_hit, material, cos_incidence))
         keep = np.nonzero(keep.reshape(groups, beams).T.reshape(-1))[0]
         keep = (keep % groups) * beams + keep // groups
         ranges = t_hit[keep] + optics.range_noise(sensor, t_hit[keep], cos_incidence[keep], rng)
