@@ -6,7 +6,9 @@ For each sensor it simulates `--seeds` drives of `--scans` scans, computes the s
 `realism_statistics.scan_statistics` on every `--sim-every`-th scan (and the moving share from the labels), and the
 same on the matching real folders (every `--real-every`-th scan). A simulated value passes when it lies
 inside the range of the real folders' medians or within 25 % of the nearest one; the moving share
-passes when its median over scans is 1-5 %. Prints a JSON object, then a table.
+passes when its median over scans is 1-5 %. Against a real folder that is not a street drive (the Ouster's
+test capture) only the sensor's own statistics are judged; the scene-bound ones are shown, marked "scene".
+Prints a JSON object, then a table.
 """
 
 import argparse
@@ -20,6 +22,15 @@ from benchmarks.realism_statistics import moving_statistics, scan_statistics
 from mapping.simulation import SENSORS, simulate
 
 REAL = {"hdl64": ("kitti_city_22", "kitti_odometry_00_first6", "kitti_traffic_78"), "os1-128": ("ouster_os1_128_3",)}
+# Real folders that are not street drives (the Ouster's is an indoor/outdoor test capture, median range 11 m):
+# against them only the sensor's own statistics compare; the rest depend on the scene and are marked "scene".
+NOT_STREETS = {"ouster_os1_128_3"}
+SENSOR_ROWS = {
+    "ring_spacing_std_deg",
+    "ring_elevation_spread_deg",
+    "elevation_top_deg",
+    "elevation_bottom_deg",
+}
 TOLERANCE = 0.25
 MOVING_RANGE = (0.01, 0.05)
 ROWS = {
@@ -77,13 +88,16 @@ def summarise(rows: list[dict]) -> dict[str, float]:
     return out
 
 
-def verdict(name: str, value: float, real: list[float]) -> str:
-    """'ok' where the simulated value is inside the real range or within 25 % of the nearest real value, else 'OUT'."""
+def verdict(name: str, value: float, real: list[float], streets: bool = True) -> str:
+    """'ok' where the simulated value is inside the real range or within 25 % of the nearest real value, else 'OUT';
+    'scene' for a scene-bound statistic when no real folder is a street drive (`streets` False)."""
     if name == "moving_share":
         return "ok" if MOVING_RANGE[0] <= value <= MOVING_RANGE[1] else "OUT"
     real = [r for r in real if np.isfinite(r)]
     if not real or not np.isfinite(value) or name in ("moving_share_p90", "scans_without_moving", "moving_within_8m"):
         return ""
+    if not streets and name not in SENSOR_ROWS:
+        return "scene"
     if min(real) <= value <= max(real):
         return "ok"
     nearest = min(real, key=lambda r: abs(r - value))
@@ -126,7 +140,8 @@ def main() -> None:
     print(json.dumps(result, indent=2))
     for sensor, block in result.items():
         names = list(block["real"])
-        header = f"{'statistic':<58} {'sim ' + sensor:>14} {'':>4}" + "".join(f" {n[:22]:>22}" for n in names)
+        streets = any(n not in NOT_STREETS for n in names)
+        header = f"{'statistic':<58} {'sim ' + sensor:>14} {'':>5}" + "".join(f" {n[:22]:>22}" for n in names)
         print(f"\n{header}\n{'-' * len(header)}")
         for key, (label, fmt) in ROWS.items():
             if key not in block["sim"] and not any(key in r for r in block["real"].values()):
@@ -135,7 +150,7 @@ def main() -> None:
             real_values = [block["real"][n].get(key, np.nan) for n in names]
             cells = "".join(f" {fmt.format(v) if np.isfinite(v) else '-':>22}" for v in real_values)
             shown = fmt.format(value) if np.isfinite(value) else "-"
-            print(f"{label:<58} {shown:>14} {verdict(key, value, real_values):>4}{cells}")
+            print(f"{label:<58} {shown:>14} {verdict(key, value, real_values, streets):>5}{cells}")
 
 
 if __name__ == "__main__":

@@ -197,7 +197,7 @@ SENSORS: dict[str, Sensor] = {
         1.80,
         0.8,
         120.0,
-        0.01,
+        0.005,  # the real OS1-128's floor is 0.66 cm rough in 2 x 2 m cells, so its noise is below that
         0.02,
         elevations_deg=_blocks((21.0, -21.6, 128)),
         columns=1024,
