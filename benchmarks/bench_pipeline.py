@@ -1,12 +1,13 @@
 """End-to-end `mosmap run` speed and memory: per-stage Hz on KITTI-size drives, with and without baselines.
 
-    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--long 0]
+    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--long 0] [--memory-only]
 
 Drives: the real ../shared/data/kitti_traffic_78 (HDL-64E, 78 scans; MOSMAP_DATA) and a simulated hdl64
 drive of --sim-scans scans, each with the default config, without and with --baselines (same process,
 one after the other). --long N also runs an N-scan simulated drive without baselines and samples the
 process's resident memory every 50 scans (the belief and the local map are bounded by range; the TSDF
-grows with the mapped area). Prints a table and a JSON document.
+grows with the mapped area); --memory-only runs just that drive (memory needs no quiet machine, speed does).
+Prints a table and a JSON document.
 """
 
 import argparse
@@ -53,13 +54,18 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--sim-scans", type=int, default=60)
     parser.add_argument("--long", type=int, default=0, help="scans of the memory drive (0: skip)")
+    parser.add_argument("--memory-only", action="store_true", help="skip the speed drives (needs --long)")
     args = parser.parse_args()
+    if args.memory_only and not args.long:
+        parser.error("--memory-only needs --long N")
     predictor = load_predictor(PipelineConfig.model_validate({"mos": {"weights": args.weights}}).mos)
     results = {}
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
-        drives = {"kitti_traffic_78": DATA / "kitti_traffic_78"}
-        drives["sim hdl64"] = simulate(work / "sim", "hdl64", args.sim_scans, seed=3)
+        drives = {}
+        if not args.memory_only:
+            drives["kitti_traffic_78"] = DATA / "kitti_traffic_78"
+            drives["sim hdl64"] = simulate(work / "sim", "hdl64", args.sim_scans, seed=3)
         for name, path in drives.items():
             for baselines in (False, True):
                 key = f"{name}{' + baselines' if baselines else ''}"
