@@ -16,10 +16,10 @@ def shared_data() -> Path:
     return DATA
 
 
-@pytest.fixture
-def one_thread():
-    """torch on one thread, as the pipeline runs the network: where inference takes the fused conv."""
+@pytest.fixture(params=[1, 2], ids=["one thread", "two threads"])
+def torch_threads(request):
+    """torch on one thread (as the pipeline runs the network by default), then on two."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
+    torch.set_num_threads(request.param)
+    yield request.param
     torch.set_num_threads(threads)

@@ -68,8 +68,9 @@ def fused_calls(monkeypatch) -> list:
     return calls
 
 
-def test_fused_inference_equals_the_autograd_path_on_a_kitti_sized_scene(one_thread, fused_calls):
-    """~160k voxels with ~16 of 81 neighbours each, as scan + local map: the same logits either way."""
+def test_fused_inference_equals_the_autograd_path_on_a_kitti_sized_scene(torch_threads, fused_calls):
+    """~160k voxels with ~16 of 81 neighbours each, as scan + local map: the same logits either way, on one
+    thread and with the output rows split between two."""
     torch.manual_seed(0)
     net = MinkUNet14().eval()
     points, ages = random_scene(200_000, 5, half_width=120, heights=(-2, 2))
@@ -81,7 +82,7 @@ def test_fused_inference_equals_the_autograd_path_on_a_kitti_sized_scene(one_thr
     assert fused.abs().max() > 0.1 and (fused - reference).abs().max() < 1e-4
 
 
-def test_training_at_one_thread_keeps_the_autograd_path(one_thread, fused_calls):
+def test_training_keeps_the_autograd_path(torch_threads, fused_calls):
     torch.manual_seed(0)
     net = MinkUNet14().train()
     points, ages = random_scene(1500, 1)

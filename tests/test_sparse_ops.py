@@ -94,8 +94,9 @@ def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin):
     "kernel_size, cin", [((3, 3, 3, 3), 4), ((5, 5, 5, 1), 1), ((3, 1, 5, 3), 6), ((1, 1, 1, 1), 3)]
 )
 @pytest.mark.parametrize("cout", [4, PAIRED_MIN_COUT, PAIRED_MIN_COUT + 1])
-def test_fused_inference_conv_matches_dense_conv3d(kernel_size, cin, cout, one_thread):
-    """Without gradients the conv runs the numba kernel: one row or two rows a step, any Cin remainder."""
+def test_fused_inference_conv_matches_dense_conv3d(kernel_size, cin, cout, torch_threads):
+    """Without gradients the conv runs the numba kernel: one row or two rows a step, any Cin remainder, the rows
+    split between threads."""
     cs, _ = CoordinateSet.from_coords(random_coords(0))
     g = torch.Generator().manual_seed(1)
     x = torch.randn(len(cs), cin, dtype=torch.float64, generator=g)

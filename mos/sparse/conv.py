@@ -1,13 +1,14 @@
 """Sparse convolutions on feature matrices: submanifold (any odd kernel), stride-2 and transposed.
 
 Weights are (K, Cin, Cout) with K kernel slots in MinkowskiEngine's order (see kernel_map). All
-functions are device-agnostic and differentiable; a submanifold conv that needs no gradient, on the CPU
-at one torch thread, runs a fused numba kernel instead.
+functions are device-agnostic and differentiable; a submanifold conv that needs no gradient on the CPU runs
+a fused numba kernel instead, on torch's thread count.
 """
 
 from __future__ import annotations
 
 import numba
+import numpy as np
 import torch
 
 from mos.sparse.kernel_map import Downsampling, KernelMap
@@ -32,41 +33,68 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
 
 
 def _fused_applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """The fused kernel is serial numba for inference: CPU, one torch thread (else BLAS threads win), no grad."""
+    """The fused kernel is numba for CPU inference (no grad); it runs on torch's thread count."""
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
-    on_one_cpu_thread = x.device.type == "cpu" and torch.get_num_threads() == 1
-    return not needs_grad and on_one_cpu_thread and x.dtype == weight.dtype
+    return not needs_grad and x.device.type == "cpu" and x.dtype == weight.dtype
 
 
 def _fused_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
-    """Inference: the centre slot as one GEMM, then every stored pair and its mirror accumulated in place."""
+    """Inference: the centre slot as one GEMM, then every stored pair and its mirror accumulated in place,
+    the output rows split into one block a torch thread."""
     x, weight = x.contiguous(), weight.detach().contiguous()
     out = x @ weight[kernel_map.center]
     src, dst = kernel_map.pairs.numpy()
-    _accumulate_pairs(x.numpy(), weight.numpy(), src, dst, kernel_map.bounds.numpy(), out.numpy())
+    blocks = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+    numba.set_num_threads(blocks)
+    _accumulate_pairs(x.numpy(), weight.numpy(), src, dst, kernel_map.bounds.numpy(), out.numpy(), blocks)
     return out
 
 
-@numba.njit(cache=True, fastmath=True)
-def _accumulate_pairs(x, weight, src, dst, bounds, out):  # pragma: no cover
+@numba.njit(cache=True, fastmath=True, parallel=True)
+def _accumulate_pairs(x, weight, src, dst, bounds, out, blocks):  # pragma: no cover
     """For slot k's pairs p in bounds[k]:bounds[k + 1], out[dst[p]] += x[src[p]] @ weight[k] and, the
     mirrored slot, out[src[p]] += x[dst[p]] @ weight[K-1-k]. x (N, Cin), weight (K, Cin, Cout), out (N, Cout).
 
-    From PAIRED_MIN_COUT output channels on, two pairs share each load of the weights.
+    Output rows split into `blocks` ranges, one a thread: within a slot src and dst both ascend (sorted keys,
+    one key offset), so the pairs writing into a range are one contiguous run in either direction.
     """
-    last, paired = weight.shape[0] - 1, weight.shape[2] >= PAIRED_MIN_COUT
-    for k in range(bounds.shape[0] - 1):
-        w, w_mirrored = weight[k], weight[last - k]
-        p, end = bounds[k], bounds[k + 1]
-        while paired and p + 1 < end:
-            a, b = src[p], src[p + 1]
-            c, d = dst[p], dst[p + 1]
-            _add_two_row_products(x[a], x[b], w, out[c], out[d])
-            _add_two_row_products(x[c], x[d], w_mirrored, out[a], out[b])
-            p += 2
-        for q in range(p, end):
-            _add_row_product(x[src[q]], w, out[dst[q]])
-            _add_row_product(x[dst[q]], w_mirrored, out[src[q]])
+    last, n = weight.shape[0] - 1, out.shape[0]
+    for b in numba.prange(blocks):
+        low, high = b * n // blocks, (b + 1) * n // blocks
+        for k in range(bounds.shape[0] - 1):
+            start, end = bounds[k], bounds[k + 1]
+            if start == end:
+                continue
+            into_dst, into_src = dst[start:end], src[start:end]
+            _accumulate_run(
+                x,
+                weight[k],
+                src,
+                dst,
+                start + np.searchsorted(into_dst, low),
+                start + np.searchsorted(into_dst, high),
+                out,
+            )
+            _accumulate_run(
+                x,
+                weight[last - k],
+                dst,
+                src,
+                start + np.searchsorted(into_src, low),
+                start + np.searchsorted(into_src, high),
+                out,
+            )
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _accumulate_run(x, w, rows_in, rows_out, p, end, out):  # pragma: no cover
+    """out[rows_out[q]] += x[rows_in[q]] @ w for q in p:end; from PAIRED_MIN_COUT output channels on, two
+    pairs share each load of the weights."""
+    while w.shape[1] >= PAIRED_MIN_COUT and p + 1 < end:
+        _add_two_row_products(x[rows_in[p]], x[rows_in[p + 1]], w, out[rows_out[p]], out[rows_out[p + 1]])
+        p += 2
+    for q in range(p, end):
+        _add_row_product(x[rows_in[q]], w, out[rows_out[q]])
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")
