@@ -1,6 +1,6 @@
 """End-to-end `mosmap run` speed and memory: per-stage Hz on KITTI-size drives, with and without baselines.
 
-    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--long 0] [--memory-only]
+    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--long 0] [--memory-only] [--threads N]
 
 Drives: the real ../shared/data/kitti_traffic_78 (HDL-64E, 78 scans; MOSMAP_DATA) and a simulated hdl64
 drive of --sim-scans scans, each with the default config, without and with --baselines (same process,
@@ -14,6 +14,8 @@ import argparse
 import json
 import tempfile
 from pathlib import Path
+
+import torch
 
 from mapping.datasets import open_drive
 from mapping.pipeline import PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
@@ -54,11 +56,13 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, default=None)
     parser.add_argument("--sim-scans", type=int, default=60)
     parser.add_argument("--long", type=int, default=0, help="scans of the memory drive (0: skip)")
+    parser.add_argument("--threads", type=int, default=None, help="the network's torch threads (default: the config's)")
     parser.add_argument("--memory-only", action="store_true", help="skip the speed drives (needs --long)")
     args = parser.parse_args()
     if args.memory_only and not args.long:
         parser.error("--memory-only needs --long N")
-    predictor = load_predictor(PipelineConfig.model_validate({"mos": {"weights": args.weights}}).mos)
+    mos = {"weights": args.weights, **({"threads": args.threads} if args.threads else {})}
+    predictor = load_predictor(PipelineConfig.model_validate({"mos": mos}).mos)
     results = {}
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
@@ -73,7 +77,7 @@ def main() -> None:
         if args.long:
             long_drive = simulate(work / "long", "hdl64", args.long, seed=4)
             results[f"sim hdl64 {args.long} scans"] = run(long_drive, work / "out", predictor, False, memory_every=50)
-    print(json.dumps(results, indent=1))
+    print(json.dumps({"threads": torch.get_num_threads(), "drives": results}, indent=1))
     print("\n| drive | scans | " + " | ".join(f"{s} Hz" for s in STAGES) + " | peak MB |")
     print("|---|---|" + "---|" * (len(STAGES) + 1))
     for key, r in results.items():
