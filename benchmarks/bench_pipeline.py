@@ -1,6 +1,7 @@
 """End-to-end `mosmap run` speed and memory: per-stage Hz on KITTI-size drives, with and without baselines.
 
-    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--long 0] [--memory-only] [--threads N]
+    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--threads N] [--no-baselines]
+                                        [--long 0] [--memory-only]
 
 Drives: the real ../shared/data/kitti_traffic_78 (HDL-64E, 78 scans; MOSMAP_DATA) and a simulated hdl64
 drive of --sim-scans scans, each with the default config, without and with --baselines (same process,
@@ -57,6 +58,7 @@ def main() -> None:
     parser.add_argument("--sim-scans", type=int, default=60)
     parser.add_argument("--long", type=int, default=0, help="scans of the memory drive (0: skip)")
     parser.add_argument("--threads", type=int, default=None, help="the network's torch threads (default: the config's)")
+    parser.add_argument("--no-baselines", action="store_true", help="skip the runs with --baselines")
     parser.add_argument("--memory-only", action="store_true", help="skip the speed drives (needs --long)")
     args = parser.parse_args()
     if args.memory_only and not args.long:
@@ -71,7 +73,7 @@ def main() -> None:
             drives["kitti_traffic_78"] = DATA / "kitti_traffic_78"
             drives["sim hdl64"] = simulate(work / "sim", "hdl64", args.sim_scans, seed=3)
         for name, path in drives.items():
-            for baselines in (False, True):
+            for baselines in (False,) if args.no_baselines else (False, True):
                 key = f"{name}{' + baselines' if baselines else ''}"
                 results[key] = run(path, work / "out", predictor, baselines)
         if args.long:
