@@ -35,7 +35,7 @@ TOLERANCE = 0.25
 MOVING_RANGE = (0.01, 0.05)
 ROWS = {
     "points": ("points a scan", "{:,.0f}"),
-    "moving_share": ("moving points a scan (median)", "{:.2%}"),
+    "moving_share": ("moving points a scan (median; target 1-5 %)", "{:.2%}"),
     "moving_share_p90": ("moving points a scan (90th percentile)", "{:.2%}"),
     "scans_without_moving": ("scans with no moving point", "{:.0%}"),
     "moving_within_8m": ("moving points within 8 m", "{:.0%}"),
@@ -111,8 +111,11 @@ def main() -> None:
     parser.add_argument("--sim-every", type=int, default=3, help="use every n-th simulated scan")
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     parser.add_argument("--real-every", type=int, default=3, help="use every n-th real scan")
-    parser.add_argument("--sensors", nargs="+", default=list(REAL))
+    parser.add_argument("--sensors", nargs="+", choices=list(REAL), default=list(REAL))
     args = parser.parse_args()
+    for sensor in args.sensors:
+        if not any((args.data / name / "velodyne").is_dir() for name in REAL[sensor]):
+            parser.error(f"{args.data}: none of {', '.join(REAL[sensor])} found (pass --data)")
     result = {}
     with tempfile.TemporaryDirectory(prefix="bench-realism-") as tmp:
         for sensor in args.sensors:

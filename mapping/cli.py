@@ -73,15 +73,20 @@ def simulate(
         fail(f"{error} (pass --overwrite to replace it)", status=2)
     except ValueError as error:
         fail(error, status=2)
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from mapping.simulation import simulate as run_simulation
 
-    with Progress(
-        TextColumn("[bold]simulate[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
-    ) as bar:
-        task = bar.add_task(f"{sensor} seed {seed}", total=scans)
-        try:
+    try:
+        with Progress(
+            TextColumn("[bold]simulate[/] {task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+        ) as bar:
+            task = bar.add_task(f"{sensor} seed {seed}", total=scans)
             folder = run_simulation(
                 out,
                 sensor,
@@ -91,8 +96,8 @@ def simulate(
                 overwrite=overwrite,
                 layout=layout,
             )
-        except OSError as error:
-            fail(error)
+    except OSError as error:
+        fail(f"{out}: cannot write the drive: {error.strerror or error}")
     typer.echo(f"wrote {scans} scan{'' if scans == 1 else 's'} to {folder}")
 
 

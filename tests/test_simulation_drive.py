@@ -304,6 +304,22 @@ def test_cli_bad_arguments_give_one_line_and_leave_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"] and a_file.read_text() == "keep me"
 
 
+def test_cli_refuses_a_sequence_folder_and_misplaced_files_before_simulating(tmp_path):
+    runner = CliRunner()
+    sequence = tmp_path / "real"
+    (sequence / "velodyne").mkdir(parents=True)
+    result = runner.invoke(app, ["simulate", str(sequence), "--scans", "1"])
+    assert result.exit_code == 2 and "a sequence folder (it has velodyne/)" in error_line(result)
+    for blocker in ("sequences/00", "poses"):
+        out = tmp_path / blocker.replace("/", "-")
+        (out / blocker).parent.mkdir(parents=True, exist_ok=True)
+        (out / blocker).write_text("keep me")
+        result = runner.invoke(app, ["simulate", str(out), "--scans", "1"])
+        assert result.exit_code == 2 and error_line(result) == f"error: {out / blocker}: a file, not a folder"
+        assert (out / blocker).read_text() == "keep me"
+    assert not list(tmp_path.rglob("velodyne/*"))
+
+
 def test_cli_help_shows_flags_without_a_value_and_the_usage_names_out():
     help_text = CliRunner().invoke(app, ["simulate", "--help"]).output
     assert "[OPTIONS] OUT" in help_text.splitlines()[0] and "{" not in help_text.splitlines()[0]

@@ -215,11 +215,10 @@ def _is_simulated(folder: Path) -> bool:
 def _check_target(folder: Path, overwrite: bool) -> None:
     """Never mix two drives in one folder: an earlier simulated drive is replaced, any other sequence
     (real data, say) is refused unless `overwrite`."""
-    old = _scan_files(folder)
-    if old and not (overwrite or _is_simulated(folder)):
+    scans = [p for p in _scan_files(folder) if p.parent.name == "velodyne"]
+    if _scan_files(folder) and not (overwrite or _is_simulated(folder)):
         raise FileExistsError(
-            f"{folder} already holds a sequence that simulate did not write ({len(old)} scan files); "
-            "choose another folder or overwrite it"
+            f"{folder} already holds a sequence that simulate did not write ({len(scans)} scans); choose another folder"
         )
 
 
@@ -276,7 +275,8 @@ def check_arguments(
     out: str | os.PathLike, sensor: str, scans: int, seed: int, overwrite: bool = False, layout: str | None = None
 ) -> None:
     """ValueError with a one-line reason for arguments `simulate` cannot use: an unknown sensor or layout,
-    scans < 1, a negative seed (numpy's seeds are non-negative), or an `out` that is, or lies under, a file; and
+    scans < 1, a negative seed (numpy's seeds are non-negative), an `out` that is, or lies under, a file, is a
+    sequence folder itself, cannot be written, or whose sequences/00 or poses/00.txt is of the wrong kind; and
     FileExistsError where `out` holds a sequence simulate did not write and `overwrite` is off."""
     if sensor not in SENSORS:
         raise ValueError(f"unknown sensor {sensor!r}; choose one of {', '.join(SENSORS)}")
@@ -290,6 +290,15 @@ def check_arguments(
     existing = next(p for p in (out, *out.parents) if p.exists())
     if not existing.is_dir():
         raise ValueError(f"{out}: " + ("a file" if existing == out else f"{existing} is a file") + ", not a folder")
+    if (out / "velodyne").is_dir():
+        raise ValueError(f"{out}: a sequence folder (it has velodyne/); give the root that sequences/00 goes under")
+    for folder in (out / "sequences", out / "sequences" / "00", out / "poses"):
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"{folder}: a file, not a folder")
+    if (out / "poses" / "00.txt").is_dir():
+        raise ValueError(f"{out / 'poses' / '00.txt'}: a folder, not a file")
+    if not os.access(existing, os.W_OK):
+        raise ValueError(f"{out}: cannot write under {existing}")
     _check_target(out / "sequences" / "00", overwrite)
 
 
