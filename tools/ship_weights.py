@@ -6,13 +6,14 @@ RUN_DIR is a `mosmap train` output (best.pt, config.yaml, history.jsonl). Every 
 validation drive is predicted as the pipeline predicts it (odometry replay, local map before the scan)
 and scored per sensor, and the first 5 scans of each drive separately (short maps). The shipped
 mos/weights/default.pt is scored on the same scans and both are printed side by side; the candidate
-ships only when its mean IoU over the sensors is higher (or with --force). Shipping writes
-mos/weights/default.pt (the weights, their MOS config and provenance) and mos/weights/default.json
-(training data, steps, wall time, the validation table, the git commit).
+ships only when its mean IoU over the sensors (those whose scans hold moving points) is higher (or with
+--force). Shipping writes mos/weights/default.pt (the weights, their MOS config and provenance) and
+mos/weights/default.json (training data, steps, wall time, the validation table, the git commit).
 """
 
 import argparse
 import json
+import math
 import subprocess
 from collections import defaultdict
 from pathlib import Path
@@ -58,9 +59,12 @@ def load_model(path: Path) -> ScanToMapMOS:
 
 
 def mean_iou(table: dict) -> float:
-    """Mean moving IoU over the sensors' all-scan rows: the one number that decides whether weights ship."""
-    rows = [v["iou"] for name, v in table.items() if "first" not in name]
-    return sum(rows) / len(rows)
+    """Mean moving IoU over the sensors' all-scan rows: the one number that decides whether weights ship.
+
+    A sensor whose validation scans hold no moving point has no IoU to speak of (0 for every model) and is
+    left out; NaN when no sensor has one."""
+    rows = [v["iou"] for name, v in table.items() if "first" not in name and v["tp"] + v["fn"] > 0]
+    return sum(rows) / len(rows) if rows else float("nan")
 
 
 def main() -> None:
@@ -88,6 +92,8 @@ def main() -> None:
     print(f"mean IoU over sensors: candidate {new_score:.1f}, shipped {old_score:.1f}")
     if args.dry_run:
         return
+    if math.isnan(new_score):
+        raise SystemExit("not shipped: no validation drive has a moving point to score")
     if new_score <= old_score and not args.force:
         raise SystemExit("not shipped: the candidate does not beat the shipped weights (--force ships it anyway)")
     state_dict, config, provenance = load_checkpoint(args.run_dir / "best.pt")
