@@ -215,10 +215,11 @@ def _is_simulated(folder: Path) -> bool:
 def _check_target(folder: Path, overwrite: bool) -> None:
     """Never mix two drives in one folder: an earlier simulated drive is replaced, any other sequence
     (real data, say) is refused unless `overwrite`."""
-    scans = [p for p in _scan_files(folder) if p.parent.name == "velodyne"]
-    if _scan_files(folder) and not (overwrite or _is_simulated(folder)):
+    old = _scan_files(folder)
+    if old and not (overwrite or _is_simulated(folder)):
+        scans = sum(p.parent.name == "velodyne" for p in old)
         raise FileExistsError(
-            f"{folder} already holds a sequence that simulate did not write ({len(scans)} scans); choose another folder"
+            f"{folder} already holds a sequence that simulate did not write ({scans} scans); choose another folder"
         )
 
 

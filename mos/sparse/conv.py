@@ -45,7 +45,6 @@ def _fused_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) ->
     out = x @ weight[kernel_map.center]
     src, dst = kernel_map.pairs.numpy()
     blocks = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
-    numba.set_num_threads(blocks)
     _accumulate_pairs(x.numpy(), weight.numpy(), src, dst, kernel_map.bounds.numpy(), out.numpy(), blocks)
     return out
 
