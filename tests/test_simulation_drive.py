@@ -331,3 +331,12 @@ def test_cli_help_shows_flags_without_a_value_and_the_usage_names_out():
 def test_cli_counts_one_scan_in_the_singular(tmp_path):
     result = CliRunner().invoke(app, ["simulate", str(tmp_path), "--sensor", "livox-mid40", "--scans", "1"])
     assert result.exit_code == 0 and result.output.strip().endswith(f"wrote 1 scan to {tmp_path}/sequences/00")
+
+
+def test_the_clis_sensor_and_layout_names_are_the_simulators():
+    """The CLI spells them out to stay import-light; they must not drift from the simulator's own lists."""
+    from mapping import cli
+    from mapping.simulation import SENSORS
+    from mapping.simulation.layouts import LAYOUTS
+
+    assert cli.SENSOR_NAMES == tuple(SENSORS) and cli.LAYOUT_NAMES == tuple(LAYOUTS)
