@@ -76,7 +76,8 @@ def motion_consistency(folder: Path, run: Path, gap: int = 5, still: float = 0.1
         points, local = world(i)
         before, _ = cKDTree(world(i - gap)[0]).query(points)
         after, _ = cKDTree(world(i + gap)[0]).query(points)
-        near = (np.hypot(local[:, 0], local[:, 1]) > 3) & (np.hypot(local[:, 0], local[:, 1]) < 30)
+        radius = np.hypot(local[:, 0], local[:, 1])
+        near = (radius > 3) & (radius < 30)
         is_still = near & (before < still) & (after < still)
         is_moved = near & (before > moved) & (after > moved)
         label = read_labels(run / "labels" / "scan" / f"{stems[i]}.label") == MOVING_LABEL
