@@ -18,7 +18,7 @@ from mosmap_common import DataError, atomic_path
 _FORMAT = "mosmap-volumetric-belief-v1"
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _add_mean_logits(log_odds, logit_sum, hit_count, rows, logits, touched):
     """log_odds[v] += mean of logits[rows == v] for every voxel v hit; scratch arrays are left zeroed."""
     n_touched = 0
@@ -36,7 +36,7 @@ def _add_mean_logits(log_odds, logit_sum, hit_count, rows, logits, touched):
         hit_count[row] = 0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _gather_or_zero(values, rows):
     out = np.zeros(rows.shape[0], np.float64)
     for i in range(rows.shape[0]):

@@ -47,7 +47,7 @@ def hash_key(key: np.int64) -> np.uint64:
     return np.uint64(key) * HASH_MULTIPLIER
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pack_keys(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, int]:
     """(N,3) metres -> (N,) int64 keys; second value is the first bad row (non-finite or too far), or -1.
 
@@ -68,7 +68,7 @@ def key_index(key: np.int64, axis: int) -> np.int64:
     return ((key >> (AXIS_BITS * (2 - axis))) & AXIS_MASK) - AXIS_OFFSET
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def unpack_keys(keys: np.ndarray) -> np.ndarray:
     """(N,) int64 keys -> (N,3) int64 integer voxel coordinates."""
     coords = np.empty((keys.shape[0], 3), np.int64)
@@ -83,7 +83,7 @@ def _home_slot(key: np.int64, shift: np.uint64) -> np.int64:
     return np.int64(hash_key(key) >> shift)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _find_rows(slot_keys, slot_rows, shift, keys):
     """Row of every key, -1 where the key is absent."""
     mask = slot_keys.shape[0] - 1
@@ -104,7 +104,7 @@ def _find_rows(slot_keys, slot_rows, shift, keys):
     return rows
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _find_or_insert_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_free, row_span, keys):
     """Row of every key, inserting absent keys with rows popped from the free stack.
 
@@ -141,7 +141,7 @@ def _find_or_insert_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_fre
     return rows, n_free, row_span, new_slots
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _remove_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_free, rows):
     """Tombstone the slots of `rows`, mark the rows free and push them on the free stack; returns n_free."""
     mask = slot_keys.shape[0] - 1
@@ -158,7 +158,7 @@ def _remove_rows(slot_keys, slot_rows, shift, row_keys, free_rows, n_free, rows)
     return n_free
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fill_slots(slot_keys, slot_rows, shift, row_keys):
     """Insert every live row (row_keys >= 0) into an empty slot table."""
     mask = slot_keys.shape[0] - 1
@@ -173,7 +173,7 @@ def _fill_slots(slot_keys, slot_rows, shift, row_keys):
         slot_rows[s] = row
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _beyond_mask(row_keys, voxel_size, center, max_range):
     """(R,) bool: the row is live and its voxel centre is max_range or farther from center.
 

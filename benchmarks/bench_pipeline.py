@@ -1,13 +1,16 @@
 """End-to-end `mosmap run` speed and memory: per-stage Hz on KITTI-size drives, with and without baselines.
 
-    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--threads N] [--no-baselines]
-                                        [--long 0] [--memory-only]
+    python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--threads N] [--workers W ...]
+                                        [--no-baselines] [--long 0] [--memory-only]
 
 Drives: the real ../shared/data/kitti_traffic_78 (HDL-64E, 78 scans; MOSMAP_DATA) and a simulated hdl64
 drive of --sim-scans scans, each with the default config, without and with --baselines (same process,
-one after the other). --long N also runs an N-scan simulated drive without baselines and samples the
-process's resident memory every 50 scans (the belief and the local map are bounded by range; the TSDF
-grows with the mapped area); --memory-only runs just that drive (memory needs no quiet machine, speed does).
+one after the other), once for each --workers count (scans predicted at once; default 1 and 2, so the
+same run measures the overlap against one at a time). The mos and baseline stages are their worker
+threads' time, which overlaps the other stages: total Hz is the wall clock's. --long N also runs an
+N-scan simulated drive without baselines and samples the process's resident memory every 50 scans (the
+belief and the local map are bounded by range; the TSDF grows with the mapped area); --memory-only runs
+just that drive (memory needs no quiet machine, speed does).
 Prints a table and a JSON document.
 """
 
@@ -34,8 +37,10 @@ def resident_mb() -> float:
     return float("nan")
 
 
-def run(drive_path: Path, out: Path, predictor, baselines: bool, memory_every: int = 0) -> dict:
-    config = PipelineConfig.model_validate({"outputs": {"baselines": baselines, "report": False}})
+def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, memory_every: int = 0) -> dict:
+    config = PipelineConfig.model_validate(
+        {"mos": {"workers": workers}, "outputs": {"baselines": baselines, "report": False}}
+    )
     prepare_output(out, config, overwrite=True)
     samples = []
 
@@ -58,6 +63,7 @@ def main() -> None:
     parser.add_argument("--sim-scans", type=int, default=60)
     parser.add_argument("--long", type=int, default=0, help="scans of the memory drive (0: skip)")
     parser.add_argument("--threads", type=int, default=None, help="the network's torch threads (default: the config's)")
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="scans predicted at once")
     parser.add_argument("--no-baselines", action="store_true", help="skip the runs with --baselines")
     parser.add_argument("--memory-only", action="store_true", help="skip the speed drives (needs --long)")
     args = parser.parse_args()
@@ -74,11 +80,14 @@ def main() -> None:
             drives["sim hdl64"] = simulate(work / "sim", "hdl64", args.sim_scans, seed=3)
         for name, path in drives.items():
             for baselines in (False,) if args.no_baselines else (False, True):
-                key = f"{name}{' + baselines' if baselines else ''}"
-                results[key] = run(path, work / "out", predictor, baselines)
+                for workers in args.workers:
+                    key = f"{name}{' + baselines' if baselines else ''}, {workers} at once"
+                    results[key] = run(path, work / "out", predictor, baselines, workers)
         if args.long:
             long_drive = simulate(work / "long", "hdl64", args.long, seed=4)
-            results[f"sim hdl64 {args.long} scans"] = run(long_drive, work / "out", predictor, False, memory_every=50)
+            workers = max(args.workers)
+            key = f"sim hdl64 {args.long} scans, {workers} at once"
+            results[key] = run(long_drive, work / "out", predictor, False, workers, memory_every=50)
     print(json.dumps({"threads": torch.get_num_threads(), "drives": results}, indent=1))
     print("\n| drive | scans | " + " | ".join(f"{s} Hz" for s in STAGES) + " | peak MB |")
     print("|---|---|" + "---|" * (len(STAGES) + 1))

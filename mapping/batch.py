@@ -114,14 +114,20 @@ def name_drives(paths: list[Path]) -> list[DriveJob]:
 
 
 def task_config(config: PipelineConfig, cpus: int) -> PipelineConfig:
-    """The config every task runs: weights as an absolute path (workers elsewhere have other working folders)
-    and the odometry's "all cores" (max_num_threads 0) as the task's `cpus`."""
+    """The config every task runs: weights as an absolute path (workers elsewhere have other working folders),
+    the odometry's "all cores" (max_num_threads 0) as the task's `cpus`, and no more scans predicted at once
+    than it has `cpus`."""
     weights = config.mos.weights
     odometry_threads = config.odometry.max_num_threads or cpus
+    mos = {
+        **config.mos.model_dump(),
+        "weights": None if weights is None else _absolute(weights),
+        "workers": min(config.mos.workers, cpus),
+    }
     return config.model_validate(
         {
             **config.model_dump(),
-            "mos": {**config.mos.model_dump(), "weights": None if weights is None else _absolute(weights)},
+            "mos": mos,
             "odometry": {**config.odometry.model_dump(), "max_num_threads": odometry_threads},
         }
     )

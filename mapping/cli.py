@@ -6,6 +6,7 @@ Bad input ends in one line on stderr that names the file or the argument, and ex
 """
 
 import contextlib
+import warnings
 from pathlib import Path
 
 import typer
@@ -35,6 +36,8 @@ def fail(error: Exception | str, status: int = 1) -> None:
 @app.callback()
 def main() -> None:
     """mosmap: KISS-ICP registration, Scan2Map moving object segmentation, volumetric belief, TSDF meshes."""
+    # numba says this on every run where the system's TBB is older than it wants; it then uses OpenMP.
+    warnings.filterwarnings("ignore", message="The TBB threading layer requires TBB version")
 
 
 @app.command(cls=Command)
@@ -331,6 +334,9 @@ def run(
     allow_untrained: bool = typer.Option(None, "--allow-untrained", help="Run without trained weights (testing only)."),
     device: str | None = typer.Option(None, "--device", help="torch device of the network (cpu, cuda, ...)."),
     threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads (default 1, see README)."),
+    workers: int | None = typer.Option(
+        None, "--workers", min=1, help="Scans predicted at once (default 2; the labels do not depend on it)."
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier run's outputs in OUT."),
 ) -> None:
     """Clean a drive: KISS-ICP, Scan2Map MOS, volumetric belief, masked TSDF; meshes, labels and a report."""
@@ -347,7 +353,13 @@ def run(
             "n_scans": n_scans,
             "gt_poses": gt_poses,
         },
-        "mos": {"weights": weights, "allow_untrained": allow_untrained, "device": device, "threads": threads},
+        "mos": {
+            "weights": weights,
+            "allow_untrained": allow_untrained,
+            "device": device,
+            "threads": threads,
+            "workers": workers,
+        },
         "outputs": {"baselines": baselines, "mesh_format": mesh_format, "save_static_scans": save_static_scans},
     }
     try:

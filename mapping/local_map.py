@@ -19,7 +19,7 @@ if TYPE_CHECKING:  # the odometry imports KISS-ICP; the local map needs only the
     from mapping.odometry import OdometryConfig
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _append_until_full(counts, slots, slot_scans, rows, points, scan_index):
     """Append points[i] to voxel rows[i] unless that voxel already holds slots.shape[1] points."""
     capacity = slots.shape[1]
@@ -32,7 +32,7 @@ def _append_until_full(counts, slots, slot_scans, rows, points, scan_index):
             counts[row] = c + 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _gather_points(counts, slots, slot_scans, row_keys, rows, scan_index):
     """Points (M,3), scan indices (M,) and voxel keys (M,) held in `rows`, row then slot order; only those
     of scan `scan_index` unless it is negative."""

@@ -11,6 +11,9 @@ Per scan i (Mersch et al., RA-L 2023, Sec. III and IV-D; MapMOS's pipeline.py):
      prediction is static; at the end the waiting scans are flushed the same way.
 A raw TSDF takes every point; with baselines a 4DMOS-style TSDF takes the points its receding-horizon
 fusion calls static (`mapping.baseline`). The world frame is the first scan's sensor frame, metres.
+Scan i+1's prediction needs scan i in the local map but not its logits, so up to `mos.workers` predictions
+run at once in threads (and the 4DMOS-style steps in one of their own) while steps 3 and 5 take their
+results in scan order: the outputs do not depend on the overlap.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -86,6 +90,11 @@ class MOSSection(BaseModel):
         1,
         ge=1,
         description="torch threads on CPU (None: torch's default); 1 is robust where other jobs share the cores",
+    )
+    workers: int = Field(
+        2,
+        ge=1,
+        description="scans predicted at once (threads, each on `threads` torch threads); labels do not depend on it",
     )
     delay: int = Field(10, ge=1, description="scans fused before a scan's belief is queried (10-slot buffer)")
 
@@ -197,6 +206,32 @@ class PendingScan:
     labels: np.ndarray | None
 
 
+@dataclass
+class RegisteredScan:
+    """A registered scan whose network prediction (and 4DMOS-style step) may still be running.
+
+    map_world / map_sensor (M,3): the local map before this scan, world and sensor frame; prediction
+    and baseline_step: futures of (result, seconds)."""
+
+    index: int
+    name: str
+    n_input: int
+    rows: np.ndarray
+    result: object
+    targets: np.ndarray | None
+    labels: np.ndarray | None
+    map_world: np.ndarray
+    map_sensor: np.ndarray
+    prediction: Future
+    baseline_step: Future | None
+
+
+def _timed(function: Callable, *args):
+    """(function(*args), seconds it took): a worker thread's share of a stage."""
+    start = time.perf_counter()
+    return function(*args), time.perf_counter() - start
+
+
 def scan_labels(n_input: int, rows: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """(n_input,) uint32 labels of an input scan: MOVING_LABEL where the kept `rows` are `moving`, else STATIC."""
     labels = np.full(n_input, STATIC, np.uint32)
@@ -300,10 +335,16 @@ class StaticMapPipeline:
             )
         gt = self._ground_truth_poses() if self.config.data.gt_poses else None
         started = time.perf_counter()
-        for done, index in enumerate(indices, 1):
-            self.step(index, None if gt is None else gt[index])
-            if progress is not None:
-                progress(done, len(indices), self.state.processed / (time.perf_counter() - started))
+        in_flight: deque[RegisteredScan] = deque()
+        with ThreadPoolExecutor(self.config.mos.workers) as mos, ThreadPoolExecutor(1) as baseline:
+            for done, index in enumerate(indices, 1):
+                registered = self.register(index, None if gt is None else gt[index], mos, baseline)
+                if registered is not None:
+                    in_flight.append(registered)
+                while len(in_flight) >= self.config.mos.workers or (done == len(indices) and in_flight):
+                    self.fuse(in_flight.popleft())
+                if progress is not None:
+                    progress(done, len(indices), self.state.processed / (time.perf_counter() - started))
         if self.state.processed == 0:
             first = self.state.skipped[0]["error"] if self.state.skipped else ""
             raise DataError(f"no readable scan in the {len(indices)} scans of {self.drive.name} (first: {first})")
@@ -321,8 +362,10 @@ class StaticMapPipeline:
             raise DataError(f"{self.drive.name}: --gt-poses needs ground-truth poses, and the drive has none")
         return np.linalg.inv(poses[self.scan_indices()[0]]) @ poses
 
-    def step(self, index: int, gt_pose: np.ndarray | None = None) -> None:
-        """Steps 1-5 of the module docstring for scan `index` of the drive."""
+    def register(self, index: int, gt_pose: np.ndarray | None, mos: Executor, baseline: Executor):
+        """Steps 1, 2 and 4 of the module docstring for scan `index`: read, register, hand the network the
+        scan and the local map as it was before it (`mos`, and the 4DMOS-style step to `baseline`), add the
+        scan to the local map. Returns the RegisteredScan for `fuse`, or None for a bad scan (recorded)."""
         state, t = self.state, time.perf_counter()
         name = self.drive.scan_name(index)
         try:
@@ -337,47 +380,63 @@ class StaticMapPipeline:
             result = self.odometry.register(points[finite], timestamps, pose=gt_pose)
         except (DataError, ValueError, OSError) as error:
             state.skipped.append({"index": index, "scan": name, "error": str(error)})
-            return
+            return None
         t = state.timed("odometry", t)
         rows = finite[result.kept]
         targets = None if labels is None else moving_targets(labels)[rows]
-        world = result.world_points()
-        if targets is not None:
-            self.truth["moving"].add(world[targets == MOVING])
-            self.truth["static"].add(world[targets == 0])
-
         map_world, map_stamps = self.local_map.points_and_timestamps()
         map_sensor = transform(map_world, np.linalg.inv(result.pose))
-        scan_logits, map_logits = self.predictor.predict(result.points, map_sensor, map_stamps, scan_index=index)
-        t = state.timed("mos", t)
-
-        mos = self.predictor.config
-        seen = within_range(result.points, mos.min_range, mos.max_range)
-        fused_map = (map_logits > 0) & within_range(map_sensor, 0.0, self.config.belief.max_range)
-        self.belief.update(
-            np.concatenate([world[seen], map_world[fused_map]]),
-            np.concatenate([scan_logits[seen], map_logits[fused_map]]),
-        )
-        state.score("belief without delay", scan_labels(len(points), rows, self.belief.query(world) > 0), labels)
+        prediction = mos.submit(_timed, self.predictor.predict, result.points, map_sensor, map_stamps, index)
+        baseline_step = None
+        if self.baseline is not None:
+            info = (name, len(points), rows, targets, labels)
+            args = (index, result.points, result.map_points, result.pose, info)
+            baseline_step = baseline.submit(_timed, self.baseline.step, *args)
         self.local_map.add(result.map_points, index)
         self.local_map.prune(result.position)
+        state.timed("belief", t)
+        return RegisteredScan(
+            index, name, len(points), rows, result, targets, labels, map_world, map_sensor, prediction, baseline_step
+        )
+
+    def fuse(self, scan: RegisteredScan) -> None:
+        """Steps 3 and 5 for a registered scan, in scan order: its logits into the belief, its points into the
+        raw TSDF, the 4DMOS-style scans that leave their buffer, the delay buffer."""
+        state, result, world = self.state, scan.result, scan.result.world_points()
+        (scan_logits, map_logits), seconds = scan.prediction.result()
+        state.seconds["mos"] = state.seconds.get("mos", 0.0) + seconds
+        t = time.perf_counter()
+        if scan.targets is not None:
+            self.truth["moving"].add(world[scan.targets == MOVING])
+            self.truth["static"].add(world[scan.targets == 0])
+        mos = self.predictor.config
+        seen = within_range(result.points, mos.min_range, mos.max_range)
+        fused_map = (map_logits > 0) & within_range(scan.map_sensor, 0.0, self.config.belief.max_range)
+        self.belief.update(
+            np.concatenate([world[seen], scan.map_world[fused_map]]),
+            np.concatenate([scan_logits[seen], map_logits[fused_map]]),
+        )
+        moving_now = self.belief.query(world) > 0
+        state.score("belief without delay", scan_labels(scan.n_input, scan.rows, moving_now), scan.labels)
         self.belief.prune(result.position)
         t = state.timed("belief", t)
 
         self.volumes["raw"].integrate(world, result.position)
-        state.count_map("raw", np.ones(len(world), bool), targets)
-        t = state.timed("tsdf", t)
-        if self.baseline is not None:
-            info = (name, len(points), rows, targets, labels)
-            for finished in self.baseline.step(index, result.points, result.map_points, result.pose, info):
-                self._finish_baseline(*finished)
-            t = state.timed("baseline", t)
+        state.count_map("raw", np.ones(len(world), bool), scan.targets)
+        state.timed("tsdf", t)
+        if scan.baseline_step is not None:
+            finished, seconds = scan.baseline_step.result()
+            state.seconds["baseline"] = state.seconds.get("baseline", 0.0) + seconds
+            for leaving in finished:
+                self._finish_baseline(*leaving)
 
         self.poses.append(result.pose)
-        stamp = self.drive.scan_time(index)
-        self.times.append(index * self.config.data.scan_period if stamp is None else stamp)
+        stamp = self.drive.scan_time(scan.index)
+        self.times.append(scan.index * self.config.data.scan_period if stamp is None else stamp)
         state.processed += 1
-        pending = PendingScan(index, name, len(points), rows, world, result.pose, scan_logits, targets, labels)
+        pending = PendingScan(
+            scan.index, scan.name, scan.n_input, scan.rows, world, result.pose, scan_logits, scan.targets, scan.labels
+        )
         self.waiting.append(pending)
         if len(self.waiting) == self.config.mos.delay:
             self._finish(self.waiting.popleft())

@@ -91,6 +91,19 @@ def test_cleaned_mesh_has_fewer_ghosts_than_raw_and_keeps_the_static_map(oracle_
     assert metrics["peak_memory_mb"] > 0
 
 
+def test_predicting_two_scans_at_once_changes_no_output(drive, oracle_run, tmp_path):
+    """The default run keeps two predictions (and the 4DMOS-style step) in flight; one at a time gives the
+    same labels in every folder and the same scores."""
+    out, metrics = oracle_run
+    assert PipelineConfig().mos.workers == 2
+    sequential = _run(drive, tmp_path / "sequential", mos={"workers": 1}, outputs={"baselines": True})
+    for folder in LABEL_FOLDERS:
+        for path in sorted((out / "labels" / folder).glob("*.label")):
+            assert path.read_bytes() == (tmp_path / "sequential" / "labels" / folder / path.name).read_bytes()
+    assert sequential["moving_object_segmentation"] == metrics["moving_object_segmentation"]
+    assert sequential["static_map"] == metrics["static_map"]
+
+
 def test_bad_scans_are_skipped_and_listed(drive, tmp_path):
     broken = tmp_path / "broken"
     shutil.copytree(drive, broken)

@@ -18,6 +18,7 @@ from mos.sparse import (
     transposed_conv,
 )
 from mos.sparse.conv import IM2COL_MAX_COLUMNS, PAIRED_MIN_COUT
+from mos.sparse.tensor import unique_inverse
 
 GRID = (7, 6, 5)  # dense x, y, z extent of the random test voxels
 TIMES = 3
@@ -191,3 +192,11 @@ def test_downsampling_floors_negative_coordinates():
     assert by_parent[(0, -1, -2, 3, 0)] == ((0, -1, -1, 1, 0), 1 + 0 + 4)
     assert by_parent[(0, -2, -1, 2, 0)] == ((0, -1, -1, 1, 0), 0 + 2 + 0)
     assert by_parent[(0, 1, 0, 0, -1)] == ((0, 0, 0, 0, -1), 1)
+
+
+def test_unique_inverse_is_torch_unique():
+    keys = torch.randint(-50, 50, (5000,), generator=torch.Generator().manual_seed(3))
+    for values in (keys, keys[:1], keys[:0]):
+        expected = torch.unique(values, sorted=True, return_inverse=True)
+        got = unique_inverse(values)
+        assert all(torch.equal(a, b) for a, b in zip(got, expected, strict=True))

@@ -46,7 +46,7 @@ def _find_slot(table_keys, key):
     return s
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def rehash(old_keys, old_index, new_keys, new_index):
     """Re-insert every occupied slot of (old_keys, old_index) into the empty, larger (new_keys, new_index)."""
     for i in range(old_keys.shape[0]):
@@ -110,7 +110,7 @@ def new_block_cache() -> tuple[np.ndarray, np.ndarray]:
     return np.full(512, EMPTY_KEY, np.int64), np.zeros(512, np.int64)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def walk_rays(
     points,
     origin,
@@ -225,7 +225,7 @@ def walk_rays(
     return n_blocks, points.shape[0], n_records
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, nogil=True, parallel=True)
 def record_chunks(
     points,
     origin,
@@ -267,7 +267,7 @@ def record_chunks(
         )
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, nogil=True, parallel=True)
 def apply_records(
     record_key,
     record_voxel,

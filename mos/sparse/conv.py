@@ -49,7 +49,7 @@ def _fused_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) ->
     return out
 
 
-@numba.njit(cache=True, fastmath=True, parallel=True)
+@numba.njit(cache=True, nogil=True, fastmath=True, parallel=True)
 def _accumulate_pairs(x, weight, src, dst, bounds, out, blocks):  # pragma: no cover
     """For slot k's pairs p in bounds[k]:bounds[k + 1], out[dst[p]] += x[src[p]] @ weight[k] and, the
     mirrored slot, out[src[p]] += x[dst[p]] @ weight[K-1-k]. x (N, Cin), weight (K, Cin, Cout), out (N, Cout).

@@ -111,7 +111,7 @@ def _merge_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     return KernelMap(torch.from_numpy(pairs), bounds, len(coords))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _positive_pairs(keys, strides, radii, sizes, columns, counts, starts, src, dst, fill):  # pragma: no cover
     """Count (fill=False) or write (fill=True) the pairs src -> dst of every slot after the centre.
 
@@ -142,7 +142,7 @@ def _positive_pairs(keys, strides, radii, sizes, columns, counts, starts, src, d
                 m += 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _window_slots(dx, dy, radii, sizes, z_step):  # pragma: no cover
     """(2 rz z_step + 2 rt + 1,) slot of each key offset dz' z_step + dt' in the (dx, dy) column's window
     (dz' = dz + rz, dt' = dt + rt), -1 for offsets of no slot or of a slot outside the positive half."""

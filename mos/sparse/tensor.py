@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 # Kernels up to radius 4 (9 taps per axis) query neighbours; the packing leaves this margin on every
@@ -55,6 +56,21 @@ class KeyPacker:
         return sum(d * s for d, s in zip(offset, strides, strict=True))
 
 
+def unique_inverse(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """torch.unique(keys, sorted=True, return_inverse=True); on the CPU by a stable argsort, 2-3x faster."""
+    if keys.device.type != "cpu" or keys.numel() == 0:
+        return torch.unique(keys, sorted=True, return_inverse=True)
+    values = keys.numpy()
+    order = np.argsort(values, kind="stable")
+    ordered = values[order]
+    first = np.empty(len(ordered), dtype=bool)
+    first[0] = True
+    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
+    inverse = np.empty(len(values), dtype=np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return torch.from_numpy(ordered[first]), torch.from_numpy(inverse)
+
+
 class CoordinateSet:
     """Unique voxel coordinates of one resolution, sorted by packed key, plus cached kernel maps.
 
@@ -75,7 +91,7 @@ class CoordinateSet:
         """Build from (N, 5) int coordinates that may repeat; returns the set and (N,) row of each input."""
         coords = coords.long()
         packer = KeyPacker(coords)
-        keys, inverse = torch.unique(packer.pack(coords), sorted=True, return_inverse=True)
+        keys, inverse = unique_inverse(packer.pack(coords))
         return cls(keys, packer, stride), inverse
 
     def __len__(self) -> int:
