@@ -10,12 +10,13 @@ same run measures the overlap against one at a time). The mos and baseline stage
 threads' time, which overlaps the other stages: total Hz is the wall clock's. --long N also runs an
 N-scan simulated drive without baselines and samples the process's resident memory every 50 scans (the
 belief and the local map are bounded by range; the TSDF grows with the mapped area); --memory-only runs
-just that drive (memory needs no quiet machine, speed does).
+just that drive (memory needs no quiet machine, speed does) and prints each sample to stderr as it is taken.
 Prints a table and a JSON document.
 """
 
 import argparse
 import json
+import sys
 import tempfile
 from pathlib import Path
 
@@ -44,9 +45,10 @@ def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, m
     prepare_output(out, config, overwrite=True)
     samples = []
 
-    def progress(done: int, _total: int, _hz: float) -> None:
+    def progress(done: int, total: int, hz: float) -> None:
         if memory_every and done % memory_every == 0:
             samples.append((done, resident_mb()))
+            print(f"{done}/{total} scans, {hz:.2f} Hz, resident {samples[-1][1]:.0f} MB", file=sys.stderr, flush=True)
 
     metrics = StaticMapPipeline(open_drive(drive_path), out, config, predictor).run(progress)
     return {

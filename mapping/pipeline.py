@@ -160,17 +160,28 @@ def validation_message(error: ValidationError) -> str:
     return "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors())
 
 
+def set_thread_count(threads: int | None) -> None:
+    """torch's and numba's CPU threads for the calling thread (None: leave them). Under OpenMP both counts
+    belong to the thread, and a numba parallel call sets OpenMP's to numba's, which torch then takes: so
+    both are set, and each worker thread sets its own."""
+    if threads is None:
+        return
+    import numba
+    import torch
+
+    torch.set_num_threads(threads)
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+
+
 def load_predictor(section: MOSSection):
     """The ScanToMapMOS to run: `weights`, else the shipped default; untrained only when allowed.
 
-    Sets torch's CPU thread count to `section.threads` (two threads on two busy cores measured 10-20x
-    slower than one)."""
+    Sets the calling thread's torch and numba threads to `section.threads` (`set_thread_count`)."""
     import torch
 
     from mos.predictor import DEFAULT_WEIGHTS, ScanToMapMOS
 
-    if section.threads is not None:
-        torch.set_num_threads(section.threads)
+    set_thread_count(section.threads)
     if section.device != "cpu" and section.device.startswith("cuda") and not torch.cuda.is_available():
         raise DataError(f"--device {section.device}: this torch build has no CUDA device")
 
@@ -336,7 +347,11 @@ class StaticMapPipeline:
         gt = self._ground_truth_poses() if self.config.data.gt_poses else None
         started = time.perf_counter()
         in_flight: deque[RegisteredScan] = deque()
-        with ThreadPoolExecutor(self.config.mos.workers) as mos, ThreadPoolExecutor(1) as baseline:
+        threads = (self.config.mos.threads,)
+        with (
+            ThreadPoolExecutor(self.config.mos.workers, initializer=set_thread_count, initargs=threads) as mos,
+            ThreadPoolExecutor(1, initializer=set_thread_count, initargs=threads) as baseline,
+        ):
             for done, index in enumerate(indices, 1):
                 registered = self.register(index, None if gt is None else gt[index], mos, baseline)
                 if registered is not None:
