@@ -90,3 +90,16 @@ def within_range(points: np.ndarray, min_range: float, max_range: float | None) 
     if max_range is not None:
         keep &= ranges < max_range
     return keep
+
+
+def set_thread_count(threads: int | None) -> None:
+    """torch's and numba's CPU threads for the calling thread (None: leave them). Under OpenMP both counts
+    belong to the thread, and a numba parallel call sets OpenMP's to numba's, which torch then takes: so
+    both are set, and each worker thread sets its own."""
+    if threads is None:
+        return
+    import numba
+    import torch
+
+    torch.set_num_threads(threads)
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))

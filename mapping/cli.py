@@ -165,18 +165,17 @@ def train(
     lr: float | None = typer.Option(None, "--lr", help="Adam learning rate."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of sample order and augmentation."),
     threads: int | None = typer.Option(
-        None, "--threads", min=1, help="torch threads (default: torch's; 1 where other jobs share the cores)."
+        None, "--threads", min=1, help="torch and numba threads (default: theirs; 1 where other jobs share the cores)."
     ),
 ) -> None:
     """Train the Scan2Map MOS network on labelled drives (simulated or SemanticKITTI)."""
-    import torch
     import yaml
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mapping.training_data import load_replayed
     from mos.train import STATE, TrainConfig
     from mos.train import train as run_training
-    from mosmap_common import DataError, write_text_atomic
+    from mosmap_common import DataError, set_thread_count, write_text_atomic
 
     try:
         base = yaml.safe_load(config_file.read_text()) if config_file else {}
@@ -206,8 +205,7 @@ def train(
         fail(f"{out / STATE}: nothing to resume")
     if not resume and (out / STATE).is_file():
         fail(f"{out}: holds a training run; pass --resume to continue it, or choose another --out", status=2)
-    if threads is not None:
-        torch.set_num_threads(threads)
+    set_thread_count(threads)  # numba's too: validation's fused convs would set torch's to numba's
     cache_dir = cache or out / "cache"
     document = {
         "train": [str(s.folder) for s in train_sequences],

@@ -48,7 +48,7 @@ from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.tsdf import TSDFVolume
 from mos.metrics import MOVING, IoUCounts
-from mosmap_common import DataError, within_range, write_text_atomic
+from mosmap_common import DataError, set_thread_count, within_range, write_text_atomic
 
 MOVING_LABEL = 251
 OUTPUT_FILES = (
@@ -158,19 +158,6 @@ class PipelineConfig(BaseModel):
 def validation_message(error: ValidationError) -> str:
     """A pydantic error on one line: `field.path: problem` for each problem."""
     return "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors())
-
-
-def set_thread_count(threads: int | None) -> None:
-    """torch's and numba's CPU threads for the calling thread (None: leave them). Under OpenMP both counts
-    belong to the thread, and a numba parallel call sets OpenMP's to numba's, which torch then takes: so
-    both are set, and each worker thread sets its own."""
-    if threads is None:
-        return
-    import numba
-    import torch
-
-    torch.set_num_threads(threads)
-    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
 
 
 def load_predictor(section: MOSSection):
