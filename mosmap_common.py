@@ -103,3 +103,19 @@ def set_thread_count(threads: int | None) -> None:
 
     torch.set_num_threads(threads)
     numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+
+
+def numba_is_threadsafe() -> bool:
+    """Whether numba's parallel kernels may run from several threads at once: its OpenMP and TBB layers
+    allow it, the workqueue layer (where neither is installed) aborts the process."""
+    import numba
+
+    @numba.njit(parallel=True, cache=False)
+    def _touch(n):  # pragma: no cover
+        total = 0
+        for i in numba.prange(n):
+            total += i
+        return total
+
+    _touch(2)
+    return numba.threading_layer() != "workqueue"

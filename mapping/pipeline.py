@@ -48,7 +48,7 @@ from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.tsdf import TSDFVolume
 from mos.metrics import MOVING, IoUCounts
-from mosmap_common import DataError, set_thread_count, within_range, write_text_atomic
+from mosmap_common import DataError, numba_is_threadsafe, set_thread_count, within_range, write_text_atomic
 
 MOVING_LABEL = 251
 OUTPUT_FILES = (
@@ -224,6 +224,19 @@ class RegisteredScan:
     baseline_step: Future | None
 
 
+class InlineExecutor(Executor):
+    """Runs each submitted call at once in the calling thread: the pipeline's steps one at a time, where numba
+    cannot run parallel kernels from several threads (its workqueue layer)."""
+
+    def submit(self, function, /, *args, **kwargs) -> Future:
+        future = Future()
+        try:
+            future.set_result(function(*args, **kwargs))
+        except Exception as error:
+            future.set_exception(error)
+        return future
+
+
 def _timed(function: Callable, *args):
     """(function(*args), seconds it took): a worker thread's share of a stage."""
     start = time.perf_counter()
@@ -334,11 +347,15 @@ class StaticMapPipeline:
         gt = self._ground_truth_poses() if self.config.data.gt_poses else None
         started = time.perf_counter()
         in_flight: deque[RegisteredScan] = deque()
-        threads = (self.config.mos.threads,)
-        with (
-            ThreadPoolExecutor(self.config.mos.workers, initializer=set_thread_count, initargs=threads) as mos,
-            ThreadPoolExecutor(1, initializer=set_thread_count, initargs=threads) as baseline,
-        ):
+        overlap = self.config.mos.workers > 1 or self.baseline is not None
+        in_threads = not overlap or numba_is_threadsafe()
+
+        def pool(workers: int) -> Executor:
+            if not in_threads:
+                return InlineExecutor()
+            return ThreadPoolExecutor(workers, initializer=set_thread_count, initargs=(self.config.mos.threads,))
+
+        with pool(self.config.mos.workers) as mos, pool(1) as baseline:
             for done, index in enumerate(indices, 1):
                 registered = self.register(index, None if gt is None else gt[index], mos, baseline)
                 if registered is not None:
