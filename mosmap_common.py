@@ -109,13 +109,7 @@ def numba_is_threadsafe() -> bool:
     """Whether numba's parallel kernels may run from several threads at once: its OpenMP and TBB layers
     allow it, the workqueue layer (where neither is installed) aborts the process."""
     import numba
+    from numba.np.ufunc import parallel
 
-    @numba.njit(parallel=True, cache=False)
-    def _touch(n):  # pragma: no cover
-        total = 0
-        for i in numba.prange(n):
-            total += i
-        return total
-
-    _touch(2)
+    parallel._launch_threads()  # numba's own start of its threading layer, run before a first parallel call
     return numba.threading_layer() != "workqueue"

@@ -41,7 +41,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from mapping.pipeline import PipelineConfig, load_predictor, run_drive
-from mosmap_common import DataError, write_text_atomic
+from mosmap_common import DataError, set_thread_count, write_text_atomic
 
 DONE = "done.json"
 SUMMARY = "batch.json"
@@ -174,15 +174,6 @@ def earlier_record(folder: Path, job: DriveJob, identity: dict) -> dict | None:
     return record if all(record.get(key) == value for key, value in identity.items()) else None
 
 
-def _set_threads(cpus: int) -> None:
-    """torch's and numba's threads: the task's CPUs (numba cannot go beyond the node's cores)."""
-    import numba
-    import torch
-
-    torch.set_num_threads(cpus)
-    numba.set_num_threads(min(cpus, numba.config.NUMBA_NUM_THREADS))
-
-
 def _cpu_seconds() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
@@ -193,7 +184,7 @@ def process_drive(job: DriveJob, attempt: int, out: Path, config: PipelineConfig
 
     `board` (a ProgressBoard actor) hears where the task runs and its scans done, after every scan.
     """
-    _set_threads(cpus)
+    set_thread_count(cpus)  # the task's CPUs
     node, pid = socket.gethostname(), os.getpid()
     board.report.remote(job.name, attempt, node, pid, 0, None)
     folder = out / job.name

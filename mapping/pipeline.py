@@ -45,7 +45,7 @@ from mapping.io.ply import write_ply_points
 from mapping.io.poses import write_kitti_poses, write_tum_poses
 from mapping.io.semantic_kitti import STATIC, moving_targets, write_labels, write_scan
 from mapping.local_map import LocalMap
-from mapping.odometry import Odometry, OdometryConfig, transform
+from mapping.odometry import Odometry, OdometryConfig, OdometryResult, transform
 from mapping.tsdf import TSDFVolume
 from mos.metrics import MOVING, IoUCounts
 from mosmap_common import DataError, numba_is_threadsafe, set_thread_count, within_range, write_text_atomic
@@ -215,7 +215,7 @@ class RegisteredScan:
     name: str
     n_input: int
     rows: np.ndarray
-    result: object
+    result: OdometryResult
     targets: np.ndarray | None
     labels: np.ndarray | None
     map_world: np.ndarray
@@ -262,8 +262,11 @@ class RunState:
 
     def timed(self, stage: str, start: float) -> float:
         now = time.perf_counter()
-        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - start
+        self.add_seconds(stage, now - start)
         return now
+
+    def add_seconds(self, stage: str, seconds: float) -> None:
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
 
     def score(self, row: str, predicted: np.ndarray, truth: np.ndarray | None) -> None:
         """Count a scan's predicted labels against its ground-truth labels, every input point, as `mosmap eval`."""
@@ -423,7 +426,7 @@ class StaticMapPipeline:
         raw TSDF, the 4DMOS-style scans that leave their buffer, the delay buffer."""
         state, result, world = self.state, scan.result, scan.result.world_points()
         (scan_logits, map_logits), seconds = scan.prediction.result()
-        state.seconds["mos"] = state.seconds.get("mos", 0.0) + seconds
+        state.add_seconds("mos", seconds)
         t = time.perf_counter()
         if scan.targets is not None:
             self.truth["moving"].add(world[scan.targets == MOVING])
@@ -445,7 +448,7 @@ class StaticMapPipeline:
         state.timed("tsdf", t)
         if scan.baseline_step is not None:
             finished, seconds = scan.baseline_step.result()
-            state.seconds["baseline"] = state.seconds.get("baseline", 0.0) + seconds
+            state.add_seconds("baseline", seconds)
             for leaving in finished:
                 self._finish_baseline(*leaving)
 
