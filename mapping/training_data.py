@@ -85,7 +85,7 @@ class ReplayedSequence:
         world_to_sensor = np.linalg.inv(self.poses[index])
         return Sample(
             scan_xyz=scan[kept].astype(np.float32),
-            scan_targets=moving_targets(self.sequence.labels(index))[kept],
+            scan_targets=moving_targets(self.sequence.labels(index), movable=True)[kept],
             map_xyz=transform(self.map_xyz[in_map].astype(np.float64), world_to_sensor).astype(np.float32),
             map_scan=self.map_scan[in_map].astype(np.int64),
             map_targets=self.map_targets[in_map],

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 MOVING, STATIC, IGNORE = 1, 0, -1
+STATIC_MOVABLE = 2  # a static point on a movable object (parked car, standing person): STATIC in every score
 
 
 class IoUCounts:
@@ -16,7 +17,7 @@ class IoUCounts:
         self.tp = self.fp = self.fn = self.tn = 0
 
     def add(self, predicted_moving: np.ndarray, targets: np.ndarray) -> None:
-        """Count (N,) bool predictions against (N,) int8 targets (MOVING, STATIC; IGNORE rows skipped)."""
+        """Count (N,) bool predictions against (N,) int8 targets (MOVING, else static; IGNORE rows skipped)."""
         labelled = targets != IGNORE
         predicted, truth = predicted_moving[labelled], targets[labelled] == MOVING
         self.tp += int((predicted & truth).sum())

@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from mos.checkpoint import load_checkpoint, network_from_state_dict, save_checkpoint
 from mos.config import MOSConfig
-from mos.metrics import IGNORE, MOVING, IoUCounts
+from mos.metrics import IGNORE, MOVING, STATIC_MOVABLE, IoUCounts
 from mos.network import MinkUNet14
 from mos.predictor import MAP_TIME, SCAN_TIME, ScanToMapMOS, normalized_age, point_logits
 from mosmap_common import within_range
@@ -40,7 +40,7 @@ LAST, BEST, STATE = "last.pt", "best.pt", "train_state.pt"
 class Sample:
     """One training sample, sensor frame of the scan, metres.
 
-    scan_xyz (N,3) float32, scan_targets (N,) int8 MOVING / STATIC / IGNORE; map_xyz (M,3) float32,
+    scan_xyz (N,3) float32, scan_targets (N,) int8 MOVING / STATIC / STATIC_MOVABLE / IGNORE; map_xyz (M,3) float32,
     map_scan (M,) int64 index of the scan each map point came from, map_targets (M,) int8;
     scan_index: the scan's own index (newer than every map point).
     """
@@ -98,6 +98,9 @@ class TrainConfig(BaseModel):
     checkpoint_minutes: float = Field(5.0, gt=0)
     min_points: int = Field(100, ge=1, description="skip a sample with fewer points after augmentation")
     min_moving_ratio: float = Field(0.001, ge=0, description="skip a batch whose scans are less moving than this")
+    static_movable_weight: float = Field(
+        1.0, ge=0, description="loss weight of static points on movable objects (parked cars): real false positives"
+    )
     augment: AugmentConfig = AugmentConfig()
     mos: MOSConfig = MOSConfig()
 
@@ -374,7 +377,10 @@ def _train_step(
     points, feats, batch_index, targets = batch_inputs(batch)
     logits = point_logits(network, points, feats, config.mos.voxel_size, batch_index)
     labelled = targets != IGNORE
-    loss = torch.nn.functional.binary_cross_entropy_with_logits(logits[labelled], (targets[labelled] == MOVING).float())
+    weights = torch.where(targets[labelled] == STATIC_MOVABLE, config.static_movable_weight, 1.0)
+    loss = torch.nn.functional.binary_cross_entropy_with_logits(
+        logits[labelled], (targets[labelled] == MOVING).float(), weight=weights
+    )
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()

@@ -10,13 +10,13 @@ from typer.testing import CliRunner
 
 import mapping.training_data as training_data
 from mapping.cli import app
-from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, read_labels, write_labels
+from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, moving_targets, read_labels, write_labels
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.simulation import simulate
 from mos import MOSConfig, ScanToMapMOS
 from mos.checkpoint import load_checkpoint
-from mos.metrics import IGNORE, MOVING
+from mos.metrics import IGNORE, MOVING, STATIC_MOVABLE, IoUCounts
 from mos.train import AugmentConfig, TrainConfig, augment, train
 
 
@@ -94,6 +94,16 @@ def test_cache_is_reused_and_rebuilt_when_a_label_file_changes(drives, tmp_path,
     rebuilt = training_data.load_replayed(sequence, tmp_path)
     assert calls == [1] and (rebuilt.sample(2).scan_targets[:5] == IGNORE).sum() > 0
     assert len(list(tmp_path.glob("*.npz"))) == 2
+
+
+def test_parked_cars_and_standing_people_are_static_for_scores_and_marked_for_the_loss():
+    labels = np.array([9, 10, 252, 30 | (7 << 16), 0], dtype=np.uint32)  # world, parked car, moving car, person, none
+    targets = moving_targets(labels, movable=True)
+    assert targets.tolist() == [0, STATIC_MOVABLE, MOVING, STATIC_MOVABLE, IGNORE]
+    assert moving_targets(labels).tolist() == [0, 0, MOVING, 0, IGNORE]
+    counts = IoUCounts()
+    counts.add(np.array([False, True, True, False, True]), targets)
+    assert (counts.tp, counts.fp, counts.fn, counts.tn) == (1, 1, 0, 2)
 
 
 def test_augmentation_keeps_labels_with_their_points(replayed):

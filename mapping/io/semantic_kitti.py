@@ -40,6 +40,8 @@ __all__ = [
 
 STATIC = 9
 MOVING_CLASSES = range(251, 260)
+# car, bicycle, bus, motorcycle, on-rails, truck, other-vehicle, person, bicyclist, motorcyclist (at rest)
+MOVABLE_CLASSES = (10, 11, 13, 15, 16, 18, 20, 30, 31, 32)
 NONFINITE_POLICIES = ("drop", "error", "keep")
 
 
@@ -136,9 +138,14 @@ def is_ignored(labels: np.ndarray) -> np.ndarray:
     return semantic_class(labels) <= 1
 
 
-def moving_targets(labels: np.ndarray) -> np.ndarray:
-    """SemanticKITTI labels (N,) -> (N,) int8 MOS targets: 1 moving, 0 static, -1 ignored (classes 0-1)."""
+def moving_targets(labels: np.ndarray, movable: bool = False) -> np.ndarray:
+    """SemanticKITTI labels (N,) -> (N,) int8 MOS targets: 1 moving, 0 static, -1 ignored (classes 0-1).
+
+    `movable`: static points of a movable class at rest (MOVABLE_CLASSES) get 2 (mos.metrics.STATIC_MOVABLE).
+    """
     targets = is_moving(labels).astype(np.int8)
+    if movable:
+        targets[np.isin(semantic_class(labels), MOVABLE_CLASSES)] = 2
     targets[is_ignored(labels)] = -1
     return targets
 
