@@ -142,12 +142,14 @@ def _file_sha256(path: Path) -> str:
 
 
 def run_identity(config: PipelineConfig) -> dict:
-    """What besides the drive decides its outputs: the config's SHA-256 and the weights' (done.json keeps both)."""
+    """What besides the drive decides its outputs: the config's SHA-256 and the weights' (done.json keeps both).
+
+    `mos.workers` is left out of the hash: the outputs do not depend on it, and a task's is capped at its CPUs."""
     from mos.predictor import DEFAULT_WEIGHTS
 
     weights = config.mos.weights or (DEFAULT_WEIGHTS if DEFAULT_WEIGHTS.is_file() else None)
     return {
-        "config_sha256": hashlib.sha256(config.model_dump_json().encode()).hexdigest(),
+        "config_sha256": hashlib.sha256(config.model_dump_json(exclude={"mos": {"workers"}}).encode()).hexdigest(),
         "weights": "untrained (fresh random weights in every task)" if weights is None else _file_sha256(weights),
     }
 

@@ -331,7 +331,9 @@ def run(
     save_static_scans: bool = typer.Option(None, "--save-static-scans", help="Write each scan's static points."),
     allow_untrained: bool = typer.Option(None, "--allow-untrained", help="Run without trained weights (testing only)."),
     device: str | None = typer.Option(None, "--device", help="torch device of the network (cpu, cuda, ...)."),
-    threads: int | None = typer.Option(None, "--threads", min=1, help="torch CPU threads (default 1, see README)."),
+    threads: int | None = typer.Option(
+        None, "--threads", min=1, help="torch and numba threads of each prediction (default 1, see README)."
+    ),
     workers: int | None = typer.Option(
         None, "--workers", min=1, help="Scans predicted at once (default 2; the labels do not depend on it)."
     ),

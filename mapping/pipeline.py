@@ -94,6 +94,7 @@ class MOSSection(BaseModel):
     workers: int = Field(
         2,
         ge=1,
+        le=16,
         description="scans predicted at once (threads, each on `threads` torch threads); labels do not depend on it",
     )
     delay: int = Field(10, ge=1, description="scans fused before a scan's belief is queried (10-slot buffer)")

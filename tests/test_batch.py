@@ -14,7 +14,7 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
-from mapping.batch import DONE, SUMMARY, list_drives, name_drives, run_batch
+from mapping.batch import DONE, SUMMARY, list_drives, name_drives, run_batch, run_identity, task_config
 from mapping.cli import app
 from mapping.pipeline import PipelineConfig
 from mapping.simulation import simulate
@@ -154,3 +154,11 @@ def test_drive_lists_and_names(campaign, tmp_path):
     assert result.exit_code == 1 and result.stderr == f"error: {tmp_path / 'missing'}: no such drive or drive list\n"
     both = CliRunner().invoke(app, ["batch", str(bad), "--out", "o", "--address", "auto", "--local-cpus", "1"])
     assert both.exit_code == 2 and "--local-cpus is for a local Ray" in both.stderr
+
+
+def test_the_number_of_scans_predicted_at_once_does_not_make_a_finished_drive_run_again():
+    one, two = (PipelineConfig.model_validate({"mos": {"allow_untrained": True, "workers": w}}) for w in (1, 2))
+    assert task_config(one, 2).mos.workers == 1 and task_config(two, 2).mos.workers == 2
+    assert run_identity(task_config(one, 2)) == run_identity(task_config(two, 2))
+    coarser = one.model_validate({**one.model_dump(), "tsdf": {"voxel_size": 0.2}})
+    assert run_identity(task_config(coarser, 2)) != run_identity(task_config(one, 2))
