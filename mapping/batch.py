@@ -5,9 +5,9 @@ work is a drive. Ray runs the same tasks on this machine (a local Ray started he
 existing cluster (`address`), so a campaign of hundreds of drives spreads over its nodes unchanged.
 
 - Each drive is one task with `num_cpus=cpus_per_drive` in a fresh worker process (`max_calls=1`: the
-  drive's peak memory is its own and nothing carries over between drives); its torch and numba threads,
-  and the odometry's where the config says "all cores", are set to that count, so a node runs
-  cores / cpus_per_drive drives at once without oversubscribing.
+  drive's peak memory is its own and nothing carries over between drives); it predicts up to that many
+  scans at once (`task_config`), each on `mos.threads`, and the odometry's "all cores" becomes that
+  count, so a node runs cores / cpus_per_drive drives at once.
 - The task calls `mapping.pipeline.run_drive`, the function `mosmap run` calls, into OUT/<name>/, then
   writes OUT/<name>/done.json, atomically and last, with the source, the config's hash and the weights'.
 - Resume: a drive whose done.json matches source, config and weights is skipped; whatever else is in
@@ -144,7 +144,7 @@ def _file_sha256(path: Path) -> str:
 def run_identity(config: PipelineConfig) -> dict:
     """What besides the drive decides its outputs: the config's SHA-256 and the weights' (done.json keeps both).
 
-    `mos.workers` is left out of the hash: the outputs do not depend on it, and a task's is capped at its CPUs."""
+    `mos.workers` is left out of the hash: no label, pose or score depends on it, and a task's is capped at its CPUs."""
     from mos.predictor import DEFAULT_WEIGHTS
 
     weights = config.mos.weights or (DEFAULT_WEIGHTS if DEFAULT_WEIGHTS.is_file() else None)

@@ -335,7 +335,7 @@ def run(
         None, "--threads", min=1, help="torch and numba threads of each prediction (default 1, see README)."
     ),
     workers: int | None = typer.Option(
-        None, "--workers", min=1, help="Scans predicted at once (default 2; the labels do not depend on it)."
+        None, "--workers", min=1, help="Scans predicted at once (default 2, at most 16; labels do not depend on it)."
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier run's outputs in OUT."),
 ) -> None:
@@ -395,7 +395,7 @@ def batch(
         None, "--local-cpus", min=1, help="Cores the local Ray may use (default: all of them)."
     ),
     cpus_per_drive: int = typer.Option(
-        1, "--cpus-per-drive", min=1, help="CPUs a drive's task takes, and its torch and numba threads."
+        1, "--cpus-per-drive", min=1, help="CPUs a drive's task takes: scans it predicts at once, odometry threads."
     ),
     retries: int = typer.Option(
         1, "--retries", min=0, help="Times a drive that failed (an error, a dead worker) is tried again."

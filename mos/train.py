@@ -99,7 +99,7 @@ class TrainConfig(BaseModel):
     min_points: int = Field(100, ge=1, description="skip a sample with fewer points after augmentation")
     min_moving_ratio: float = Field(0.001, ge=0, description="skip a batch whose scans are less moving than this")
     static_movable_weight: float = Field(
-        1.0, ge=0, description="loss weight of static points on movable objects (parked cars): real false positives"
+        1.0, ge=0, description="BCE weight of static scan points on movable objects at rest (parked cars)"
     )
     augment: AugmentConfig = AugmentConfig()
     mos: MOSConfig = MOSConfig()
