@@ -5,6 +5,8 @@
 Runs `mosmap run` (KISS-ICP, local map, network, belief; no baselines) on each real folder, then reports
 - kitti_odometry_00_first6, frames 1-2 (real SemanticKITTI labels, one moving motorcyclist): the share
   of static points predicted moving and the motorcyclist's recall, for the scan and the belief labels;
+  the same for frames 2-0 of the six scans played backwards (`reversed_drive`), whose maps hold 3-5
+  scans (frames 1-2 forwards hold 1-2: a drive's start);
 - kitti_city_22 and kitti_traffic_78 (real, unlabelled): the share of points predicted moving per scan,
   plotted along each drive, bird's-eye renders (moving in red) of a few scans, and a motion-consistency
   proxy for precision and recall (`motion_consistency`).
@@ -28,6 +30,7 @@ from mosmap_common import atomic_path, write_text_atomic
 from tools.parity import DATA
 
 LABELLED = "kitti_odometry_00_first6"
+REVERSED = f"{LABELLED}_reversed"
 UNLABELLED = ("kitti_city_22", "kitti_traffic_78")
 
 
@@ -38,16 +41,30 @@ def run_folder(folder: Path, work: Path, weights: Path | None) -> Path:
     return out
 
 
-def labelled_check(folder: Path, run: Path) -> dict:
-    """Static points marked moving and moving recall on the labelled frames 1-2 (frame 0 has an empty map)."""
+def labelled_check(folder: Path, run: Path, frames: tuple[str, ...] = ("000001", "000002")) -> dict:
+    """Static points marked moving and moving recall on labelled `frames` (frame 0 has an empty map)."""
     result = {}
     for kind in ("scan", "belief"):
         counts = IoUCounts()
-        for frame in ("000001", "000002"):
+        for frame in frames:
             truth = moving_targets(read_labels(folder / "labels" / f"{frame}.label"))
             counts.add(read_labels(run / "labels" / kind / f"{frame}.label") == MOVING_LABEL, truth)
         result[kind] = counts.as_dict()
     return result
+
+
+def reversed_drive(folder: Path, out: Path) -> Path:
+    """`folder`'s scans (and labels) played backwards, as links under `out`: frame k becomes frame N-1-k."""
+    scans = sorted((folder / "velodyne").glob("*.bin"))
+    for sub in ("velodyne", "labels"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    for k, scan in enumerate(scans):
+        target = f"{len(scans) - 1 - k:06d}"
+        (out / "velodyne" / f"{target}.bin").symlink_to(scan.resolve())
+        label = folder / "labels" / f"{scan.stem}.label"
+        if label.is_file():
+            (out / "labels" / f"{target}.label").symlink_to(label.resolve())
+    return out
 
 
 def moving_share(run: Path, kind: str = "scan") -> list[float]:
@@ -61,8 +78,10 @@ def motion_consistency(folder: Path, run: Path, gap: int = 5, still: float = 0.1
 
     With the run's poses, a point is `still` when scans `gap` before and after have a point within
     `still` m of it (world frame), and `moved` when both are farther than `moved` m. Reports the share
-    predicted moving, the share of predictions that are still (surely false positives) and the share of
-    moved points predicted moving (a recall proxy).
+    predicted moving, the share of predictions that are still and the share of moved points predicted
+    moving (a recall proxy). `still` is not "static": the side of a vehicle moving along itself has
+    points within 0.15 m in both scans (kitti_traffic_78's right lane, cars crawling at 1-2 m/s), so the
+    still share bounds the false positives from above and rises with the recall of slow traffic.
     """
     poses = read_kitti_poses(run / "poses_kitti.txt")
     stems = [p.stem for p in sorted((folder / "velodyne").glob("*.bin"))]
@@ -126,6 +145,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as work:
         run = run_folder(DATA / LABELLED, Path(work), args.weights)
         report[LABELLED] = labelled_check(DATA / LABELLED, run)
+        backwards = reversed_drive(DATA / LABELLED, Path(work) / "input" / REVERSED)
+        run = run_folder(backwards, Path(work), args.weights)
+        report[REVERSED] = labelled_check(backwards, run, ("000003", "000004", "000005"))
         for name in UNLABELLED:
             run = run_folder(DATA / name, Path(work), args.weights)
             shares = {kind: moving_share(run, kind) for kind in ("scan", "belief")}
@@ -138,13 +160,11 @@ def main() -> None:
             picks = [stems[int(i)] for i in np.linspace(len(stems) // 4, len(stems) - 1, 3)]
             render(DATA / name, run, picks, shares, args.out / f"{name}.png")
     write_text_atomic(args.out / "real_scans.json", json.dumps(report, indent=1))
-    odo = report[LABELLED]
     print("| check | scan labels | belief labels |\n|---|---|---|")
-    for key, text in (
-        ("false_positive_rate", "odometry 00 frames 1-2: static marked moving (%)"),
-        ("recall", "odometry 00 frames 1-2: motorcyclist recall (%)"),
-    ):
-        print(f"| {text} | {odo['scan'][key]:.3f} | {odo['belief'][key]:.3f} |")
+    for name, frames in ((LABELLED, "frames 1-2"), (REVERSED, "backwards, frames 2-0")):
+        odo = report[name]
+        for key, text in (("false_positive_rate", "static marked moving (%)"), ("recall", "motorcyclist recall (%)")):
+            print(f"| odometry 00 {frames}: {text} | {odo['scan'][key]:.3f} | {odo['belief'][key]:.3f} |")
     for name in UNLABELLED:
         r = report[name]
         print(
