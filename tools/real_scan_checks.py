@@ -41,8 +41,10 @@ def run_folder(folder: Path, work: Path, weights: Path | None) -> Path:
     return out
 
 
-def labelled_check(folder: Path, run: Path, frames: tuple[str, ...] = ("000001", "000002")) -> dict:
-    """Static points marked moving and moving recall on labelled `frames` (frame 0 has an empty map)."""
+def labelled_check(folder: Path, run: Path) -> dict:
+    """Static points marked moving and moving recall on the labelled frames but the drive's first (empty map)."""
+    first = min(p.stem for p in (folder / "velodyne").glob("*.bin"))
+    frames = sorted(p.stem for p in (folder / "labels").glob("*.label") if p.stem != first)
     result = {}
     for kind in ("scan", "belief"):
         counts = IoUCounts()
@@ -147,7 +149,7 @@ def main() -> None:
         report[LABELLED] = labelled_check(DATA / LABELLED, run)
         backwards = reversed_drive(DATA / LABELLED, Path(work) / "input" / REVERSED)
         run = run_folder(backwards, Path(work), args.weights)
-        report[REVERSED] = labelled_check(backwards, run, ("000003", "000004", "000005"))
+        report[REVERSED] = labelled_check(backwards, run)
         for name in UNLABELLED:
             run = run_folder(DATA / name, Path(work), args.weights)
             shares = {kind: moving_share(run, kind) for kind in ("scan", "belief")}
