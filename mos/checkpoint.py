@@ -13,6 +13,7 @@ import hashlib
 import pickle
 import re
 import types
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -76,6 +77,41 @@ def network_from_state_dict(state_dict: dict, source: str) -> MinkUNet14:
         )
     network.load_state_dict(state_dict)
     return network
+
+
+def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str | Path) -> Path:
+    """Write the weighted average of mosmap checkpoints (path, share) to `target`; shares are normalised.
+
+    Every float tensor is averaged, weights and BatchNorm running statistics alike (the batch counters take
+    the largest). For checkpoints of one lineage, e.g. snapshots of one training run (stochastic weight
+    averaging) or a fine-tune and the weights it started from (weight-space ensembling): both smooth the
+    noise of small-batch training. All parts must share one MOSConfig; the provenance lists the parts.
+    """
+    if not parts:
+        raise ValueError("nothing to average")
+    if any(share <= 0 for _, share in parts):
+        raise ValueError("checkpoint shares must be positive")
+    total = sum(share for _, share in parts)
+    average, config, sources, train = {}, None, [], []
+    for path, share in parts:
+        state_dict, part_config, provenance = load_checkpoint(path)
+        network_from_state_dict(state_dict, str(path))  # shapes and keys checked before averaging
+        if config is not None and part_config != config:
+            raise CheckpointError(f"{path}: MOS config {part_config!r} differs from the first part's {config!r}")
+        config = part_config
+        for key, value in state_dict.items():
+            if value.is_floating_point():
+                average[key] = average.get(key, 0) + value.double() * (share / total)
+            else:
+                average[key] = torch.maximum(average[key], value) if key in average else value.clone()
+        kept = {k: provenance[k] for k in ("source", "step", "samples_seen", "averaged_from") if k in provenance}
+        sources.append({"file": str(path), "share": share / total, **kept})
+        train += [drive for drive in provenance.get("train", []) if drive not in train]
+    network = network_from_state_dict(
+        {k: v.to(torch.float32) if v.is_floating_point() else v for k, v in average.items()}, "average"
+    )
+    provenance = {"source": "average of mosmap checkpoints", "averaged_from": sources, "train": train}
+    return save_checkpoint(target, network, config, provenance)
 
 
 def mapmos_to_mosmap_state_dict(mapmos_state_dict: dict) -> dict:

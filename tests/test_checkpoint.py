@@ -1,4 +1,4 @@
-"""Checkpoint round trip, clear errors for wrong files, MapMOS conversion and its CLI command."""
+"""Checkpoint round trip, clear errors for wrong files, weight averaging, MapMOS conversion and its CLI command."""
 
 import itertools
 import re
@@ -15,6 +15,7 @@ from mos import MOSConfig, ScanToMapMOS
 from mos.checkpoint import (
     FORMAT,
     CheckpointError,
+    average_checkpoints,
     convert_mapmos_checkpoint,
     load_checkpoint,
     mapmos_to_mosmap_state_dict,
@@ -22,6 +23,7 @@ from mos.checkpoint import (
 )
 from mos.network import MinkUNet14
 from mos.sparse import BatchNorm
+from tools import average_weights
 
 
 def mapmos_layout(network: MinkUNet14) -> dict:
@@ -136,3 +138,63 @@ def test_cli_reports_a_file_that_is_not_mapmos(tmp_path):
     result = CliRunner().invoke(app, ["convert-mapmos", str(tmp_path / "notes.ckpt"), str(tmp_path / "out.pt")])
     assert result.exit_code == 1
     assert "notes.ckpt: not a torch checkpoint" in result.output
+
+
+def _trained_looking(seed: int) -> MinkUNet14:
+    """A network with random weights and random BatchNorm statistics, as if trained."""
+    torch.manual_seed(seed)
+    net = MinkUNet14()
+    for module in net.modules():
+        if isinstance(module, BatchNorm):
+            module.running_mean.normal_()
+            module.running_var.uniform_(0.5, 2.0)
+            module.num_batches_tracked.fill_(seed)
+    return net
+
+
+def test_averaging_weighs_every_weight_and_batch_norm_statistic_by_its_share(tmp_path):
+    config = MOSConfig()
+    a = save_checkpoint(tmp_path / "a.pt", _trained_looking(1), config, {"step": 10, "train": ["d1", "d2"]})
+    b = save_checkpoint(tmp_path / "b.pt", _trained_looking(2), config, {"step": 20, "train": ["d2", "d3"]})
+    out = average_checkpoints([(a, 1.0), (b, 3.0)], tmp_path / "avg.pt")
+
+    state, loaded_config, provenance = load_checkpoint(out)
+    sa, sb = load_checkpoint(a)[0], load_checkpoint(b)[0]
+    assert loaded_config == config
+    for key, value in state.items():
+        if value.is_floating_point():
+            assert torch.allclose(value, 0.25 * sa[key] + 0.75 * sb[key], atol=1e-6), key
+        else:
+            assert torch.equal(value, torch.maximum(sa[key], sb[key])), key
+    assert [(p["file"], p["share"], p["step"]) for p in provenance["averaged_from"]] == [
+        (str(a), 0.25, 10),
+        (str(b), 0.75, 20),
+    ]
+    assert provenance["train"] == ["d1", "d2", "d3"]
+
+
+def test_averaging_refuses_checkpoints_of_different_crops_and_bad_shares(tmp_path):
+    a = save_checkpoint(tmp_path / "a.pt", MinkUNet14(), MOSConfig(), {})
+    b = save_checkpoint(tmp_path / "b.pt", MinkUNet14(), MOSConfig(max_range=None), {})
+    with pytest.raises(CheckpointError, match="b.pt: MOS config"):
+        average_checkpoints([(a, 1.0), (b, 1.0)], tmp_path / "avg.pt")
+    with pytest.raises(ValueError, match="positive"):
+        average_checkpoints([(a, 0.0)], tmp_path / "avg.pt")
+    assert not (tmp_path / "avg.pt").exists()
+
+
+def test_average_weights_tool_reads_shares_and_reports_bad_parts_in_one_line(tmp_path, monkeypatch, capsys):
+    a = save_checkpoint(tmp_path / "a.pt", _trained_looking(1), MOSConfig(), {})
+    b = save_checkpoint(tmp_path / "b.pt", _trained_looking(2), MOSConfig(), {})
+    monkeypatch.setattr(sys, "argv", ["average_weights", str(tmp_path / "avg.pt"), f"{a}:0.5", str(b)])
+    average_weights.main()
+    assert [p["share"] for p in load_checkpoint(tmp_path / "avg.pt")[2]["averaged_from"]] == [1 / 3, 2 / 3]
+
+    monkeypatch.setattr(sys, "argv", ["average_weights", str(tmp_path / "x.pt"), f"{a}:half"])
+    with pytest.raises(SystemExit):
+        average_weights.main()
+    assert "the share after ':' must be a number" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", ["average_weights", str(tmp_path / "x.pt"), str(tmp_path / "missing.pt")])
+    with pytest.raises(SystemExit, match="missing.pt: no such file"):
+        average_weights.main()
+    assert not (tmp_path / "x.pt").exists()

@@ -1,8 +1,13 @@
-"""tools.ship_weights: the number that decides whether weights ship."""
+"""tools.ship_weights: the number that decides whether weights ship, and where a model misses."""
 
 import math
 
-from tools.ship_weights import mean_iou
+import torch
+
+from mapping.simulation import simulate
+from mos import MOSConfig, ScanToMapMOS
+from mos.network import MinkUNet14
+from tools.ship_weights import agent_behaviours, mean_iou, validate
 
 
 def row(iou: float, tp: int, fn: int) -> dict:
@@ -21,3 +26,16 @@ def test_the_mean_leaves_out_first_scans_and_sensors_without_moving_points():
 
 def test_no_sensor_with_moving_points_gives_nan():
     assert math.isnan(mean_iou({"vlp32": row(0.0, 0, 0)}))
+
+
+def test_every_scored_moving_point_is_counted_under_its_agents_behaviour(tmp_path):
+    drive = simulate(tmp_path / "drive", "vlp32", 9, seed=6)  # a drive with traffic
+    torch.manual_seed(0)
+    model = ScanToMapMOS(MOSConfig(), MinkUNet14())  # untrained: some moving points found, some missed
+    table, behaviours = validate(model, [tmp_path / "drive"], tmp_path / "cache", every=4)
+
+    known = set(agent_behaviours(drive).values())
+    assert behaviours and set(behaviours) <= known
+    for count in ("tp", "fn"):
+        assert sum(v[count] for v in behaviours.values()) == table["vlp32"][count]
+    assert table["vlp32"]["tp"] + table["vlp32"]["fn"] > 0

@@ -25,7 +25,15 @@ TRAIN_PLAN = [
     ("livox-mid40", 2, 150),
     ("livox-avia", 2, 150),
 ]
-VAL_PLAN = [("hdl64", 2, 80), ("vlp32", 1, 60), ("os1-128", 1, 60), ("livox-mid40", 1, 60), ("livox-avia", 1, 60)]
+# The second vlp32 drive (seed 900006) is there because the first draws an empty street: no moving point to score.
+VAL_PLAN = [
+    ("hdl64", 2, 80),
+    ("vlp32", 1, 60),
+    ("os1-128", 1, 60),
+    ("livox-mid40", 1, 60),
+    ("livox-avia", 1, 60),
+    ("vlp32", 1, 60),
+]
 TRAIN_SEED_BASE, VAL_SEED_BASE = 1000, 900000
 
 

@@ -1,14 +1,18 @@
 """Score a trained checkpoint on unseen simulated drives per sensor and ship it as mos/weights/default.pt.
 
-    python -m tools.ship_weights RUN_DIR --val DRIVE... [--every 4] [--cache DIR] [--dry-run] [--force]
+    python -m tools.ship_weights CANDIDATE --val DRIVE... [--every 4] [--cache DIR] [--dry-run] [--force REASON]
 
-RUN_DIR is a `mosmap train` output (best.pt, config.yaml, history.jsonl). Every `--every`-th scan of each
+CANDIDATE is a `mosmap train` output folder (its best.pt is scored) or a checkpoint file (e.g. one of
+`tools.average_weights`). Every `--every`-th scan of each
 validation drive is predicted as the pipeline predicts it (odometry replay, local map before the scan)
-and scored per sensor, and the first 5 scans of each drive separately (short maps). The shipped
+and scored per sensor, and the first 5 scans of each drive separately (short maps); the moving points'
+recall is also split by the simulated agent's behaviour (agents.json: queue, lead, oncoming, ...), which
+says which kinds of motion the model misses. The shipped
 mos/weights/default.pt is scored on the same scans and both are printed side by side; the candidate
-ships only when its mean IoU over the sensors (those whose scans hold moving points) is higher (or with
---force). Shipping writes mos/weights/default.pt (the weights, their MOS config and provenance) and
-mos/weights/default.json (training data, steps, wall time, the validation table, the git commit).
+ships only when its mean IoU over the sensors (those whose scans hold moving points) is higher, or with
+`--force REASON` (e.g. the real-scan checks of `tools.real_scan_checks`), the reason recorded. Shipping
+writes mos/weights/default.pt (the weights, their MOS config and provenance) and mos/weights/default.json
+(training data, steps, wall time, the validation tables, the git commit).
 """
 
 import argparse
@@ -18,12 +22,12 @@ import subprocess
 from collections import defaultdict
 from pathlib import Path
 
-import yaml
+import numpy as np
 
 from mapping.io.semantic_kitti import SemanticKittiSequence
 from mapping.training_data import load_replayed
 from mos.checkpoint import load_checkpoint, network_from_state_dict, save_checkpoint
-from mos.metrics import IoUCounts
+from mos.metrics import MOVING, IoUCounts
 from mos.predictor import DEFAULT_WEIGHTS, ScanToMapMOS
 from mosmap_common import write_text_atomic
 
@@ -35,21 +39,41 @@ def sensor_of(folder: Path) -> str:
     return json.loads((folder / "agents.json").read_text())["sensor"]["name"]
 
 
-def validate(model: ScanToMapMOS, drives: list[Path], cache: Path, every: int) -> dict:
-    """Moving IoU / precision / recall per sensor: all sampled scans, and the first 5 scans of each drive."""
-    counts = defaultdict(IoUCounts)
+def agent_behaviours(folder: Path) -> dict[int, str]:
+    """Instance id -> behaviour of each simulated agent of a drive (agents.json)."""
+    agents = json.loads((folder / "agents.json").read_text())["agents"]
+    return {agent["instance"]: agent["behaviour"] for agent in agents}
+
+
+def validate(model: ScanToMapMOS, drives: list[Path], cache: Path, every: int) -> tuple[dict, dict]:
+    """Moving IoU / precision / recall per sensor: all sampled scans, and the first 5 scans of each drive;
+    and over all sampled scans, the moving points' recall per agent behaviour ({behaviour: counts})."""
+    counts, behaviours = defaultdict(IoUCounts), defaultdict(IoUCounts)
     for root in drives:
         sequence = SemanticKittiSequence(root)
         replayed = load_replayed(sequence, cache)
         sensor = sensor_of(sequence.folder)
+        behaviour_of = agent_behaviours(sequence.folder)
         for index in sorted(set(range(0, len(replayed), every)) | set(range(min(FIRST_SCANS, len(replayed))))):
             s = replayed.sample(index)
             scan_logits, _ = model.predict(s.scan_xyz, s.map_xyz, s.map_scan, scan_index=s.scan_index)
-            if index % every == 0:
-                counts[sensor].add(scan_logits > 0, s.scan_targets)
+            predicted = scan_logits > 0
             if index < FIRST_SCANS:
-                counts[f"{sensor}, first {FIRST_SCANS} scans"].add(scan_logits > 0, s.scan_targets)
-    return {name: c.as_dict() for name, c in sorted(counts.items())}
+                counts[f"{sensor}, first {FIRST_SCANS} scans"].add(predicted, s.scan_targets)
+            if index % every:
+                continue
+            counts[sensor].add(predicted, s.scan_targets)
+            labels = sequence.labels(index)
+            instances = labels[replayed.kept(index, len(labels))] >> 16
+            moving = s.scan_targets == MOVING
+            for instance in np.unique(instances[moving]):
+                rows = moving & (instances == instance)
+                behaviours[behaviour_of.get(int(instance), "unknown")].add(predicted[rows], s.scan_targets[rows])
+    return _as_dicts(counts), _as_dicts(behaviours)
+
+
+def _as_dicts(table: dict[str, IoUCounts]) -> dict[str, dict]:
+    return {name: c.as_dict() for name, c in sorted(table.items())}
 
 
 def load_model(path: Path) -> ScanToMapMOS:
@@ -69,16 +93,19 @@ def mean_iou(table: dict) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("candidate", type=Path, help="a mosmap train output folder (its best.pt) or a checkpoint")
     parser.add_argument("--val", type=Path, nargs="+", required=True)
     parser.add_argument("--every", type=int, default=4)
     parser.add_argument("--cache", type=Path, default=None)
     parser.add_argument("--dry-run", action="store_true", help="score and print, ship nothing")
-    parser.add_argument("--force", action="store_true", help="ship even when the shipped weights score higher")
+    parser.add_argument("--force", metavar="REASON", help="ship even when the shipped weights score higher, and why")
     args = parser.parse_args()
-    cache = args.cache or args.run_dir / "cache"
-    table = validate(load_model(args.run_dir / "best.pt"), args.val, cache, args.every)
-    shipped = validate(load_model(DEFAULT_WEIGHTS), args.val, cache, args.every) if DEFAULT_WEIGHTS.is_file() else {}
+    candidate = args.candidate / "best.pt" if args.candidate.is_dir() else args.candidate
+    cache = args.cache or candidate.parent / "cache"
+    table, behaviours = validate(load_model(candidate), args.val, cache, args.every)
+    shipped, shipped_behaviours = (
+        validate(load_model(DEFAULT_WEIGHTS), args.val, cache, args.every) if DEFAULT_WEIGHTS.is_file() else ({}, {})
+    )
     print("| validation | IoU | precision | recall | static marked moving (%) | shipped IoU | shipped FP (%) |")
     print("|---|---|---|---|---|---|---|")
     for name, v in table.items():
@@ -88,6 +115,11 @@ def main() -> None:
             f"| {name} | {v['iou']:.1f} | {v['precision']:.1f} | {v['recall']:.1f} | "
             f"{v['false_positive_rate']:.3f} | {before} |"
         )
+    print("\n| moving points of agents that | points | recall | shipped recall |")
+    print("|---|---|---|---|")
+    for name, v in behaviours.items():
+        old = f"{shipped_behaviours[name]['recall']:.1f}" if name in shipped_behaviours else "-"
+        print(f"| {name} | {v['tp'] + v['fn']} | {v['recall']:.1f} | {old} |")
     new_score, old_score = mean_iou(table), mean_iou(shipped) if shipped else float("-inf")
     print(f"mean IoU over sensors: candidate {new_score:.1f}, shipped {old_score:.1f}")
     if args.dry_run:
@@ -96,24 +128,26 @@ def main() -> None:
         raise SystemExit("not shipped: no validation drive has a moving point to score")
     if new_score <= old_score and not args.force:
         raise SystemExit("not shipped: the candidate does not beat the shipped weights (--force ships it anyway)")
-    state_dict, config, provenance = load_checkpoint(args.run_dir / "best.pt")
-    run_config = yaml.safe_load((args.run_dir / "config.yaml").read_text())
+    state_dict, config, provenance = load_checkpoint(candidate)
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     document = {
         "weights": DEFAULT_WEIGHTS.name,
         "source": "mosmap train on simulated drives (tools/make_training_drives.py)",
-        "train_drives": run_config["train"],
+        "train_drives": provenance.get("train", []),
+        "averaged_from": provenance.get("averaged_from"),
+        "forced": args.force,
         "val_drives": [str(v) for v in args.val],
         "steps": provenance.get("step"),
         "epochs": provenance.get("epoch"),
         "samples_seen": provenance.get("samples_seen"),
-        "wall_hours": round(provenance.get("wall_s", 0.0) / 3600, 2),
+        "wall_hours": round(provenance["wall_s"] / 3600, 2) if "wall_s" in provenance else None,
         "train_config": provenance.get("train_config"),
         "validation_during_training": provenance.get("validation"),
         "validation": table,
+        "recall_by_behaviour": behaviours,
         "git_commit": commit,
     }
-    network = network_from_state_dict(state_dict, str(args.run_dir / "best.pt"))
+    network = network_from_state_dict(state_dict, str(candidate))
     save_checkpoint(DEFAULT_WEIGHTS, network, config, {**provenance, "validation": table, "git_commit": commit})
     write_text_atomic(DEFAULT_WEIGHTS.with_suffix(".json"), json.dumps(document, indent=1))
     print(f"wrote {DEFAULT_WEIGHTS} and {DEFAULT_WEIGHTS.with_suffix('.json')}")
