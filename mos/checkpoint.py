@@ -10,6 +10,7 @@ conversion renames keys and reshapes the 1x1 conv bias.
 from __future__ import annotations
 
 import hashlib
+import math
 import pickle
 import re
 import types
@@ -89,8 +90,13 @@ def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str |
     """
     if not parts:
         raise ValueError("nothing to average")
-    if any(share <= 0 for _, share in parts):
-        raise ValueError("checkpoint shares must be positive")
+    for path, share in parts:
+        if not (math.isfinite(share) and share > 0):
+            raise ValueError(f"{path}: share {share} is not a positive number")
+    if any(Path(path).resolve() == Path(target).resolve() for path, _ in parts):
+        raise ValueError(f"{target}: the output is one of the checkpoints averaged")
+    if Path(target).is_dir():
+        raise ValueError(f"{target}: is a folder, not a checkpoint file to write")
     total = sum(share for _, share in parts)
     average, config, sources, train = {}, None, [], []
     for path, share in parts:
@@ -104,7 +110,9 @@ def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str |
                 average[key] = average.get(key, 0) + value.double() * (share / total)
             else:
                 average[key] = torch.maximum(average[key], value) if key in average else value.clone()
-        kept = {k: provenance[k] for k in ("source", "step", "samples_seen", "averaged_from") if k in provenance}
+        kept = {
+            k: provenance[k] for k in ("source", "step", "samples_seen", "wall_s", "averaged_from") if k in provenance
+        }
         sources.append({"file": str(path), "share": share / total, **kept})
         train += [drive for drive in provenance.get("train", []) if drive not in train]
     network = network_from_state_dict(

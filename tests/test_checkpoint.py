@@ -173,14 +173,18 @@ def test_averaging_weighs_every_weight_and_batch_norm_statistic_by_its_share(tmp
     assert provenance["train"] == ["d1", "d2", "d3"]
 
 
-def test_averaging_refuses_checkpoints_of_different_crops_and_bad_shares(tmp_path):
+def test_averaging_refuses_different_crops_bad_shares_and_overwriting_an_input(tmp_path):
     a = save_checkpoint(tmp_path / "a.pt", MinkUNet14(), MOSConfig(), {})
     b = save_checkpoint(tmp_path / "b.pt", MinkUNet14(), MOSConfig(max_range=None), {})
     with pytest.raises(CheckpointError, match="b.pt: MOS config"):
         average_checkpoints([(a, 1.0), (b, 1.0)], tmp_path / "avg.pt")
-    with pytest.raises(ValueError, match="positive"):
-        average_checkpoints([(a, 0.0)], tmp_path / "avg.pt")
+    for share in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=f"a.pt: share {share} is not a positive number"):
+            average_checkpoints([(a, share)], tmp_path / "avg.pt")
     assert not (tmp_path / "avg.pt").exists()
+    with pytest.raises(ValueError, match="the output is one of the checkpoints"):
+        average_checkpoints([(a, 1.0), (tmp_path / "." / "a.pt", 1.0)], a)
+    assert load_checkpoint(a)[1] == MOSConfig()  # the input is untouched
 
 
 def test_average_weights_tool_reads_shares_and_reports_bad_parts_in_one_line(tmp_path, monkeypatch, capsys):

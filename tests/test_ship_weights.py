@@ -1,10 +1,13 @@
 """tools.ship_weights: the number that decides whether weights ship, and where a model misses."""
 
 import math
+from collections import Counter
 
 import torch
 
+from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving
 from mapping.simulation import simulate
+from mapping.training_data import load_replayed
 from mos import MOSConfig, ScanToMapMOS
 from mos.network import MinkUNet14
 from tools.ship_weights import agent_behaviours, mean_iou, validate
@@ -34,8 +37,15 @@ def test_every_scored_moving_point_is_counted_under_its_agents_behaviour(tmp_pat
     model = ScanToMapMOS(MOSConfig(), MinkUNet14())  # untrained: some moving points found, some missed
     table, behaviours = validate(model, [tmp_path / "drive"], tmp_path / "cache", every=4)
 
-    known = set(agent_behaviours(drive).values())
-    assert behaviours and set(behaviours) <= known
-    for count in ("tp", "fn"):
-        assert sum(v[count] for v in behaviours.values()) == table["vlp32"][count]
-    assert table["vlp32"]["tp"] + table["vlp32"]["fn"] > 0
+    behaviour_of = agent_behaviours(drive)
+    sequence = SemanticKittiSequence(tmp_path / "drive")
+    replayed = load_replayed(sequence, tmp_path / "cache")
+    expected = Counter()
+    for index in (0, 4, 8):
+        labels = sequence.labels(index)
+        labels = labels[replayed.kept(index, len(labels))]
+        for instance in labels[is_moving(labels)] >> 16:
+            expected[behaviour_of[int(instance)]] += 1
+    assert len(expected) >= 2  # more than one kind of motion in the drive
+    assert {name: v["tp"] + v["fn"] for name, v in behaviours.items()} == dict(expected)
+    assert sum(v["tp"] for v in behaviours.values()) == table["vlp32"]["tp"]

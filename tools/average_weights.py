@@ -13,9 +13,9 @@ from mosmap_common import DataError
 
 
 def part(text: str) -> tuple[Path, float]:
-    """CHECKPOINT or CHECKPOINT:SHARE -> (path, share)."""
+    """CHECKPOINT or CHECKPOINT:SHARE -> (path, share); an existing file's name may hold colons."""
     path, colon, share = text.rpartition(":")
-    if not colon:
+    if not colon or Path(text).is_file():
         return Path(text), 1.0
     try:
         return Path(path), float(share)
@@ -25,8 +25,14 @@ def part(text: str) -> tuple[Path, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("out", type=Path)
-    parser.add_argument("parts", type=part, nargs="+", metavar="CHECKPOINT[:SHARE]")
+    parser.add_argument("out", type=Path, help="the checkpoint to write (not one of the inputs)")
+    parser.add_argument(
+        "parts",
+        type=part,
+        nargs="+",
+        metavar="CHECKPOINT[:SHARE]",
+        help="a mosmap checkpoint and its share (default 1)",
+    )
     args = parser.parse_args()
     try:
         print(f"wrote {average_checkpoints(args.parts, args.out)}")

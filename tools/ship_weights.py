@@ -29,7 +29,7 @@ from mapping.training_data import load_replayed
 from mos.checkpoint import load_checkpoint, network_from_state_dict, save_checkpoint
 from mos.metrics import MOVING, IoUCounts
 from mos.predictor import DEFAULT_WEIGHTS, ScanToMapMOS
-from mosmap_common import write_text_atomic
+from mosmap_common import DataError, write_text_atomic
 
 FIRST_SCANS = 5
 
@@ -94,12 +94,24 @@ def mean_iou(table: dict) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("candidate", type=Path, help="a mosmap train output folder (its best.pt) or a checkpoint")
-    parser.add_argument("--val", type=Path, nargs="+", required=True)
-    parser.add_argument("--every", type=int, default=4)
-    parser.add_argument("--cache", type=Path, default=None)
+    parser.add_argument("--val", type=Path, nargs="+", required=True, help="validation drives (after CANDIDATE)")
+    parser.add_argument("--every", type=int, default=4, help="score every this many-th scan of a drive")
+    parser.add_argument(
+        "--cache", type=Path, default=None, help="replay cache (default: cache/ in the run folder, or beside the file)"
+    )
     parser.add_argument("--dry-run", action="store_true", help="score and print, ship nothing")
     parser.add_argument("--force", metavar="REASON", help="ship even when the shipped weights score higher, and why")
     args = parser.parse_args()
+    if args.force is not None and not args.force.strip():
+        parser.error("--force needs a reason")
+    try:
+        ship(args)
+    except DataError as exc:
+        raise SystemExit(f"error: {exc}") from None
+
+
+def ship(args: argparse.Namespace) -> None:
+    """Score the candidate and the shipped weights, print both, and ship the candidate if it wins or is forced."""
     candidate = args.candidate / "best.pt" if args.candidate.is_dir() else args.candidate
     cache = args.cache or candidate.parent / "cache"
     table, behaviours = validate(load_model(candidate), args.val, cache, args.every)
@@ -126,7 +138,7 @@ def main() -> None:
         return
     if math.isnan(new_score):
         raise SystemExit("not shipped: no validation drive has a moving point to score")
-    if new_score <= old_score and not args.force:
+    if new_score <= old_score and args.force is None:
         raise SystemExit("not shipped: the candidate does not beat the shipped weights (--force ships it anyway)")
     state_dict, config, provenance = load_checkpoint(candidate)
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
