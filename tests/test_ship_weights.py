@@ -10,7 +10,7 @@ from mapping.simulation import simulate
 from mapping.training_data import load_replayed
 from mos import MOSConfig, ScanToMapMOS
 from mos.network import MinkUNet14
-from tools.ship_weights import agent_behaviours, mean_iou, validate
+from tools.ship_weights import mean_iou, simulated_drive, validate
 
 
 def row(iou: float, tp: int, fn: int) -> dict:
@@ -37,7 +37,7 @@ def test_every_scored_moving_point_is_counted_under_its_agents_behaviour(tmp_pat
     model = ScanToMapMOS(MOSConfig(), MinkUNet14())  # untrained: some moving points found, some missed
     table, behaviours = validate(model, [tmp_path / "drive"], tmp_path / "cache", every=4)
 
-    behaviour_of = agent_behaviours(drive)
+    _, behaviour_of = simulated_drive(drive)
     sequence = SemanticKittiSequence(tmp_path / "drive")
     replayed = load_replayed(sequence, tmp_path / "cache")
     expected = Counter()

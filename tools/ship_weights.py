@@ -34,15 +34,11 @@ from mosmap_common import DataError, write_text_atomic
 FIRST_SCANS = 5
 
 
-def sensor_of(folder: Path) -> str:
-    """The simulated sensor of a drive, from agents.json (written by `mosmap simulate`)."""
-    return json.loads((folder / "agents.json").read_text())["sensor"]["name"]
-
-
-def agent_behaviours(folder: Path) -> dict[int, str]:
-    """Instance id -> behaviour of each simulated agent of a drive (agents.json)."""
-    agents = json.loads((folder / "agents.json").read_text())["agents"]
-    return {agent["instance"]: agent["behaviour"] for agent in agents}
+def simulated_drive(folder: Path) -> tuple[str, dict[int, str]]:
+    """A simulated drive's sensor name and instance id -> behaviour of each agent, from its agents.json
+    (written by `mosmap simulate`)."""
+    document = json.loads((folder / "agents.json").read_text())
+    return document["sensor"]["name"], {agent["instance"]: agent["behaviour"] for agent in document["agents"]}
 
 
 def validate(model: ScanToMapMOS, drives: list[Path], cache: Path, every: int) -> tuple[dict, dict]:
@@ -52,8 +48,7 @@ def validate(model: ScanToMapMOS, drives: list[Path], cache: Path, every: int) -
     for root in drives:
         sequence = SemanticKittiSequence(root)
         replayed = load_replayed(sequence, cache)
-        sensor = sensor_of(sequence.folder)
-        behaviour_of = agent_behaviours(sequence.folder)
+        sensor, behaviour_of = simulated_drive(sequence.folder)
         for index in sorted(set(range(0, len(replayed), every)) | set(range(min(FIRST_SCANS, len(replayed))))):
             s = replayed.sample(index)
             scan_logits, _ = model.predict(s.scan_xyz, s.map_xyz, s.map_scan, scan_index=s.scan_index)
@@ -114,7 +109,9 @@ def ship(args: argparse.Namespace) -> None:
     """Score the candidate and the shipped weights, print both, and ship the candidate if it wins or is forced."""
     candidate = args.candidate / "best.pt" if args.candidate.is_dir() else args.candidate
     cache = args.cache or candidate.parent / "cache"
-    table, behaviours = validate(load_model(candidate), args.val, cache, args.every)
+    state_dict, config, provenance = load_checkpoint(candidate)
+    network = network_from_state_dict(state_dict, str(candidate))
+    table, behaviours = validate(ScanToMapMOS(config, network), args.val, cache, args.every)
     shipped, shipped_behaviours = (
         validate(load_model(DEFAULT_WEIGHTS), args.val, cache, args.every) if DEFAULT_WEIGHTS.is_file() else ({}, {})
     )
@@ -140,7 +137,6 @@ def ship(args: argparse.Namespace) -> None:
         raise SystemExit("not shipped: no validation drive has a moving point to score")
     if new_score <= old_score and args.force is None:
         raise SystemExit("not shipped: the candidate does not beat the shipped weights (--force ships it anyway)")
-    state_dict, config, provenance = load_checkpoint(candidate)
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     document = {
         "weights": DEFAULT_WEIGHTS.name,
@@ -159,7 +155,6 @@ def ship(args: argparse.Namespace) -> None:
         "recall_by_behaviour": behaviours,
         "git_commit": commit,
     }
-    network = network_from_state_dict(state_dict, str(candidate))
     save_checkpoint(DEFAULT_WEIGHTS, network, config, {**provenance, "validation": table, "git_commit": commit})
     write_text_atomic(DEFAULT_WEIGHTS.with_suffix(".json"), json.dumps(document, indent=1))
     print(f"wrote {DEFAULT_WEIGHTS} and {DEFAULT_WEIGHTS.with_suffix('.json')}")
