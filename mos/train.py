@@ -68,6 +68,9 @@ class AugmentConfig(BaseModel):
 
     crop_mean: float = Field(15.0, gt=0, description="half-width (m) of the x/y box crop around a scan point, mean")
     crop_std: float = Field(2.0, ge=0, description="its standard deviation (m)")
+    moving_crop_prob: float = Field(
+        0.0, ge=0, le=1, description="share of crops centred on a moving scan point (hard examples), not any point"
+    )
     tilt_sigma: float = Field(0.2, ge=0, description="roll/pitch standard deviation (rad)")
     tilt_clip: float = Field(0.5, ge=0, description="roll/pitch clip (rad)")
     scale_min: float = Field(0.8, gt=0)
@@ -131,7 +134,9 @@ def augment(sample: Sample, rng: np.random.Generator, config: AugmentConfig) -> 
     map_xyz, map_scan, map_targets = map_xyz[keep], map_scan[keep], map_targets[keep]
 
     if len(scan):
-        center = scan[rng.integers(len(scan)), :2]
+        moving = np.flatnonzero(scan_targets == MOVING)
+        on_moving = config.moving_crop_prob > 0 and len(moving) and rng.random() < config.moving_crop_prob
+        center = scan[rng.choice(moving) if on_moving else rng.integers(len(scan)), :2]
         half = max(1.0, rng.normal(config.crop_mean, config.crop_std))
         keep = (np.abs(scan[:, :2] - center) < half).all(1)
         scan, scan_targets = scan[keep], scan_targets[keep]

@@ -123,6 +123,22 @@ def test_short_map_augmentation_keeps_only_recent_scans(replayed):
     assert out.map_scan.min() >= sample.scan_index - 2 and sample.map_scan.min() < sample.scan_index - 2
 
 
+def test_moving_crops_centre_on_moving_points(replayed):
+    sample = next(s for s in map(replayed.sample, range(len(replayed))) if 0 < (s.scan_targets == MOVING).mean() < 0.05)
+    small = {"crop_mean": 2.0, "crop_std": 0.0, "keep_min": 1.0, "beam_dropout_max": 0.0}
+    with_moving = {
+        prob: sum(
+            (
+                augment(sample, np.random.default_rng(seed), AugmentConfig(moving_crop_prob=prob, **small)).scan_targets
+                == MOVING
+            ).any()
+            for seed in range(20)
+        )
+        for prob in (0.0, 1.0)
+    }
+    assert with_moving[1.0] == 20 and with_moving[0.0] < 10
+
+
 def _weights(path):
     return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
 
