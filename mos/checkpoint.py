@@ -180,11 +180,26 @@ def _torch_load(path: str | Path):
     except pickle.UnpicklingError:
         pass  # pickled non-tensor objects, e.g. MapMOS's config classes: retry without executing them
     except Exception as exc:
-        raise CheckpointError(f"{path}: not a torch checkpoint ({exc})") from exc
+        raise _unreadable(path, exc) from exc
     try:
         return torch.load(path, map_location="cpu", weights_only=False, pickle_module=_placeholder_pickle)
     except Exception as exc:
-        raise CheckpointError(f"{path}: not a torch checkpoint ({exc})") from exc
+        raise _unreadable(path, exc) from exc
+
+
+def _unreadable(path: Path, exc: Exception) -> CheckpointError:
+    """Why torch could not read `path`, in one line: empty, not a zip archive or pickle, or damaged."""
+    with path.open("rb") as file:
+        head = file.read(8)
+    if not head:
+        reason = "the file is empty"
+    elif head.startswith(b"PK"):
+        reason = "a damaged or truncated zip archive (an interrupted copy or download?)"
+    elif head[0] != 0x80:
+        reason = f"neither a zip archive nor a pickle (it starts with {head!r})"
+    else:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return CheckpointError(f"{path}: not a torch checkpoint: {reason}")
 
 
 class _Placeholder:

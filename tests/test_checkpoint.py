@@ -63,8 +63,15 @@ def test_wrong_files_give_clear_errors(tmp_path):
     with pytest.raises(CheckpointError, match="no such file"):
         load_checkpoint(tmp_path / "missing.pt")
     (tmp_path / "text.pt").write_text("hello")
-    with pytest.raises(CheckpointError, match="text.pt: not a torch checkpoint"):
+    with pytest.raises(CheckpointError, match="text.pt: not a torch checkpoint: neither a zip archive nor a pickle"):
         load_checkpoint(tmp_path / "text.pt")
+    (tmp_path / "empty.pt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match="empty.pt: not a torch checkpoint: the file is empty"):
+        load_checkpoint(tmp_path / "empty.pt")
+    torch.save({"format": "other/2"}, tmp_path / "whole.pt")
+    (tmp_path / "cut.pt").write_bytes((tmp_path / "whole.pt").read_bytes()[:-100])
+    with pytest.raises(CheckpointError, match="cut.pt: not a torch checkpoint: a damaged or truncated zip archive"):
+        load_checkpoint(tmp_path / "cut.pt")
     torch.save({"format": "other/2"}, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not a mosmap-mos/1 checkpoint"):
         load_checkpoint(tmp_path / "other.pt")
