@@ -10,7 +10,7 @@ from mapping.simulation import simulate
 from mapping.training_data import load_replayed
 from mos import MOSConfig, ScanToMapMOS
 from mos.network import MinkUNet14
-from tools.ship_weights import mean_iou, simulated_drive, validate
+from tools.ship_weights import mean_iou, refusal, simulated_drive, validate
 
 
 def row(iou: float, tp: int, fn: int) -> dict:
@@ -29,6 +29,16 @@ def test_the_mean_leaves_out_first_scans_and_sensors_without_moving_points():
 
 def test_no_sensor_with_moving_points_gives_nan():
     assert math.isnan(mean_iou({"vlp32": row(0.0, 0, 0)}))
+
+
+def test_real_scans_decide_first_then_the_simulated_mean():
+    under, over = {"false_positive_rate": 0.2}, {"false_positive_rate": 0.5}
+    assert "real frames" in refusal(60.0, 50.0, over, under)  # better in simulation, too many real false positives
+    assert refusal(40.0, 50.0, under, over) is None  # the shipped weights miss the real target
+    assert "does not beat" in refusal(49.0, 50.0, under, under)
+    assert refusal(51.0, 50.0, under, under) is None
+    assert refusal(51.0, 50.0, None, None) is None and "does not beat" in refusal(50.0, 50.0, None, None)
+    assert "no validation drive" in refusal(float("nan"), 50.0, under, over)
 
 
 def test_every_scored_moving_point_is_counted_under_its_agents_behaviour(tmp_path):

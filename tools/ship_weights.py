@@ -8,9 +8,12 @@ validation drive is predicted as the pipeline predicts it (odometry replay, loca
 and scored per sensor, and the first 5 scans of each drive separately (short maps); the moving points'
 recall is also split by the simulated agent's behaviour (agents.json: queue, lead, oncoming, ...), which
 says which kinds of motion the model misses. The shipped
-mos/weights/default.pt is scored on the same scans and both are printed side by side; the candidate
-ships only when its mean IoU over the sensors (those whose scans hold moving points) is higher, or with
-`--force REASON` (e.g. the real-scan checks of `tools.real_scan_checks`), the reason recorded. Shipping
+mos/weights/default.pt is scored on the same scans and both are printed side by side, and both run the
+labelled real check of `tools.real_scan_checks` (KITTI odometry 00 frames 1-2: static points marked
+moving, the motorcyclist's recall; skipped with `--no-real` or without the data). The rule, real scans
+first: a candidate that marks REAL_FP_TARGET % or more of those static points moving does not ship; one
+under it ships when its mean IoU over the sensors (those whose scans hold moving points) is higher, or
+outright when the shipped weights miss the target. `--force REASON` ships anyway, the reason recorded. Shipping
 writes mos/weights/default.pt (the weights, their MOS config and provenance) and mos/weights/default.json
 (training data, steps, wall time, the validation tables, the git commit).
 """
@@ -19,6 +22,7 @@ import argparse
 import json
 import math
 import subprocess
+import tempfile
 from collections import defaultdict
 from pathlib import Path
 
@@ -30,8 +34,11 @@ from mos.checkpoint import load_checkpoint, network_from_state_dict, save_checkp
 from mos.metrics import MOVING, IoUCounts
 from mos.predictor import DEFAULT_WEIGHTS, ScanToMapMOS
 from mosmap_common import DataError, write_text_atomic
+from tools.parity import DATA
+from tools.real_scan_checks import LABELLED, labelled_check, run_folder
 
 FIRST_SCANS = 5
+REAL_FP_TARGET = 0.3  # % of the labelled real frames' static points a scan prediction may mark moving
 
 
 def simulated_drive(folder: Path) -> tuple[str, dict[int, str]]:
@@ -86,6 +93,31 @@ def mean_iou(table: dict) -> float:
     return sum(rows) / len(rows) if rows else float("nan")
 
 
+def real_check(weights: Path) -> dict | None:
+    """Scan-label counts of `weights` on the labelled real frames (`tools.real_scan_checks`); None without them."""
+    folder = DATA / LABELLED
+    if not (folder / "labels").is_dir():
+        return None
+    with tempfile.TemporaryDirectory() as work:
+        return labelled_check(folder, run_folder(folder, Path(work), weights))["scan"]
+
+
+def refusal(new_score: float, old_score: float, new_real: dict | None, old_real: dict | None) -> str | None:
+    """Why the candidate must not ship, or None: it must meet REAL_FP_TARGET on the real frames (when
+    measured), then beat the shipped mean IoU, unless the shipped weights miss the real target."""
+    if math.isnan(new_score):
+        return "no validation drive has a moving point to score"
+    if new_real is not None and new_real["false_positive_rate"] >= REAL_FP_TARGET:
+        return (
+            f"the candidate marks {new_real['false_positive_rate']:.3f} % of the real frames' static points moving "
+            f"(target < {REAL_FP_TARGET} %)"
+        )
+    shipped_meets = old_real is None or old_real["false_positive_rate"] < REAL_FP_TARGET
+    if shipped_meets and new_score <= old_score:
+        return f"the candidate's mean IoU {new_score:.1f} does not beat the shipped {old_score:.1f}"
+    return None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("candidate", type=Path, help="a mosmap train output folder (its best.pt) or a checkpoint")
@@ -95,7 +127,8 @@ def main() -> None:
         "--cache", type=Path, default=None, help="replay cache (default: cache/ in the run folder, or beside the file)"
     )
     parser.add_argument("--dry-run", action="store_true", help="score and print, ship nothing")
-    parser.add_argument("--force", metavar="REASON", help="ship even when the shipped weights score higher, and why")
+    parser.add_argument("--no-real", action="store_true", help="skip the labelled real check (and its rule)")
+    parser.add_argument("--force", metavar="REASON", help="ship even when the rule says no, and why")
     args = parser.parse_args()
     if args.force is not None and not args.force.strip():
         parser.error("--force needs a reason")
@@ -131,12 +164,21 @@ def ship(args: argparse.Namespace) -> None:
         print(f"| {name} | {v['tp'] + v['fn']} | {v['recall']:.1f} | {old} |")
     new_score, old_score = mean_iou(table), mean_iou(shipped) if shipped else float("-inf")
     print(f"mean IoU over sensors: candidate {new_score:.1f}, shipped {old_score:.1f}")
+    real = {} if args.no_real else {"candidate": real_check(candidate)}
+    if real.get("candidate") is not None and DEFAULT_WEIGHTS.is_file():
+        real["shipped"] = real_check(DEFAULT_WEIGHTS)
+    for name, v in real.items():
+        print(
+            f"{LABELLED} frames 1-2, {name}: static marked moving {v['false_positive_rate']:.3f} %, "
+            f"moving recall {v['recall']:.1f} %"
+            if v
+            else f"{LABELLED}: not found under {DATA}, real check skipped"
+        )
+    reason = refusal(new_score, old_score, real.get("candidate"), real.get("shipped"))
     if args.dry_run:
         return
-    if math.isnan(new_score):
-        raise SystemExit("not shipped: no validation drive has a moving point to score")
-    if new_score <= old_score and args.force is None:
-        raise SystemExit("not shipped: the candidate does not beat the shipped weights (--force ships it anyway)")
+    if reason and (args.force is None or math.isnan(new_score)):
+        raise SystemExit(f"not shipped: {reason}" + ("" if math.isnan(new_score) else " (--force ships it anyway)"))
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
     document = {
         "weights": DEFAULT_WEIGHTS.name,
@@ -153,6 +195,7 @@ def ship(args: argparse.Namespace) -> None:
         "validation_during_training": provenance.get("validation"),
         "validation": table,
         "recall_by_behaviour": behaviours,
+        "real_check": real or None,
         "git_commit": commit,
     }
     save_checkpoint(DEFAULT_WEIGHTS, network, config, {**provenance, "validation": table, "git_commit": commit})
