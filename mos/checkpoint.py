@@ -14,6 +14,7 @@ import math
 import pickle
 import re
 import types
+import zipfile
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -188,18 +189,29 @@ def _torch_load(path: str | Path):
 
 
 def _unreadable(path: Path, exc: Exception) -> CheckpointError:
-    """Why torch could not read `path`, in one line: empty, not a zip archive or pickle, or damaged."""
-    with path.open("rb") as file:
-        head = file.read(8)
+    """Why torch could not read `path`, in one line: empty, truncated, damaged, or another kind of file."""
+    try:
+        with path.open("rb") as file:
+            head = file.read(8)
+    except OSError as error:
+        return CheckpointError(f"{path}: cannot read: {error.strerror}")
     if not head:
         reason = "the file is empty"
     elif head.startswith(b"PK"):
-        reason = "a damaged or truncated zip archive (an interrupted copy or download?)"
+        reason = (
+            f"a zip archive but not a torch checkpoint ({_first_line(exc)})"
+            if zipfile.is_zipfile(path)
+            else "a damaged or truncated zip archive (an interrupted copy or download?)"
+        )
     elif head[0] != 0x80:
         reason = f"neither a zip archive nor a pickle (it starts with {head!r})"
     else:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        reason = f"a pickle torch cannot read ({_first_line(exc)})"
     return CheckpointError(f"{path}: not a torch checkpoint: {reason}")
+
+
+def _first_line(exc: Exception) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
 class _Placeholder:

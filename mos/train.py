@@ -134,8 +134,8 @@ def augment(sample: Sample, rng: np.random.Generator, config: AugmentConfig) -> 
     map_xyz, map_scan, map_targets = map_xyz[keep], map_scan[keep], map_targets[keep]
 
     if len(scan):
-        moving = np.flatnonzero(scan_targets == MOVING)
-        on_moving = config.moving_crop_prob > 0 and len(moving) and rng.random() < config.moving_crop_prob
+        moving = np.flatnonzero(scan_targets == MOVING) if config.moving_crop_prob > 0 else []
+        on_moving = len(moving) > 0 and rng.random() < config.moving_crop_prob
         center = scan[rng.choice(moving) if on_moving else rng.integers(len(scan)), :2]
         half = max(1.0, rng.normal(config.crop_mean, config.crop_std))
         keep = (np.abs(scan[:, :2] - center) < half).all(1)

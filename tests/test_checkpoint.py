@@ -4,6 +4,7 @@ import itertools
 import re
 import sys
 import types
+import zipfile
 
 import numpy as np
 import pytest
@@ -72,6 +73,10 @@ def test_wrong_files_give_clear_errors(tmp_path):
     (tmp_path / "cut.pt").write_bytes((tmp_path / "whole.pt").read_bytes()[:-100])
     with pytest.raises(CheckpointError, match="cut.pt: not a torch checkpoint: a damaged or truncated zip archive"):
         load_checkpoint(tmp_path / "cut.pt")
+    with zipfile.ZipFile(tmp_path / "archive.pt", "w") as archive:
+        archive.writestr("notes.txt", "not weights")
+    with pytest.raises(CheckpointError, match="archive.pt: not a torch checkpoint: a zip archive but not a torch"):
+        load_checkpoint(tmp_path / "archive.pt")
     torch.save({"format": "other/2"}, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not a mosmap-mos/1 checkpoint"):
         load_checkpoint(tmp_path / "other.pt")

@@ -34,11 +34,14 @@ def test_no_sensor_with_moving_points_gives_nan():
 def test_real_scans_decide_first_then_the_simulated_mean():
     under, over = {"false_positive_rate": 0.2}, {"false_positive_rate": 0.5}
     assert "real frames" in refusal(60.0, 50.0, over, under)  # better in simulation, too many real false positives
-    assert refusal(40.0, 50.0, under, over) is None  # the shipped weights miss the real target
+    assert refusal(46.0, 50.0, under, over) is None  # the shipped weights miss the real target
     assert "does not beat" in refusal(49.0, 50.0, under, under)
     assert refusal(51.0, 50.0, under, under) is None
     assert refusal(51.0, 50.0, None, None) is None and "does not beat" in refusal(50.0, 50.0, None, None)
     assert "no validation drive" in refusal(float("nan"), 50.0, under, over)
+    assert "under 90%" in refusal(40.0, 50.0, under, over)  # replacing weights that miss: keep 90 % of their mean
+    nan = {"false_positive_rate": float("nan")}
+    assert "real frames" in refusal(60.0, 50.0, nan, under) and refusal(46.0, 50.0, under, nan) is None
 
 
 def test_every_scored_moving_point_is_counted_under_its_agents_behaviour(tmp_path):

@@ -124,19 +124,19 @@ def test_short_map_augmentation_keeps_only_recent_scans(replayed):
 
 
 def test_moving_crops_centre_on_moving_points(replayed):
-    sample = next(s for s in map(replayed.sample, range(len(replayed))) if 0 < (s.scan_targets == MOVING).mean() < 0.05)
+    samples = map(replayed.sample, range(len(replayed)))
+    sample = next((s for s in samples if 0 < (s.scan_targets == MOVING).mean() < 0.05), None)
+    assert sample is not None, "the fixture drive has no scan with a few moving points"
     small = {"crop_mean": 2.0, "crop_std": 0.0, "keep_min": 1.0, "beam_dropout_max": 0.0}
-    with_moving = {
-        prob: sum(
-            (
-                augment(sample, np.random.default_rng(seed), AugmentConfig(moving_crop_prob=prob, **small)).scan_targets
-                == MOVING
-            ).any()
-            for seed in range(20)
+
+    def crops_with_moving(prob: float) -> int:
+        config = AugmentConfig(moving_crop_prob=prob, **small)
+        return sum(
+            (augment(sample, np.random.default_rng(seed), config).scan_targets == MOVING).any() for seed in range(40)
         )
-        for prob in (0.0, 1.0)
-    }
-    assert with_moving[1.0] == 20 and with_moving[0.0] < 10
+
+    never, half, always = crops_with_moving(0.0), crops_with_moving(0.5), crops_with_moving(1.0)
+    assert always == 40 and never < 20 and never < half < 40
 
 
 def _weights(path):

@@ -1,6 +1,7 @@
 """Score a trained checkpoint on unseen simulated drives per sensor and ship it as mos/weights/default.pt.
 
-    python -m tools.ship_weights CANDIDATE --val DRIVE... [--every 4] [--cache DIR] [--dry-run] [--force REASON]
+    python -m tools.ship_weights CANDIDATE --val DRIVE... [--every 4] [--cache DIR] [--no-real] [--dry-run]
+        [--force REASON]
 
 CANDIDATE is a `mosmap train` output folder (its best.pt is scored) or a checkpoint file (e.g. one of
 `tools.average_weights`). Every `--every`-th scan of each
@@ -10,10 +11,12 @@ recall is also split by the simulated agent's behaviour (agents.json: queue, lea
 says which kinds of motion the model misses. The shipped
 mos/weights/default.pt is scored on the same scans and both are printed side by side, and both run the
 labelled real check of `tools.real_scan_checks` (KITTI odometry 00 frames 1-2: static points marked
-moving, the motorcyclist's recall; skipped with `--no-real` or without the data). The rule, real scans
-first: a candidate that marks REAL_FP_TARGET % or more of those static points moving does not ship; one
-under it ships when its mean IoU over the sensors (those whose scans hold moving points) is higher, or
-outright when the shipped weights miss the target. `--force REASON` ships anyway, the reason recorded. Shipping
+moving, the motorcyclist's recall; `--no-real` skips it, and without that flag missing data is an error).
+The rule, real scans first: a candidate that marks REAL_FP_TARGET % or more of those static points moving
+does not ship; one under it ships when its mean IoU over the sensors (those whose scans hold moving
+points) is higher, or, when the shipped weights miss the target, when it keeps OUTRIGHT_SHARE of their mean
+IoU. The verdict is printed (also with `--dry-run`); `--force REASON` ships a refused candidate, the
+reason and the overridden refusal recorded. Shipping
 writes mos/weights/default.pt (the weights, their MOS config and provenance) and mos/weights/default.json
 (training data, steps, wall time, the validation tables, the git commit).
 """
@@ -39,6 +42,7 @@ from tools.real_scan_checks import LABELLED, labelled_check, run_folder
 
 FIRST_SCANS = 5
 REAL_FP_TARGET = 0.3  # % of the labelled real frames' static points a scan prediction may mark moving
+OUTRIGHT_SHARE = 0.9  # of the shipped mean IoU a candidate keeps to replace weights that miss REAL_FP_TARGET
 
 
 def simulated_drive(folder: Path) -> tuple[str, dict[int, str]]:
@@ -93,28 +97,42 @@ def mean_iou(table: dict) -> float:
     return sum(rows) / len(rows) if rows else float("nan")
 
 
-def real_check(weights: Path) -> dict | None:
-    """Scan-label counts of `weights` on the labelled real frames (`tools.real_scan_checks`); None without them."""
+def real_frames() -> Path:
+    """The labelled real frames' folder; DataError naming it when its labels are missing."""
     folder = DATA / LABELLED
     if not (folder / "labels").is_dir():
-        return None
+        raise DataError(f"{folder / 'labels'}: not found (set MOSMAP_DATA, or --no-real to decide on simulation)")
+    return folder
+
+
+def real_check(weights: Path) -> dict:
+    """Scan-label counts of `weights` on the labelled real frames but the first, run as `mosmap run` runs."""
     with tempfile.TemporaryDirectory() as work:
-        return labelled_check(folder, run_folder(folder, Path(work), weights))["scan"]
+        return labelled_check(real_frames(), run_folder(real_frames(), Path(work), weights))["scan"]
 
 
 def refusal(new_score: float, old_score: float, new_real: dict | None, old_real: dict | None) -> str | None:
     """Why the candidate must not ship, or None: it must meet REAL_FP_TARGET on the real frames (when
-    measured), then beat the shipped mean IoU, unless the shipped weights miss the real target."""
+    measured), then beat the shipped mean IoU; or keep OUTRIGHT_SHARE of it when the shipped weights miss
+    the real target. A NaN rate misses the target."""
+
+    def meets(real: dict | None) -> bool:
+        return real is None or real["false_positive_rate"] < REAL_FP_TARGET
+
     if math.isnan(new_score):
         return "no validation drive has a moving point to score"
-    if new_real is not None and new_real["false_positive_rate"] >= REAL_FP_TARGET:
+    if not meets(new_real):
         return (
             f"the candidate marks {new_real['false_positive_rate']:.3f} % of the real frames' static points moving "
             f"(target < {REAL_FP_TARGET} %)"
         )
-    shipped_meets = old_real is None or old_real["false_positive_rate"] < REAL_FP_TARGET
-    if shipped_meets and new_score <= old_score:
+    if meets(old_real) and new_score <= old_score:
         return f"the candidate's mean IoU {new_score:.1f} does not beat the shipped {old_score:.1f}"
+    if not meets(old_real) and new_score < OUTRIGHT_SHARE * old_score:
+        return (
+            f"the shipped weights miss the real target, but the candidate's mean IoU {new_score:.1f} is under "
+            f"{OUTRIGHT_SHARE:.0%} of their {old_score:.1f}"
+        )
     return None
 
 
@@ -128,7 +146,9 @@ def main() -> None:
     )
     parser.add_argument("--dry-run", action="store_true", help="score and print, ship nothing")
     parser.add_argument("--no-real", action="store_true", help="skip the labelled real check (and its rule)")
-    parser.add_argument("--force", metavar="REASON", help="ship even when the rule says no, and why")
+    parser.add_argument(
+        "--force", metavar="REASON", help="ship even when the rule says no (not without a score), and why"
+    )
     args = parser.parse_args()
     if args.force is not None and not args.force.strip():
         parser.error("--force needs a reason")
@@ -144,6 +164,8 @@ def ship(args: argparse.Namespace) -> None:
     cache = args.cache or candidate.parent / "cache"
     state_dict, config, provenance = load_checkpoint(candidate)
     network = network_from_state_dict(state_dict, str(candidate))
+    if not args.no_real:
+        real_frames()  # before the long validation: missing data fails now
     table, behaviours = validate(ScanToMapMOS(config, network), args.val, cache, args.every)
     shipped, shipped_behaviours = (
         validate(load_model(DEFAULT_WEIGHTS), args.val, cache, args.every) if DEFAULT_WEIGHTS.is_file() else ({}, {})
@@ -163,18 +185,19 @@ def ship(args: argparse.Namespace) -> None:
         old = f"{shipped_behaviours[name]['recall']:.1f}" if name in shipped_behaviours else "-"
         print(f"| {name} | {v['tp'] + v['fn']} | {v['recall']:.1f} | {old} |")
     new_score, old_score = mean_iou(table), mean_iou(shipped) if shipped else float("-inf")
-    print(f"mean IoU over sensors: candidate {new_score:.1f}, shipped {old_score:.1f}")
-    real = {} if args.no_real else {"candidate": real_check(candidate)}
-    if real.get("candidate") is not None and DEFAULT_WEIGHTS.is_file():
-        real["shipped"] = real_check(DEFAULT_WEIGHTS)
+    print(f"mean IoU over sensors: candidate {new_score:.1f}, shipped " + (f"{old_score:.1f}" if shipped else "none"))
+    real = {}
+    if not args.no_real:
+        real["candidate"] = real_check(candidate)
+        if DEFAULT_WEIGHTS.is_file():
+            real["previous"] = real_check(DEFAULT_WEIGHTS)
     for name, v in real.items():
         print(
             f"{LABELLED} frames 1-2, {name}: static marked moving {v['false_positive_rate']:.3f} %, "
             f"moving recall {v['recall']:.1f} %"
-            if v
-            else f"{LABELLED}: not found under {DATA}, real check skipped"
         )
-    reason = refusal(new_score, old_score, real.get("candidate"), real.get("shipped"))
+    reason = refusal(new_score, old_score, real.get("candidate"), real.get("previous"))
+    print(f"verdict: {'refused: ' + reason if reason else 'ships'}" + (" (real check skipped)" if args.no_real else ""))
     if args.dry_run:
         return
     if reason and (args.force is None or math.isnan(new_score)):
@@ -185,7 +208,8 @@ def ship(args: argparse.Namespace) -> None:
         "source": "mosmap train on simulated drives (tools/make_training_drives.py)",
         "train_drives": provenance.get("train", []),
         "averaged_from": provenance.get("averaged_from"),
-        "forced": args.force,
+        "forced": args.force if reason else None,
+        "overrode": reason,
         "val_drives": [str(v) for v in args.val],
         "steps": provenance.get("step"),
         "epochs": provenance.get("epoch"),
@@ -195,7 +219,7 @@ def ship(args: argparse.Namespace) -> None:
         "validation_during_training": provenance.get("validation"),
         "validation": table,
         "recall_by_behaviour": behaviours,
-        "real_check": real or None,
+        "real_check": real or "skipped (--no-real)",
         "git_commit": commit,
     }
     save_checkpoint(DEFAULT_WEIGHTS, network, config, {**provenance, "validation": table, "git_commit": commit})
