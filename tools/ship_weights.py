@@ -82,12 +82,6 @@ def _as_dicts(table: dict[str, IoUCounts]) -> dict[str, dict]:
     return {name: c.as_dict() for name, c in sorted(table.items())}
 
 
-def load_model(path: Path) -> ScanToMapMOS:
-    """The network of a mosmap checkpoint, ready to predict as the pipeline does."""
-    state_dict, config, _ = load_checkpoint(path)
-    return ScanToMapMOS(config, network_from_state_dict(state_dict, str(path)))
-
-
 def mean_iou(table: dict) -> float:
     """Mean moving IoU over the sensors' all-scan rows: the one number that decides whether weights ship.
 
@@ -107,8 +101,9 @@ def real_frames() -> Path:
 
 def real_check(weights: Path) -> dict:
     """Scan-label counts of `weights` on the labelled real frames but the first, run as `mosmap run` runs."""
+    folder = real_frames()
     with tempfile.TemporaryDirectory() as work:
-        return labelled_check(real_frames(), run_folder(real_frames(), Path(work), weights))["scan"]
+        return labelled_check(folder, run_folder(folder, Path(work), weights))["scan"]
 
 
 def refusal(new_score: float, old_score: float, new_real: dict | None, old_real: dict | None) -> str | None:
@@ -167,9 +162,11 @@ def ship(args: argparse.Namespace) -> None:
     if not args.no_real:
         real_frames()  # before the long validation: missing data fails now
     table, behaviours = validate(ScanToMapMOS(config, network), args.val, cache, args.every)
-    shipped, shipped_behaviours = (
-        validate(load_model(DEFAULT_WEIGHTS), args.val, cache, args.every) if DEFAULT_WEIGHTS.is_file() else ({}, {})
-    )
+    shipped, shipped_behaviours = ({}, {})
+    if DEFAULT_WEIGHTS.is_file():
+        shipped, shipped_behaviours = validate(
+            ScanToMapMOS.from_checkpoint(DEFAULT_WEIGHTS), args.val, cache, args.every
+        )
     print("| validation | IoU | precision | recall | static marked moving (%) | shipped IoU | shipped FP (%) |")
     print("|---|---|---|---|---|---|---|")
     for name, v in table.items():
