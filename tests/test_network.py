@@ -68,25 +68,37 @@ def fused_calls(monkeypatch) -> list:
     return calls
 
 
-def test_fused_inference_equals_the_autograd_path_on_a_kitti_sized_scene(torch_threads, fused_calls):
-    """~160k voxels with ~16 of 81 neighbours each, as scan + local map: the same logits either way, on one
-    thread and with the output rows split between two."""
+def test_fused_inference_equals_the_slot_loop_on_a_kitti_sized_scene(torch_threads, fused_calls, monkeypatch):
+    """~160k voxels with ~16 of 81 neighbours each, as scan + local map: the same logits as the slot loop other
+    devices run, on one thread and with the output rows split between two."""
     torch.manual_seed(0)
     net = MinkUNet14().eval()
     points, ages = random_scene(200_000, 5, half_width=120, heights=(-2, 2))
     with torch.no_grad():
         fused = point_logits(net, points, ages, 0.1)
     assert len(fused_calls) == 17  # every submanifold conv of the network
+    monkeypatch.setattr(conv._FusedPairsConv, "apply", conv._SlotLoopConv.apply)
     reference = point_logits(net, points, ages, 0.1)
     assert reference.requires_grad and len(fused_calls) == 17
     assert fused.abs().max() > 0.1 and (fused - reference).abs().max() < 1e-4
 
 
-def test_training_keeps_the_autograd_path(torch_threads, fused_calls):
+def test_training_gradients_of_the_fused_kernel_equal_the_slot_loop(torch_threads, fused_calls, monkeypatch):
+    """A CPU training step runs the fused kernel forward and for grad_x (2 calls a conv but the stem); every
+    parameter's gradient equals that of the slot loop other devices run."""
     torch.manual_seed(0)
-    net = MinkUNet14().train()
+    net = MinkUNet14().train().double()
     points, ages = random_scene(1500, 1)
-    point_logits(net, points, ages, 0.1).sum().backward()
-    assert not fused_calls
-    for name, p in net.named_parameters():
-        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+    def gradients():
+        net.zero_grad()
+        point_logits(net, points.double(), ages.double(), 0.1).square().sum().backward()
+        return {name: p.grad.clone() for name, p in net.named_parameters()}
+
+    fused = gradients()
+    assert len(fused_calls) == 2 * 16
+    monkeypatch.setattr(conv._FusedPairsConv, "apply", conv._SlotLoopConv.apply)
+    loop = gradients()
+    for name, grad in fused.items():
+        assert grad.abs().sum() > 0, name
+        assert torch.allclose(grad, loop[name], rtol=1e-9, atol=1e-12), name

@@ -77,8 +77,10 @@ def dense_submanifold(coords, feats, weight, kernel_size):
     "kernel_size, cin",
     [((3, 3, 3, 3), 4), ((3, 3, 3, 3), 2), ((5, 5, 5, 1), 1), ((3, 1, 5, 3), 6), ((1, 1, 1, 1), 3)],
 )
-def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin):
-    """Both paths: Cin * K above IM2COL_MAX_COLUMNS loops over the slots, below it gathers columns."""
+@pytest.mark.parametrize("device_path", [False, True])
+def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin, device_path):
+    """With gradients on the CPU, Cin * K above IM2COL_MAX_COLUMNS runs the fused pair kernel (its backward the
+    same kernel on mirrored weights), below it gathers columns; `device_path`: the slot loop other devices run."""
     coords = random_coords(0)
     cs, inverse = CoordinateSet.from_coords(coords)
     coords = cs.coords
@@ -87,7 +89,8 @@ def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin):
     k = math.prod(kernel_size)
     assert (cin * k > IM2COL_MAX_COLUMNS) == (cin in (4, 6))
     w = torch.randn(k, cin, 4, dtype=torch.float64, generator=g, requires_grad=True)
-    out = submanifold_conv(x, w, submanifold_map(cs, kernel_size))
+    kmap = submanifold_map(cs, kernel_size)
+    out = conv._SlotLoopConv.apply(x, w, kmap) if device_path else submanifold_conv(x, w, kmap)
     assert_same_values_and_gradients(out, dense_submanifold(coords, x, w, kernel_size), (x, w))
 
 

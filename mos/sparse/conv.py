@@ -1,8 +1,8 @@
 """Sparse convolutions on feature matrices: submanifold (any odd kernel), stride-2 and transposed.
 
 Weights are (K, Cin, Cout) with K kernel slots in MinkowskiEngine's order (see kernel_map). All
-functions are device-agnostic and differentiable; a submanifold conv that needs no gradient on the CPU runs
-a fused numba kernel instead, on torch's thread count.
+functions are device-agnostic and differentiable; on the CPU a submanifold conv runs a fused numba kernel
+on torch's thread count, in inference and in training (forward and grad_x), other devices a loop of GEMMs.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import torch
 
 from mos.sparse.kernel_map import Downsampling, KernelMap
 
-# Below this many input columns (Cin * K) a submanifold conv gathers all taps into one matrix and does
-# one GEMM (the 5x5x5x1 stem on one feature); above it, it loops over slots, one GEMM each.
+# Below this many input columns (Cin * K) a submanifold conv with gradients gathers all taps into one matrix
+# and does one GEMM (the 5x5x5x1 stem on one feature); above it, the fused kernel or one GEMM a slot.
 IM2COL_MAX_COLUMNS = 256
 # Below this many output channels the fused kernel's weight rows are too short for two pairs to gain.
 PAIRED_MIN_COUT = 16
@@ -25,21 +25,19 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
     num_slots, cin, _ = weight.shape
     if len(kernel_map.in_rows) != num_slots:
         raise ValueError(f"kernel map has {len(kernel_map.in_rows)} slots, weight {num_slots}")
-    if _fused_applies(x, weight):
+    fused = x.device.type == "cpu" and x.dtype == weight.dtype
+    needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+    if fused and not needs_grad:
         return _fused_conv(x, weight, kernel_map)
     if cin * num_slots <= IM2COL_MAX_COLUMNS:
         return _im2col_conv(x, weight, kernel_map)
+    if fused:
+        return _FusedPairsConv.apply(x, weight, kernel_map)
     return _SlotLoopConv.apply(x, weight, kernel_map)
 
 
-def _fused_applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """The fused kernel is numba for CPU inference (no grad); it runs on torch's thread count."""
-    needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
-    return not needs_grad and x.device.type == "cpu" and x.dtype == weight.dtype
-
-
 def _fused_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
-    """Inference: the centre slot as one GEMM, then every stored pair and its mirror accumulated in place,
+    """The centre slot as one GEMM, then every stored pair and its mirror accumulated in place,
     the output rows split into one block a torch thread."""
     x, weight = x.contiguous(), weight.detach().contiguous()
     out = x @ weight[kernel_map.center]
@@ -140,6 +138,41 @@ def _add_rows_mm_(out: torch.Tensor, rows: torch.Tensor, a: torch.Tensor, b: tor
     block = out.index_select(0, rows)
     torch.addmm(block, a, b, out=block)
     out.index_copy_(0, rows, block)
+
+
+class _FusedPairsConv(torch.autograd.Function):
+    """CPU training: the fused pair kernel forward; backward, the same kernel on the mirrored, transposed
+    weights for grad_x (out[dst] += x[src] @ W[k] gives grad_x[src] += g[dst] @ W[k].T), one GEMM a slot for
+    grad_w."""
+
+    @staticmethod
+    def forward(ctx, x, weight, kernel_map):
+        ctx.save_for_backward(x, weight)
+        ctx.kernel_map = kernel_map
+        return _fused_conv(x, weight, kernel_map)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        x, weight = ctx.saved_tensors
+        grad_out = grad_out.contiguous()
+        grad_x = (
+            _fused_conv(grad_out, weight.flip(0).transpose(1, 2), ctx.kernel_map) if ctx.needs_input_grad[0] else None
+        )
+        grad_w = _weight_grad(x, grad_out, ctx.kernel_map) if ctx.needs_input_grad[1] else None
+        return grad_x, grad_w, None
+
+
+def _weight_grad(x: torch.Tensor, grad_out: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """grad_w[k] = x[in_rows[k]].T @ grad_out[out_rows[k]] for every slot: (K, Cin, Cout)."""
+    grad_w = x.new_empty(len(kernel_map.in_rows), x.shape[1], grad_out.shape[1])
+    for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows, strict=True)):
+        if slot == kernel_map.center:
+            torch.mm(x.t(), grad_out, out=grad_w[slot])
+        elif src.numel():
+            torch.mm(x.index_select(0, src).t(), grad_out.index_select(0, dst), out=grad_w[slot])
+        else:
+            grad_w[slot].zero_()
+    return grad_w
 
 
 class _SlotLoopConv(torch.autograd.Function):
