@@ -163,16 +163,47 @@ class _FusedPairsConv(torch.autograd.Function):
 
 
 def _weight_grad(x: torch.Tensor, grad_out: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
-    """grad_w[k] = x[in_rows[k]].T @ grad_out[out_rows[k]] for every slot: (K, Cin, Cout)."""
-    grad_w = x.new_empty(len(kernel_map.in_rows), x.shape[1], grad_out.shape[1])
-    for slot, (src, dst) in enumerate(zip(kernel_map.in_rows, kernel_map.out_rows, strict=True)):
-        if slot == kernel_map.center:
-            torch.mm(x.t(), grad_out, out=grad_w[slot])
-        elif src.numel():
-            torch.mm(x.index_select(0, src).t(), grad_out.index_select(0, dst), out=grad_w[slot])
-        else:
-            grad_w[slot].zero_()
+    """grad_w[k] = x[in_rows[k]].T @ grad_out[out_rows[k]] for every slot: (K, Cin, Cout), the centre as one
+    GEMM, the stored pairs and their mirrors by the numba kernel."""
+    grad_w = x.new_zeros(len(kernel_map.in_rows), x.shape[1], grad_out.shape[1])
+    torch.mm(x.t(), grad_out, out=grad_w[kernel_map.center])
+    src, dst = kernel_map.pairs.numpy()
+    blocks = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+    _pair_weight_grads(
+        x.detach().numpy(), grad_out.numpy(), src, dst, kernel_map.bounds.numpy(), grad_w.numpy(), blocks
+    )
     return grad_w
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, parallel=True)
+def _pair_weight_grads(x, g, src, dst, bounds, grad_w, blocks):  # pragma: no cover
+    """For slot k's pairs p in bounds[k]:bounds[k + 1], grad_w[k] += outer(x[src[p]], g[dst[p]]) and, the
+    mirrored slot, grad_w[K-1-k] += outer(x[dst[p]], g[src[p]]). Slots dealt round-robin to `blocks` threads:
+    each slot's two matrices belong to one thread."""
+    last = grad_w.shape[0] - 1
+    for b in numba.prange(blocks):
+        for k in range(b, bounds.shape[0] - 1, blocks):
+            if bounds[k] < bounds[k + 1]:
+                _accumulate_outer(x, g, src, dst, bounds[k], bounds[k + 1], grad_w[k])
+                _accumulate_outer(x, g, dst, src, bounds[k], bounds[k + 1], grad_w[last - k])
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _accumulate_outer(x, g, rows_x, rows_g, p, end, acc):  # pragma: no cover
+    """acc (Cin, Cout) += sum over q in p:end of outer(x[rows_x[q]], g[rows_g[q]]), two pairs a step."""
+    cin, cout = acc.shape
+    while p + 1 < end:
+        xa, xb, ga, gb = x[rows_x[p]], x[rows_x[p + 1]], g[rows_g[p]], g[rows_g[p + 1]]
+        for i in range(cin):
+            a, b = xa[i], xb[i]
+            for o in range(cout):
+                acc[i, o] += a * ga[o] + b * gb[o]
+        p += 2
+    if p < end:
+        xa, ga = x[rows_x[p]], g[rows_g[p]]
+        for i in range(cin):
+            for o in range(cout):
+                acc[i, o] += xa[i] * ga[o]
 
 
 class _SlotLoopConv(torch.autograd.Function):
