@@ -142,11 +142,12 @@ def _add_rows_mm_(out: torch.Tensor, rows: torch.Tensor, a: torch.Tensor, b: tor
 
 class _FusedPairsConv(torch.autograd.Function):
     """CPU training: the fused pair kernel forward; backward, the same kernel on the mirrored, transposed
-    weights for grad_x (out[dst] += x[src] @ W[k] gives grad_x[src] += g[dst] @ W[k].T), one GEMM a slot for
-    grad_w."""
+    weights for grad_x (out[dst] += x[src] @ W[k] gives grad_x[src] += g[dst] @ W[k].T) and the pairs' outer
+    products for grad_w."""
 
     @staticmethod
     def forward(ctx, x, weight, kernel_map):
+        x = x.contiguous()
         ctx.save_for_backward(x, weight)
         ctx.kernel_map = kernel_map
         return _fused_conv(x, weight, kernel_map)
@@ -155,10 +156,9 @@ class _FusedPairsConv(torch.autograd.Function):
     def backward(ctx, grad_out):
         x, weight = ctx.saved_tensors
         grad_out = grad_out.contiguous()
-        grad_x = (
-            _fused_conv(grad_out, weight.flip(0).transpose(1, 2), ctx.kernel_map) if ctx.needs_input_grad[0] else None
-        )
-        grad_w = _weight_grad(x, grad_out, ctx.kernel_map) if ctx.needs_input_grad[1] else None
+        need_x, need_w = ctx.needs_input_grad[:2]
+        grad_x = _fused_conv(grad_out, weight.flip(0).transpose(1, 2), ctx.kernel_map) if need_x else None
+        grad_w = _weight_grad(x, grad_out, ctx.kernel_map) if need_w else None
         return grad_x, grad_w, None
 
 
