@@ -1,6 +1,6 @@
 """Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
 
-    python -m benchmarks.bench_mos [--me-python PYTHON] [--baseline CHECKOUT]   # from the repository root
+    python -m benchmarks.bench_mos [--me-python PYTHON] [--baseline CHECKOUT] [--workload training]   # from the root
 
 Inputs: real KITTI scans (MOSMAP_DATA/kitti_city_22), scan 10 as the current scan and scans 0-9,
 registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from
@@ -263,6 +263,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="torch / OpenMP threads per worker")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--baseline", type=Path, help="another checkout (e.g. main's) measured in the same turns")
+    parser.add_argument("--workload", choices=["inference", "training"], help="measure only these rows")
     args = parser.parse_args()
     with_me = Path(args.me_python).is_file()
     with tempfile.TemporaryDirectory() as tmp:
@@ -290,7 +291,7 @@ def main() -> None:
             torch.manual_seed(0)
             save_checkpoint(ours_weights, MinkUNet14(), MOSConfig(), {"source": "benchmark random weights"})
         results = []
-        for data, mode, size in WORKLOADS:
+        for data, mode, size in (w for w in WORKLOADS if args.workload in (None, w[1])):
             row = {"data": data, "workload": mode, "points": SIZES[size]}
             impls = [("mosmap", sys.executable, "mosmap", ours_weights, parity.ROOT)]
             impls += [("minkowski", args.me_python, "minkowski", me_weights, parity.ROOT)] if with_me else []
