@@ -1,6 +1,6 @@
 """Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
 
-    python -m benchmarks.bench_mos [--me-python PYTHON] [--baseline CHECKOUT] [--workload training]   # from the root
+    python -m benchmarks.bench_mos [--me-python PYTHON] [--baseline CHECKOUT] [--workload {inference,training}]
 
 Inputs: real KITTI scans (MOSMAP_DATA/kitti_city_22), scan 10 as the current scan and scans 0-9,
 registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from

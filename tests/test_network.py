@@ -62,7 +62,7 @@ def test_shift_by_sixteen_voxels_changes_nothing():
 
 @pytest.fixture
 def fused_calls(monkeypatch) -> list:
-    """Counts the fused inference convs run (conv._fused_conv, wrapped)."""
+    """Counts the fused numba convs run (conv._fused_conv, wrapped): inference, training forward and grad_x."""
     calls, fused = [], conv._fused_conv
     monkeypatch.setattr(conv, "_fused_conv", lambda *args: calls.append(1) or fused(*args))
     return calls
@@ -99,6 +99,7 @@ def test_training_gradients_of_the_fused_kernel_equal_the_slot_loop(torch_thread
     assert len(fused_calls) == 2 * 16
     monkeypatch.setattr(conv._FusedPairsConv, "apply", conv._SlotLoopConv.apply)
     loop = gradients()
+    assert len(fused_calls) == 2 * 16  # the reference ran none
     for name, grad in fused.items():
         assert grad.abs().sum() > 0, name
         assert torch.allclose(grad, loop[name], rtol=1e-9, atol=1e-12), name

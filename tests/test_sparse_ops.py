@@ -77,10 +77,12 @@ def dense_submanifold(coords, feats, weight, kernel_size):
     "kernel_size, cin",
     [((3, 3, 3, 3), 4), ((3, 3, 3, 3), 2), ((5, 5, 5, 1), 1), ((3, 1, 5, 3), 6), ((1, 1, 1, 1), 3)],
 )
+@pytest.mark.parametrize("cout", [4, PAIRED_MIN_COUT + 1])
 @pytest.mark.parametrize("device_path", [False, True])
-def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin, device_path):
+def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin, cout, device_path):
     """With gradients on the CPU, Cin * K above IM2COL_MAX_COLUMNS runs the fused pair kernel (its backward the
-    same kernel on mirrored weights), below it gathers columns; `device_path`: the slot loop other devices run."""
+    same kernel on mirrored weights, and the pairs' outer products), below it gathers columns; `device_path`:
+    the slot loop other devices run."""
     coords = random_coords(0)
     cs, inverse = CoordinateSet.from_coords(coords)
     coords = cs.coords
@@ -88,10 +90,26 @@ def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin, device_path):
     x = torch.randn(len(cs), cin, dtype=torch.float64, generator=g, requires_grad=True)
     k = math.prod(kernel_size)
     assert (cin * k > IM2COL_MAX_COLUMNS) == (cin in (4, 6))
-    w = torch.randn(k, cin, 4, dtype=torch.float64, generator=g, requires_grad=True)
+    w = torch.randn(k, cin, cout, dtype=torch.float64, generator=g, requires_grad=True)
     kmap = submanifold_map(cs, kernel_size)
     out = conv._SlotLoopConv.apply(x, w, kmap) if device_path else submanifold_conv(x, w, kmap)
     assert_same_values_and_gradients(out, dense_submanifold(coords, x, w, kernel_size), (x, w))
+
+
+def test_fused_training_conv_in_float32_and_without_an_input_gradient():
+    """float32 gradients of the fused kernels within rounding of the slot loop's; a frozen input gets none."""
+    cs, _ = CoordinateSet.from_coords(random_coords(2, n=400))
+    kmap = submanifold_map(cs, (3, 3, 3, 3))
+    g = torch.Generator().manual_seed(3)
+    w = torch.randn(81, 8, PAIRED_MIN_COUT + 1, generator=g, requires_grad=True)
+    for frozen in (False, True):
+        x = torch.randn(len(cs), 8, generator=g, requires_grad=not frozen)
+        grad = torch.randn(len(cs), PAIRED_MIN_COUT + 1, generator=g)
+        inputs = (w,) if frozen else (w, x)
+        fused = torch.autograd.grad(conv._FusedPairsConv.apply(x, w, kmap), inputs, grad)
+        loop = torch.autograd.grad(conv._SlotLoopConv.apply(x, w, kmap), inputs, grad)
+        for a, b in zip(fused, loop, strict=True):
+            assert torch.allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
 @pytest.mark.parametrize(

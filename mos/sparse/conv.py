@@ -1,8 +1,9 @@
 """Sparse convolutions on feature matrices: submanifold (any odd kernel), stride-2 and transposed.
 
 Weights are (K, Cin, Cout) with K kernel slots in MinkowskiEngine's order (see kernel_map). All
-functions are device-agnostic and differentiable; on the CPU a submanifold conv runs a fused numba kernel
-on torch's thread count, in inference and in training (forward and grad_x), other devices a loop of GEMMs.
+functions are device-agnostic and differentiable. On the CPU (float32/64, no autocast) a submanifold conv
+runs fused numba kernels on torch's thread count: in inference, and in training for the forward, grad_x and
+grad_w (with gradients, Cin * K <= IM2COL_MAX_COLUMNS gathers columns instead); other devices loop over GEMMs.
 """
 
 from __future__ import annotations
@@ -25,7 +26,12 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
     num_slots, cin, _ = weight.shape
     if len(kernel_map.in_rows) != num_slots:
         raise ValueError(f"kernel map has {len(kernel_map.in_rows)} slots, weight {num_slots}")
-    fused = x.device.type == "cpu" and x.dtype == weight.dtype
+    fused = (
+        x.device.type == "cpu"
+        and x.dtype == weight.dtype
+        and x.dtype in (torch.float32, torch.float64)
+        and not torch.is_autocast_enabled("cpu")
+    )
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
     if fused and not needs_grad:
         return _fused_conv(x, weight, kernel_map)
@@ -41,14 +47,18 @@ def _fused_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) ->
     the output rows split into one block a torch thread."""
     x, weight = x.contiguous(), weight.detach().contiguous()
     out = x @ weight[kernel_map.center]
-    src, dst = kernel_map.pairs.numpy()
-    blocks = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
-    _accumulate_pairs(x.numpy(), weight.numpy(), src, dst, kernel_map.bounds.numpy(), out.numpy(), blocks)
+    _accumulate_pairs(x.numpy(), weight.numpy(), *_numba_pairs(kernel_map), out.numpy())
     return out
 
 
+def _numba_pairs(kernel_map: KernelMap) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """src, dst, bounds of the stored pairs as arrays, and the thread count: torch's, at most numba's."""
+    src, dst = kernel_map.pairs.numpy()
+    return src, dst, kernel_map.bounds.numpy(), min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+
+
 @numba.njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def _accumulate_pairs(x, weight, src, dst, bounds, out, blocks):  # pragma: no cover
+def _accumulate_pairs(x, weight, src, dst, bounds, blocks, out):  # pragma: no cover
     """For slot k's pairs p in bounds[k]:bounds[k + 1], out[dst[p]] += x[src[p]] @ weight[k] and, the
     mirrored slot, out[src[p]] += x[dst[p]] @ weight[K-1-k]. x (N, Cin), weight (K, Cin, Cout), out (N, Cout).
 
@@ -147,12 +157,13 @@ class _FusedPairsConv(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, weight, kernel_map):
-        x = x.contiguous()
+        x = x.contiguous()  # the numba grad_w reads it as an array
         ctx.save_for_backward(x, weight)
         ctx.kernel_map = kernel_map
         return _fused_conv(x, weight, kernel_map)
 
     @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
         x, weight = ctx.saved_tensors
         grad_out = grad_out.contiguous()
@@ -167,16 +178,12 @@ def _weight_grad(x: torch.Tensor, grad_out: torch.Tensor, kernel_map: KernelMap)
     GEMM, the stored pairs and their mirrors by the numba kernel."""
     grad_w = x.new_zeros(len(kernel_map.in_rows), x.shape[1], grad_out.shape[1])
     torch.mm(x.t(), grad_out, out=grad_w[kernel_map.center])
-    src, dst = kernel_map.pairs.numpy()
-    blocks = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
-    _pair_weight_grads(
-        x.detach().numpy(), grad_out.numpy(), src, dst, kernel_map.bounds.numpy(), grad_w.numpy(), blocks
-    )
+    _pair_weight_grads(x.detach().numpy(), grad_out.numpy(), *_numba_pairs(kernel_map), grad_w.numpy())
     return grad_w
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True, parallel=True)
-def _pair_weight_grads(x, g, src, dst, bounds, grad_w, blocks):  # pragma: no cover
+def _pair_weight_grads(x, g, src, dst, bounds, blocks, grad_w):  # pragma: no cover
     """For slot k's pairs p in bounds[k]:bounds[k + 1], grad_w[k] += outer(x[src[p]], g[dst[p]]) and, the
     mirrored slot, grad_w[K-1-k] += outer(x[dst[p]], g[src[p]]). Slots dealt round-robin to `blocks` threads:
     each slot's two matrices belong to one thread."""
