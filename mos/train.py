@@ -6,7 +6,9 @@ Samples come from any `SampleSource` (`len()` and `sample(i)`); mosmap's are rep
 around a random scan point, yaw / roll-pitch / flips / per-axis scale, a random offset), run the
 network on the batch, BCE-with-logits over every labelled scan and map point, Adam. Each epoch ends
 with validation (moving IoU of scan and map points through `ScanToMapMOS.predict`, no augmentation)
-and checkpoints: `last.pt`, `best.pt` (best validation scan IoU) and `train_state.pt` to resume. Every
+and checkpoints: `last.pt`, `best.pt` (best validation scan IoU) and `train_state.pt` to resume. With
+`ema_decay`, validation and `last.pt` / `best.pt` use an exponential moving average of the weights and
+BatchNorm statistics: at batch 2 the raw weights swing by several IoU points from epoch to epoch. Every
 checkpoint carries the latest validation with `validated_at`, the step and epoch it was measured at (a
 last.pt written mid-epoch holds newer weights than that).
 Order and augmentation derive from (seed, epoch, step), so a resumed run continues the same sequence.
@@ -14,6 +16,7 @@ Order and augmentation derive from (seed, epoch, step), so a resumed run continu
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -101,6 +104,9 @@ class TrainConfig(BaseModel):
     checkpoint_minutes: float = Field(5.0, gt=0)
     min_points: int = Field(100, ge=1, description="skip a sample with fewer points after augmentation")
     min_moving_ratio: float = Field(0.001, ge=0, description="skip a batch whose scans are less moving than this")
+    ema_decay: float | None = Field(
+        None, gt=0, lt=1, description="validate and checkpoint a moving average of the weights, kept per step"
+    )
     static_movable_weight: float = Field(
         1.0, ge=0, description="BCE weight of static scan points on movable objects at rest (parked cars)"
     )
@@ -238,7 +244,7 @@ def train(
     """Train, validate each epoch, checkpoint into `out_dir`; returns the last epoch's record.
 
     `resume` continues from out_dir/train_state.pt (weights, optimizer, scheduler, step counters);
-    `init_weights` starts from a mosmap checkpoint's weights with a fresh optimizer. `on_step` gets a
+    `init_weights` starts from a mosmap checkpoint's weights with a fresh optimizer (and average). `on_step` gets a
     dict after every step (step, epoch, loss of that step or nan when skipped, samples_per_s) and after
     every validation (step, epoch, val), for progress display; on resume first the stored validation's.
     """
@@ -252,10 +258,14 @@ def train(
         network = network_from_state_dict(state_dict, str(init_weights))
     optimizer = torch.optim.Adam(network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=1, gamma=config.lr_gamma)
+    average = copy.deepcopy(network) if config.ema_decay is not None else None
+    kept = network if average is None else average  # the weights validated and checkpointed
     state = {"step": 0, "epoch": 0, "epoch_step": 0, "best_iou": -1.0, "wall_s": 0.0, "samples": 0, "validation": None}
     if resume:
         saved = torch.load(out_dir / STATE, map_location="cpu", weights_only=False)
         network.load_state_dict(saved["network"])
+        if average is not None:
+            average.load_state_dict(saved.get("average") or saved["network"])
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
         state = {"validation": None, **saved["counters"]}
@@ -284,11 +294,12 @@ def train(
             "validation": validation.get("metrics"),
             "validated_at": {k: validation[k] for k in ("step", "epoch")} if validation else None,
         }
-        save_checkpoint(out_dir / LAST, network, config.mos, info)
+        save_checkpoint(out_dir / LAST, kept, config.mos, info)
         if best:
-            save_checkpoint(out_dir / BEST, network, config.mos, info)
+            save_checkpoint(out_dir / BEST, kept, config.mos, info)
         payload = {
             "network": network.state_dict(),
+            "average": None if average is None else average.state_dict(),
             "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(),
             "counters": counters,
@@ -316,6 +327,8 @@ def train(
             ]
             batch = [s for s in batch if len(s.scan_xyz) and len(s.scan_xyz) + len(s.map_xyz) >= config.min_points]
             loss = _train_step(network, optimizer, batch, config)
+            if loss is not None and average is not None:
+                update_average(average, network, config.ema_decay)
             state["epoch_step"] += 1
             state["step"] += 1
             state["samples"] += len(chosen)
@@ -337,7 +350,7 @@ def train(
                 last_checkpoint = time.monotonic()
         if state["epoch_step"] < steps_per_epoch:
             break
-        metrics = evaluate(ScanToMapMOS(config.mos, network), val_samples)
+        metrics = evaluate(ScanToMapMOS(config.mos, kept), val_samples)
         network.train()
         scheduler.step()
         state["epoch"] += 1
@@ -362,6 +375,16 @@ def train(
         _show_validation(state["validation"], on_step)
     save(False)
     return record
+
+
+@torch.no_grad()
+def update_average(average: MinkUNet14, network: MinkUNet14, decay: float) -> None:
+    """average <- decay * average + (1 - decay) * network, over weights and BatchNorm statistics (in place)."""
+    for mean, current in zip(average.state_dict().values(), network.state_dict().values(), strict=True):
+        if mean.is_floating_point():
+            mean.lerp_(current, 1 - decay)
+        else:
+            mean.copy_(current)
 
 
 def _show_validation(validation: dict | None, on_step: Callable[[dict], None] | None) -> None:

@@ -15,8 +15,9 @@ from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.simulation import simulate
 from mos import MOSConfig, ScanToMapMOS
-from mos.checkpoint import load_checkpoint
+from mos.checkpoint import load_checkpoint, save_checkpoint
 from mos.metrics import IGNORE, MOVING, STATIC_MOVABLE, IoUCounts
+from mos.network import MinkUNet14
 from mos.train import AugmentConfig, TrainConfig, augment, train
 
 
@@ -175,6 +176,30 @@ def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_pat
     five = short.model_copy(update={"max_steps": 5})
     train([replayed], [replayed], tmp_path / "split", five, resume=True, on_step=shown.append)
     assert json.dumps(shown[0]) == json.dumps({"step": 3, "epoch": 1, "val": best["validation"]})  # before step 5
+
+
+def test_weight_average_is_what_is_checkpointed_and_it_resumes(replayed, tmp_path):
+    start = save_checkpoint(tmp_path / "start.pt", MinkUNet14(), MOSConfig(max_range=20.0), {})
+    small = {"augment": AugmentConfig(crop_mean=6.0, crop_std=0.0), "mos": MOSConfig(max_range=20.0)}
+    config = TrainConfig(
+        lr=3e-3, batch_size=1, epoch_samples=3, max_steps=1, val_samples=1, seed=5, min_moving_ratio=0.0, **small
+    )
+    decay = 0.75
+    train([replayed], [replayed], tmp_path / "one", config.model_copy(update={"ema_decay": decay}), init_weights=start)
+    before, after = _weights(start), torch.load(tmp_path / "one" / "train_state.pt", weights_only=False)["network"]
+    kept = _weights(tmp_path / "one" / "last.pt")
+    floats = [k for k in kept if kept[k].is_floating_point()]
+    assert any(not torch.equal(before[k], after[k]) for k in floats)  # one step moved the raw weights
+    assert all(torch.allclose(kept[k], decay * before[k] + (1 - decay) * after[k], atol=1e-6) for k in floats)
+
+    averaged = config.model_copy(update={"ema_decay": decay, "max_steps": 2})
+    train([replayed], [replayed], tmp_path / "split", averaged, init_weights=start)
+    train([replayed], [replayed], tmp_path / "split", averaged.model_copy(update={"max_steps": 4}), resume=True)
+    train(
+        [replayed], [replayed], tmp_path / "straight", averaged.model_copy(update={"max_steps": 4}), init_weights=start
+    )
+    split, straight = _weights(tmp_path / "split" / "last.pt"), _weights(tmp_path / "straight" / "last.pt")
+    assert all(torch.equal(split[k], straight[k]) for k in straight)
 
 
 def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path):
