@@ -144,13 +144,31 @@ def _weights(path):
     return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
 
 
+TINY = TrainConfig(
+    lr=3e-3,
+    batch_size=1,
+    epoch_samples=6,
+    max_steps=14,
+    val_samples=1,
+    seed=5,
+    min_moving_ratio=0.0,
+    augment=AugmentConfig(crop_mean=6.0, crop_std=0.0),
+    mos=MOSConfig(max_range=20.0),
+)
+
+
+def _split_and_straight(replayed, tmp_path, config, **start):
+    """last.pt weights of 2 steps resumed to 4 (tmp_path/split) and of 4 steps straight (tmp_path/straight)."""
+    four = config.model_copy(update={"max_steps": 4})
+    train([replayed], [replayed], tmp_path / "split", config.model_copy(update={"max_steps": 2}), **start)
+    train([replayed], [replayed], tmp_path / "split", four, resume=True)
+    train([replayed], [replayed], tmp_path / "straight", four, **start)
+    return _weights(tmp_path / "split" / "last.pt"), _weights(tmp_path / "straight" / "last.pt")
+
+
 def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_path):
-    small = {"augment": AugmentConfig(crop_mean=6.0, crop_std=0.0), "mos": MOSConfig(max_range=20.0)}
-    config = TrainConfig(
-        lr=3e-3, batch_size=1, epoch_samples=6, max_steps=14, val_samples=1, seed=5, min_moving_ratio=0.0, **small
-    )
     losses = []
-    train([replayed], [replayed], tmp_path / "full", config, on_step=lambda u: "loss" in u and losses.append(u["loss"]))
+    train([replayed], [replayed], tmp_path / "full", TINY, on_step=lambda u: "loss" in u and losses.append(u["loss"]))
     steps = [x for x in losses if x == x]
     assert len(steps) >= 10 and np.mean(steps[-4:]) < np.mean(steps[:4])
     model = ScanToMapMOS.from_checkpoint(tmp_path / "full" / "best.pt")
@@ -158,11 +176,8 @@ def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_pat
     scan_logits, map_logits = model.predict(sample.scan_xyz, sample.map_xyz, sample.map_scan)
     assert scan_logits.shape == (len(sample.scan_xyz),) and map_logits.shape == (len(sample.map_xyz),)
 
-    short = config.model_copy(update={"max_steps": 2, "epoch_samples": 3})
-    train([replayed], [replayed], tmp_path / "split", short)
-    train([replayed], [replayed], tmp_path / "split", short.model_copy(update={"max_steps": 4}), resume=True)
-    train([replayed], [replayed], tmp_path / "straight", short.model_copy(update={"max_steps": 4}))
-    split, straight = _weights(tmp_path / "split" / "last.pt"), _weights(tmp_path / "straight" / "last.pt")
+    short = TINY.model_copy(update={"epoch_samples": 3})
+    split, straight = _split_and_straight(replayed, tmp_path, short)
     assert all(torch.equal(split[k], straight[k]) for k in straight)
     state = torch.load(tmp_path / "split" / "train_state.pt", weights_only=False)
     assert state["counters"]["step"] == 4 and state["counters"]["epoch"] == 1
@@ -179,26 +194,17 @@ def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_pat
 
 
 def test_weight_average_is_what_is_checkpointed_and_it_resumes(replayed, tmp_path):
-    start = save_checkpoint(tmp_path / "start.pt", MinkUNet14(), MOSConfig(max_range=20.0), {})
-    small = {"augment": AugmentConfig(crop_mean=6.0, crop_std=0.0), "mos": MOSConfig(max_range=20.0)}
-    config = TrainConfig(
-        lr=3e-3, batch_size=1, epoch_samples=3, max_steps=1, val_samples=1, seed=5, min_moving_ratio=0.0, **small
-    )
+    start = save_checkpoint(tmp_path / "start.pt", MinkUNet14(), TINY.mos, {})
     decay = 0.75
-    train([replayed], [replayed], tmp_path / "one", config.model_copy(update={"ema_decay": decay}), init_weights=start)
+    averaged = TINY.model_copy(update={"epoch_samples": 3, "max_steps": 1, "ema_decay": decay})
+    train([replayed], [replayed], tmp_path / "one", averaged, init_weights=start)
     before, after = _weights(start), torch.load(tmp_path / "one" / "train_state.pt", weights_only=False)["network"]
     kept = _weights(tmp_path / "one" / "last.pt")
     floats = [k for k in kept if kept[k].is_floating_point()]
     assert any(not torch.equal(before[k], after[k]) for k in floats)  # one step moved the raw weights
     assert all(torch.allclose(kept[k], decay * before[k] + (1 - decay) * after[k], atol=1e-6) for k in floats)
 
-    averaged = config.model_copy(update={"ema_decay": decay, "max_steps": 2})
-    train([replayed], [replayed], tmp_path / "split", averaged, init_weights=start)
-    train([replayed], [replayed], tmp_path / "split", averaged.model_copy(update={"max_steps": 4}), resume=True)
-    train(
-        [replayed], [replayed], tmp_path / "straight", averaged.model_copy(update={"max_steps": 4}), init_weights=start
-    )
-    split, straight = _weights(tmp_path / "split" / "last.pt"), _weights(tmp_path / "straight" / "last.pt")
+    split, straight = _split_and_straight(replayed, tmp_path, averaged, init_weights=start)
     assert all(torch.equal(split[k], straight[k]) for k in straight)
 
 
