@@ -15,6 +15,7 @@ import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
 from kiss_icp.preprocess import Preprocessor
+from kiss_icp.voxelization import voxel_down_sample
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from mapping.io.poses import write_kitti_poses, write_tum_poses
@@ -98,6 +99,11 @@ def transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return points @ pose[:3, :3].T + pose[:3, 3]
 
 
+def map_downsample(frame: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(K,3) points of a range-cropped (N,3) scan that KISS-ICP (and the local map) take: one a voxel_size/2 cell."""
+    return voxel_down_sample(frame, voxel_size * 0.5)
+
+
 def timestamps_usable(timestamps: np.ndarray | None, n_points: int) -> bool:
     """Whether per-point timestamps can drive deskewing: one finite value a point, with some spread."""
     if timestamps is None or np.size(timestamps) == 0:
@@ -166,8 +172,9 @@ class Odometry:
             raise ValueError(f"no point of the scan lies between {self.config.min_range} and {self.config.max_range} m")
         frame = np.ascontiguousarray(frame[kept])
 
-        # KissICP.register_frame's steps, keeping the downsampled frame it adds to its map.
-        source, frame_downsample = kiss.voxelize(frame)
+        # KissICP.register_frame's steps (its voxelize), keeping the downsampled frame it adds to its map.
+        frame_downsample = map_downsample(frame, self.config.voxel_size)
+        source = voxel_down_sample(frame_downsample, self.config.voxel_size * 1.5)
         initial_guess = kiss.last_pose @ kiss.last_delta
         if pose is None:
             sigma = kiss.adaptive_threshold.get_threshold()

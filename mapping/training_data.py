@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from belief.voxel_hash import VoxelHash
 from mapping.io.semantic_kitti import SemanticKittiSequence, moving_targets
 from mapping.local_map import LocalMap
-from mapping.odometry import Odometry, OdometryConfig, transform
+from mapping.odometry import Odometry, OdometryConfig, map_downsample, transform
 from mos.metrics import IGNORE, MOVING, STATIC
 from mos.train import Sample
 from mosmap_common import DataError, write_bytes_atomic
@@ -57,7 +57,8 @@ class ReplayedSequence:
 
     poses (K,4,4) world <- sensor from odometry; kept_bits / kept_offsets: packed (N_i,) masks of scan
     points inside the odometry range crop; map_xyz (P,3) float32 world metres, map_scan (P,) scan each
-    point came from, map_until (P,) last scan whose prediction saw it, map_targets (P,) int8.
+    point came from, map_until (P,) last scan whose prediction saw it, map_targets (P,) int8; config: the
+    odometry settings of the replay.
     """
 
     sequence: SemanticKittiSequence
@@ -68,6 +69,7 @@ class ReplayedSequence:
     map_scan: np.ndarray
     map_until: np.ndarray
     map_targets: np.ndarray
+    config: OdometryConfig
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -77,20 +79,50 @@ class ReplayedSequence:
         bits = self.kept_bits[self.kept_offsets[index] : self.kept_offsets[index + 1]]
         return np.unpackbits(bits, count=num_points).astype(bool)
 
-    def sample(self, index: int) -> Sample:
-        """Scan `index` (sensor frame, kept points) and the local map before it, moved into that frame."""
+    def sample(self, index: int, history: int | None = None) -> Sample:
+        """Scan `index` (sensor frame, kept points) and the local map before it, moved into that frame.
+
+        `history` k: the map of a drive that started k scans earlier instead (`drive_start_map`).
+        """
         scan = self.sequence.scan(index)[:, :3].astype(np.float64)
         kept = self.kept(index, len(scan))
-        in_map = (self.map_scan < index) & (self.map_until >= index)
-        world_to_sensor = np.linalg.inv(self.poses[index])
+        if history is None:
+            in_map = (self.map_scan < index) & (self.map_until >= index)
+            map_xyz, map_scan, map_targets = self.map_xyz[in_map], self.map_scan[in_map], self.map_targets[in_map]
+        else:
+            map_xyz, map_scan, map_targets = self.drive_start_map(max(0, index - history), index)
         return Sample(
             scan_xyz=scan[kept].astype(np.float32),
             scan_targets=moving_targets(self.sequence.labels(index), movable=True)[kept],
-            map_xyz=transform(self.map_xyz[in_map].astype(np.float64), world_to_sensor).astype(np.float32),
-            map_scan=self.map_scan[in_map].astype(np.int64),
-            map_targets=self.map_targets[in_map],
+            map_xyz=transform(map_xyz.astype(np.float64), np.linalg.inv(self.poses[index])).astype(np.float32),
+            map_scan=map_scan.astype(np.int64),
+            map_targets=map_targets,
             scan_index=index,
         )
+
+    def drive_start_map(self, first: int, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The local map before scan `index` of a drive that started at scan `first`: world (M,3), scans (M,), targets.
+
+        Scans first..index-1 go into a fresh LocalMap at the replayed poses, downsampled, added and pruned
+        as the pipeline does (their points as registered: not deskewed), each map point labelled as the
+        scan point it copies. The replayed map's points of those scans are not that map: a full voxel
+        takes no new points, so late in a drive a scan leaves only its few points in unseen voxels.
+        """
+        local_map = LocalMap.from_config(self.config)
+        worlds, targets = {}, {}
+        for j in range(first, index):
+            scan = self.sequence.scan(j)[:, :3].astype(np.float64)
+            kept = self.kept(j, len(scan))
+            frame = np.ascontiguousarray(scan[kept])
+            worlds[j], targets[j] = transform(frame, self.poses[j]), moving_targets(self.sequence.labels(j))[kept]
+            local_map.add(transform(map_downsample(frame, self.config.voxel_size), self.poses[j]), j)
+            local_map.prune(self.poses[j][:3, 3])
+        points, scans = local_map.points_and_timestamps()
+        labels = np.empty(len(points), np.int8)
+        for j in worlds:
+            rows = scans == j
+            labels[rows] = targets[j][_nearest(worlds[j], points[rows])]
+        return points, scans, labels
 
 
 def replay(
@@ -257,4 +289,4 @@ def load_replayed(
         meta = {"version": CACHE_VERSION, "key": key, "sequence": str(sequence.folder)}
         np.savez(buffer, meta=np.array(json.dumps(meta)), **arrays)
         write_bytes_atomic(path, buffer.getvalue())
-    return ReplayedSequence(sequence=sequence, **arrays)
+    return ReplayedSequence(sequence=sequence, config=config, **arrays)

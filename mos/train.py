@@ -57,11 +57,12 @@ class Sample:
 
 
 class SampleSource(Protocol):
-    """A drive's samples: `len(source)` of them, `source.sample(i)` the i-th."""
+    """A drive's samples: `len(source)` of them, `source.sample(i)` the i-th; `source.sample(i, k)` the i-th
+    with the map of a drive that started k scans earlier."""
 
     def __len__(self) -> int: ...
 
-    def sample(self, index: int) -> Sample: ...
+    def sample(self, index: int, history: int | None = None) -> Sample: ...
 
 
 class AugmentConfig(BaseModel):
@@ -82,8 +83,10 @@ class AugmentConfig(BaseModel):
     range_noise_max: float = Field(0.03, ge=0, description="range noise sigma (m), drawn uniformly up to this")
     beam_dropout_max: float = Field(0.2, ge=0, le=1, description="share of 0.5-degree elevation rings dropped, up to")
     offset_sigma: float = Field(0.5, ge=0, description="random translation (m), sensor height and voxel phase")
-    short_map_prob: float = Field(0.2, ge=0, le=1, description="share of samples whose map keeps only recent scans")
-    short_map_max: int = Field(5, ge=1, description="such a map keeps the last 1..this many scans (a drive's start)")
+    short_map_prob: float = Field(
+        0.2, ge=0, le=1, description="share of samples whose map is a drive's start (the map of the last scans alone)"
+    )
+    short_map_max: int = Field(5, ge=1, description="such a drive started 1..this many scans before the sample")
 
 
 class TrainConfig(BaseModel):
@@ -119,9 +122,6 @@ def augment(sample: Sample, rng: np.random.Generator, config: AugmentConfig) -> 
     scan, scan_targets = sample.scan_xyz.astype(np.float64), sample.scan_targets
     map_xyz, map_scan, map_targets = sample.map_xyz.astype(np.float64), sample.map_scan, sample.map_targets
 
-    if rng.random() < config.short_map_prob:
-        keep = map_scan >= sample.scan_index - rng.integers(1, config.short_map_max + 1)
-        map_xyz, map_scan, map_targets = map_xyz[keep], map_scan[keep], map_targets[keep]
     if config.beam_dropout_max > 0 and len(scan):
         ring = np.floor(np.degrees(np.arctan2(scan[:, 2], np.hypot(scan[:, 0], scan[:, 1]))) / 0.5).astype(np.int64)
         rings = np.unique(ring)
@@ -162,6 +162,11 @@ def augment(sample: Sample, rng: np.random.Generator, config: AugmentConfig) -> 
         map_scan=map_scan,
         map_targets=map_targets,
     )
+
+
+def drive_start(rng: np.random.Generator, config: AugmentConfig) -> int | None:
+    """Scans of history for a drive-start sample (1..short_map_max, `short_map_prob` of the draws), else None."""
+    return int(rng.integers(1, config.short_map_max + 1)) if rng.random() < config.short_map_prob else None
 
 
 def range_cropped(sample: Sample, config: MOSConfig) -> Sample:
@@ -321,10 +326,10 @@ def train(
             step = state["epoch_step"]
             chosen = order[step * config.batch_size : (step + 1) * config.batch_size]
             rng = np.random.default_rng([config.seed, state["epoch"], step])
-            batch = [
-                augment(range_cropped(train_sources[pairs[j][0]].sample(pairs[j][1]), config.mos), rng, config.augment)
-                for j in chosen
-            ]
+            batch = []
+            for j in chosen:
+                sample = train_sources[pairs[j][0]].sample(pairs[j][1], drive_start(rng, config.augment))
+                batch.append(augment(range_cropped(sample, config.mos), rng, config.augment))
             batch = [s for s in batch if len(s.scan_xyz) and len(s.scan_xyz) + len(s.map_xyz) >= config.min_points]
             loss = _train_step(network, optimizer, batch, config)
             if loss is not None and average is not None:

@@ -116,12 +116,22 @@ def test_augmentation_keeps_labels_with_their_points(replayed):
     assert half < 1.2 * 1.5 * 25  # a box crop of about +-15 m, scaled and rotated
 
 
-def test_short_map_augmentation_keeps_only_recent_scans(replayed):
-    sample = replayed.sample(8)
-    config = AugmentConfig(short_map_prob=1.0, short_map_max=2, keep_min=1.0, crop_mean=100.0, crop_std=0.0)
-    out = augment(sample, np.random.default_rng(1), config)
-    assert 0 < len(out.map_xyz) < len(sample.map_xyz)
-    assert out.map_scan.min() >= sample.scan_index - 2 and sample.map_scan.min() < sample.scan_index - 2
+def test_drive_start_samples_hold_the_map_a_drive_starting_there_would_have(replayed):
+    """history k rebuilds the map from the last k scans alone: a drive's start, not the few points a late scan
+    left in the full map; with all scans before it (a drive from scan 0) it is the replayed map itself."""
+    full, whole = replayed.sample(8), replayed.sample(8, history=8)
+    assert len(whole.map_xyz) == len(full.map_xyz) and _same_points(whole.map_xyz, full.map_xyz)
+    assert sorted(whole.map_scan.tolist()) == sorted(full.map_scan.tolist())
+    _, nearest = cKDTree(full.map_xyz).query(whole.map_xyz)
+    assert (whole.map_targets == full.map_targets[nearest]).all()
+
+    start = replayed.sample(8, history=2)
+    assert set(start.map_scan.tolist()) == {6, 7}
+    assert np.array_equal(start.scan_xyz, full.scan_xyz) and np.array_equal(start.scan_targets, full.scan_targets)
+    late = full.map_xyz[full.map_scan >= 6]  # what scans 6-7 added to voxels scans 0-5 had not filled
+    assert cKDTree(start.map_xyz).query(late)[0].max() < 1e-3 and len(start.map_xyz) > len(late)
+    labels = read_labels(replayed.sequence.label_file(7))
+    assert (start.map_targets[start.map_scan == 7] == MOVING).any() == is_moving(labels).any()
 
 
 def test_moving_crops_centre_on_moving_points(replayed):
