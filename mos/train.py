@@ -2,16 +2,16 @@
 
 Samples come from any `SampleSource` (`len()` and `sample(i)`); mosmap's are replayed drives
 (`mapping.training_data`), so this module knows nothing about files or odometry. One step: draw
-`batch_size` samples, augment each (sensor-frame noise and beam dropout, point dropout, a box crop
-around a random scan point, yaw / roll-pitch / flips / per-axis scale, a random offset), run the
-network on the batch, BCE-with-logits over every labelled scan and map point, Adam. Each epoch ends
-with validation (moving IoU of scan and map points through `ScanToMapMOS.predict`, no augmentation)
-and checkpoints: `last.pt`, `best.pt` (best validation scan IoU) and `train_state.pt` to resume. With
-`ema_decay`, validation and `last.pt` / `best.pt` use an exponential moving average of the weights and
-BatchNorm statistics: at batch 2 the raw weights swing by several IoU points from epoch to epoch. Every
-checkpoint carries the latest validation with `validated_at`, the step and epoch it was measured at (a
-last.pt written mid-epoch holds newer weights than that).
-Order and augmentation derive from (seed, epoch, step), so a resumed run continues the same sequence.
+`batch_size` samples (`short_map_prob` of them with a drive start's map), augment each (sensor-frame noise
+and beam dropout, point dropout, a box crop around a random scan point, yaw / roll-pitch / flips /
+per-axis scale, a random offset), run the network on the batch, BCE-with-logits over every labelled scan and
+map point, Adam. Each epoch ends with validation (moving IoU of scan and map points through
+`ScanToMapMOS.predict`, no augmentation) and checkpoints: `last.pt`, `best.pt` (best validation scan IoU)
+and `train_state.pt` to resume. With `ema_decay`, validation and `last.pt` / `best.pt` use an exponential
+moving average of the weights and BatchNorm statistics: at batch 2 the raw weights swing by several IoU
+points from epoch to epoch. Every checkpoint carries the latest validation with `validated_at`, the step
+and epoch it was measured at (a last.pt written mid-epoch holds newer weights than that). Order and
+augmentation derive from (seed, epoch, step), so a resumed run continues the same sequence.
 """
 
 from __future__ import annotations
