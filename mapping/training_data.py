@@ -22,6 +22,7 @@ import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numba
@@ -90,6 +91,8 @@ class ReplayedSequence:
             in_map = (self.map_scan < index) & (self.map_until >= index)
             map_xyz, map_scan, map_targets = self.map_xyz[in_map], self.map_scan[in_map], self.map_targets[in_map]
         else:
+            if history < 1:
+                raise ValueError(f"history must be at least 1 scan, got {history}")
             map_xyz, map_scan, map_targets = self.drive_start_map(max(0, index - history), index)
         return Sample(
             scan_xyz=scan[kept].astype(np.float32),
@@ -104,10 +107,13 @@ class ReplayedSequence:
         """The local map before scan `index` of a drive that started at scan `first`: world (M,3), scans (M,), targets.
 
         Scans first..index-1 go into a fresh LocalMap at the replayed poses, downsampled, added and pruned
-        as the pipeline does (their points as registered: not deskewed), each map point labelled as the
-        scan point it copies. The replayed map's points of those scans are not that map: a full voxel
-        takes no new points, so late in a drive a scan leaves only its few points in unseen voxels.
+        as the pipeline does (their points as registered, not deskewed), labelled by the replay's rule:
+        the scan point each map point copies, or (no agents.json) its 0.5 m voxel's vote. The replayed
+        map's points of those scans are not that map: a full voxel takes no new points, so late in a
+        drive a scan leaves points only where the map had room.
         """
+        if not 0 <= first <= index:
+            raise ValueError(f"a drive start needs 0 <= first <= index, got first {first}, index {index}")
         local_map = LocalMap.from_config(self.config)
         worlds, targets = {}, {}
         for j in range(first, index):
@@ -122,7 +128,24 @@ class ReplayedSequence:
         for j in worlds:
             rows = scans == j
             labels[rows] = targets[j][_nearest(worlds[j], points[rows])]
+        if not _exact_map_labels(self.sequence):
+            votes = self._map_votes
+            rows = votes.find(votes.keys(points))
+            labels = np.where(rows >= 0, votes.columns["target"][np.maximum(rows, 0)], labels).astype(np.int8)
         return points, scans, labels
+
+    @cached_property
+    def _map_votes(self) -> VoxelHash:
+        """The replayed map's targets on the vote voxels (one target a voxel: its vote labels all its points)."""
+        votes = VoxelHash(MAP_VOTE_VOXEL, {"target": ((), np.int8)})
+        rows = votes.find_or_insert(votes.keys(self.map_xyz))  # may grow the columns: index them after
+        votes.columns["target"][rows] = self.map_targets
+        return votes
+
+
+def _exact_map_labels(sequence: SemanticKittiSequence) -> bool:
+    """Whether map points take their scan point's label (a simulated drive) rather than a voxel vote."""
+    return (sequence.folder / "agents.json").is_file()
 
 
 def replay(
@@ -134,7 +157,7 @@ def replay(
     config = config or OdometryConfig()
     if not sequence.labels_dir.is_dir():
         raise DataError(f"{sequence.labels_dir}: no labels folder; training needs labelled scans")
-    exact_map_labels = (sequence.folder / "agents.json").is_file()
+    exact_map_labels = _exact_map_labels(sequence)
     odometry = Odometry(config)
     local_map = LocalMap.from_config(config)
     votes = VoxelHash(MAP_VOTE_VOXEL, {"vote": ((), np.int64)})

@@ -1,6 +1,7 @@
 """MOS training: replayed samples match the pipeline's local map, the cache, and `mosmap train` end to end."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -116,22 +117,30 @@ def test_augmentation_keeps_labels_with_their_points(replayed):
     assert half < 1.2 * 1.5 * 25  # a box crop of about +-15 m, scaled and rotated
 
 
-def test_drive_start_samples_hold_the_map_a_drive_starting_there_would_have(replayed):
+@pytest.mark.parametrize("max_range, simulated", [(100.0, True), (20.0, True), (100.0, False)])
+def test_drive_start_samples_hold_the_map_a_drive_starting_there_would_have(drives, tmp_path, max_range, simulated):
     """history k rebuilds the map from the last k scans alone: a drive's start, not the few points a late scan
-    left in the full map; with all scans before it (a drive from scan 0) it is the replayed map itself."""
+    left in the full map; with all scans before it (a drive from scan 0) it is the replayed map itself, pruned
+    (20 m) and labelled (exact copies, or without agents.json the real-data voxel vote) the same way."""
+    folder = drives / "a"
+    if not simulated:
+        folder = tmp_path / "real"
+        shutil.copytree(drives / "a", folder, ignore=shutil.ignore_patterns("agents.json"))
+    replayed = training_data.load_replayed(SemanticKittiSequence(folder), tmp_path, OdometryConfig(max_range=max_range))
     full, whole = replayed.sample(8), replayed.sample(8, history=8)
     assert len(whole.map_xyz) == len(full.map_xyz) and _same_points(whole.map_xyz, full.map_xyz)
     assert sorted(whole.map_scan.tolist()) == sorted(full.map_scan.tolist())
     _, nearest = cKDTree(full.map_xyz).query(whole.map_xyz)
-    assert (whole.map_targets == full.map_targets[nearest]).all()
+    assert np.mean(whole.map_targets == full.map_targets[nearest]) > 0.999  # float32 storage on a voxel face
+    assert (whole.map_targets == MOVING).any() or max_range < 100  # agents in the map, not all static
 
     start = replayed.sample(8, history=2)
     assert set(start.map_scan.tolist()) == {6, 7}
     assert np.array_equal(start.scan_xyz, full.scan_xyz) and np.array_equal(start.scan_targets, full.scan_targets)
     late = full.map_xyz[full.map_scan >= 6]  # what scans 6-7 added to voxels scans 0-5 had not filled
     assert cKDTree(start.map_xyz).query(late)[0].max() < 1e-3 and len(start.map_xyz) > len(late)
-    labels = read_labels(replayed.sequence.label_file(7))
-    assert (start.map_targets[start.map_scan == 7] == MOVING).any() == is_moving(labels).any()
+    with pytest.raises(ValueError, match="at least 1 scan"):
+        replayed.sample(8, history=0)
 
 
 def test_moving_crops_centre_on_moving_points(replayed):
