@@ -1,6 +1,7 @@
 """The MOS model on the real scans in MOSMAP_DATA (default ../shared/data): the training issue's real-scan checks.
 
     python -m tools.real_scan_checks [--weights FILE] [--out docs/real_scans]
+    python -m tools.real_scan_checks --labelled-only --weights A.pt B.pt ...   (compare candidates, ~1 min each)
 
 Runs `mosmap run` (KISS-ICP, local map, network, belief; no baselines) on each real folder, then reports
 - kitti_odometry_00_first6, frames 1-2 (real SemanticKITTI labels, one moving motorcyclist): the share
@@ -53,6 +54,15 @@ def labelled_check(folder: Path, run: Path) -> dict:
             counts.add(read_labels(run / "labels" / kind / f"{frame}.label") == MOVING_LABEL, truth)
         result[kind] = counts.as_dict()
     return result
+
+
+def labelled_checks(weights: Path | None, work: Path) -> dict:
+    """`labelled_check` of kitti_odometry_00_first6 forwards (maps of 1-2 scans) and backwards (3-5 scans)."""
+    run = run_folder(DATA / LABELLED, work, weights)
+    report = {LABELLED: labelled_check(DATA / LABELLED, run)}
+    backwards = reversed_drive(DATA / LABELLED, work / "input" / REVERSED)
+    report[REVERSED] = labelled_check(backwards, run_folder(backwards, work, weights))
+    return report
 
 
 def reversed_drive(folder: Path, out: Path) -> Path:
@@ -140,18 +150,31 @@ def render(folder: Path, run: Path, names: list[str], shares: dict[str, list[flo
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", type=Path, default=None, help="mosmap checkpoint (default: the shipped weights)")
+    parser.add_argument(
+        "--weights", type=Path, nargs="+", default=[None], help="mosmap checkpoint(s) (default: the shipped weights)"
+    )
     parser.add_argument("--out", type=Path, default=Path("docs/real_scans"))
+    parser.add_argument(
+        "--labelled-only", action="store_true", help="only odometry 00 forwards and backwards, a line per checkpoint"
+    )
     args = parser.parse_args()
-    report = {}
+    if args.labelled_only:
+        print("| weights | frames 1-2: static marked moving % / recall % | backwards, frames 2-0 |\n|---|---|---|")
+        for weights in args.weights:
+            with tempfile.TemporaryDirectory() as work:
+                odo = labelled_checks(weights, Path(work))
+            cells = [f"{odo[n]['scan']['false_positive_rate']:.3f} / {odo[n]['scan']['recall']:.1f}" for n in odo]
+            print(f"| {weights or 'shipped'} | {cells[0]} | {cells[1]} |", flush=True)
+        return
+    if len(args.weights) != 1:
+        parser.error(
+            "the full check (renders, real_scans.json) takes one --weights; compare several with --labelled-only"
+        )
+    weights = args.weights[0]
     with tempfile.TemporaryDirectory() as work:
-        run = run_folder(DATA / LABELLED, Path(work), args.weights)
-        report[LABELLED] = labelled_check(DATA / LABELLED, run)
-        backwards = reversed_drive(DATA / LABELLED, Path(work) / "input" / REVERSED)
-        run = run_folder(backwards, Path(work), args.weights)
-        report[REVERSED] = labelled_check(backwards, run)
+        report = labelled_checks(weights, Path(work))
         for name in UNLABELLED:
-            run = run_folder(DATA / name, Path(work), args.weights)
+            run = run_folder(DATA / name, Path(work), weights)
             shares = {kind: moving_share(run, kind) for kind in ("scan", "belief")}
             report[name] = {
                 kind: {"median": float(np.median(v)), "max": float(np.max(v)), "per_scan": v}
