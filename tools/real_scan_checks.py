@@ -1,7 +1,7 @@
 """The MOS model on the real scans in MOSMAP_DATA (default ../shared/data): the training issue's real-scan checks.
 
     python -m tools.real_scan_checks [--weights FILE] [--out docs/real_scans]
-    python -m tools.real_scan_checks --labelled-only --weights A.pt B.pt ...   (compare candidates, ~1 min each)
+    python -m tools.real_scan_checks --labelled-only --weights A.pt B.pt ...   (40 s for one, 75 s for five here)
 
 Runs `mosmap run` (KISS-ICP, local map, network, belief; no baselines) on each real folder, then reports
 - kitti_odometry_00_first6, frames 1-2 (real SemanticKITTI labels, one moving motorcyclist): the share
