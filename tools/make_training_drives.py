@@ -1,10 +1,12 @@
 """Simulate the drives the shipped MOS model trains and validates on: all five sensors, many seeds.
 
-    python tools/make_training_drives.py DATA_DIR [--set train|val|all] [--scale 1.0]
+    python tools/make_training_drives.py DATA_DIR [--set train|val|all] [--scale 1.0] [--train-seed-base 1000]
 
 Writes one SemanticKITTI root a drive, DATA_DIR/{train,val}/<sensor>-s<seed>-n<scans>/sequences/00;
 drives already there are kept (rerun to continue an interrupted run). Validation seeds never occur
-in training. `--scale` multiplies the number of drives of each sensor (at least one each).
+in training. `--scale` multiplies the number of drives of each sensor (at least one each);
+`--train-seed-base` draws a fresh training set (new seeds and layouts, same plan) for a run that has
+seen the default one many times.
 Prints the list of drives as JSON (what mos/weights/default.json records).
 """
 
@@ -52,10 +54,15 @@ def main() -> None:
     parser.add_argument("data_dir", type=Path)
     parser.add_argument("--set", choices=("train", "val", "all"), default="all")
     parser.add_argument("--scale", type=float, default=1.0)
+    parser.add_argument("--train-seed-base", type=int, default=TRAIN_SEED_BASE)
     args = parser.parse_args()
+    if not 0 <= args.train_seed_base < VAL_SEED_BASE - 1000:
+        parser.error(
+            f"--train-seed-base {args.train_seed_base}: must lie in [0, {VAL_SEED_BASE - 1000}), below validation seeds"
+        )
     plan = []
     if args.set in ("train", "all"):
-        plan += [("train", *d) for d in drives(TRAIN_PLAN, TRAIN_SEED_BASE, args.scale)]
+        plan += [("train", *d) for d in drives(TRAIN_PLAN, args.train_seed_base, args.scale)]
     if args.set in ("val", "all"):
         plan += [("val", *d) for d in drives(VAL_PLAN, VAL_SEED_BASE, args.scale)]
     written = []

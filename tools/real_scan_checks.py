@@ -158,6 +158,13 @@ def main() -> None:
         "--labelled-only", action="store_true", help="only odometry 00 forwards and backwards, a line per checkpoint"
     )
     args = parser.parse_args()
+    folders = [LABELLED] if args.labelled_only else [LABELLED, *UNLABELLED]
+    missing = [str(DATA / name) for name in folders if not (DATA / name / "velodyne").is_dir()]
+    if missing:
+        parser.error(f"no real scans at {', '.join(missing)} (set MOSMAP_DATA to the folder holding them)")
+    absent = [str(w) for w in args.weights if w is not None and not w.is_file()]
+    if absent:
+        parser.error(f"no weights file {', '.join(absent)}")
     if args.labelled_only:
         print("| weights | frames 1-2: static marked moving % / recall % | backwards, frames 2-0 |\n|---|---|---|")
         for weights in args.weights:
