@@ -81,6 +81,20 @@ def network_from_state_dict(state_dict: dict, source: str) -> MinkUNet14:
     return network
 
 
+LINEAGE_KEYS = ("source", "step", "samples_seen", "wall_s", "averaged_from", "started_from")
+
+
+def lineage_entry(path: str | Path, provenance: dict, **extra) -> dict:
+    """What a checkpoint derived from the one at `path` records of it: the file, `extra` (e.g. its share), its
+    source, counters and its own lineage (parts averaged, weights a run started from)."""
+    return {"file": str(path), **extra, **{k: provenance[k] for k in LINEAGE_KEYS if k in provenance}}
+
+
+def merged_drives(*lists: Sequence[str]) -> list[str]:
+    """The training drives behind weights derived from several lineages: each drive once, first seen first."""
+    return list(dict.fromkeys(drive for drives in lists for drive in drives))
+
+
 def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str | Path) -> Path:
     """Write the weighted average of mosmap checkpoints (path, share) to `target`; shares are normalised.
 
@@ -111,11 +125,8 @@ def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str |
                 average[key] = average.get(key, 0) + value.double() * (share / total)
             else:
                 average[key] = torch.maximum(average[key], value) if key in average else value.clone()
-        kept = {
-            k: provenance[k] for k in ("source", "step", "samples_seen", "wall_s", "averaged_from") if k in provenance
-        }
-        sources.append({"file": str(path), "share": share / total, **kept})
-        train += [drive for drive in provenance.get("train", []) if drive not in train]
+        sources.append(lineage_entry(path, provenance, share=share / total))
+        train = merged_drives(train, provenance.get("train", []))
     network = network_from_state_dict(
         {k: v.to(torch.float32) if v.is_floating_point() else v for k, v in average.items()}, "average"
     )

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from mos.checkpoint import load_checkpoint, network_from_state_dict, save_checkpoint
+from mos.checkpoint import lineage_entry, load_checkpoint, merged_drives, network_from_state_dict, save_checkpoint
 from mos.config import MOSConfig
 from mos.metrics import IGNORE, MOVING, STATIC_MOVABLE, IoUCounts
 from mos.network import MinkUNet14
@@ -258,9 +258,11 @@ def train(
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     network = MinkUNet14()
+    lineage = {}  # the weights this run started from: recorded in every checkpoint, kept across --resume
     if init_weights is not None:
-        state_dict, _, _ = load_checkpoint(init_weights)
+        state_dict, _, started_from = load_checkpoint(init_weights)
         network = network_from_state_dict(state_dict, str(init_weights))
+        lineage = {"started_from": lineage_entry(init_weights, started_from), "train": started_from.get("train", [])}
     optimizer = torch.optim.Adam(network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=1, gamma=config.lr_gamma)
     average = copy.deepcopy(network) if config.ema_decay is not None else None
@@ -274,8 +276,12 @@ def train(
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
         state = {"validation": None, **saved["counters"]}
+        lineage = saved.get("lineage") or lineage
         _show_validation(state["validation"], on_step)
 
+    provenance = {**(provenance or {}), **({"started_from": lineage["started_from"]} if lineage else {})}
+    if lineage:
+        provenance["train"] = merged_drives(provenance.get("train", []), lineage["train"])
     pairs = [(k, i) for k, source in enumerate(train_sources) for i in range(len(source))]
     if not pairs:
         raise ValueError("no training samples")
@@ -290,7 +296,7 @@ def train(
         counters = {**state, "wall_s": wall_before + time.monotonic() - started}
         validation = state["validation"] or {}
         info = {
-            **(provenance or {}),
+            **provenance,
             "step": state["step"],
             "epoch": state["epoch"],
             "wall_s": counters["wall_s"],
@@ -308,6 +314,7 @@ def train(
             "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(),
             "counters": counters,
+            "lineage": lineage,
         }
         tmp = out_dir / (STATE + ".tmp")
         torch.save(payload, tmp)

@@ -212,8 +212,11 @@ def test_training_lowers_the_loss_is_deterministic_and_resumes(replayed, tmp_pat
     assert json.dumps(shown[0]) == json.dumps({"step": 3, "epoch": 1, "val": best["validation"]})  # before step 5
 
 
-def test_weight_average_is_what_is_checkpointed_and_it_resumes(replayed, tmp_path):
-    start = save_checkpoint(tmp_path / "start.pt", MinkUNet14(), TINY.mos, {})
+def test_weight_average_is_what_is_checkpointed_and_it_resumes_recording_the_weights_it_started_from(
+    replayed, tmp_path
+):
+    earlier = {"source": "mosmap train", "step": 7, "train": ["old-drive"], "val": ["v"]}
+    start = save_checkpoint(tmp_path / "start.pt", MinkUNet14(), TINY.mos, earlier)
     decay = 0.75
     averaged = TINY.model_copy(update={"epoch_samples": 3, "max_steps": 1, "ema_decay": decay})
     train([replayed], [replayed], tmp_path / "one", averaged, init_weights=start)
@@ -225,6 +228,9 @@ def test_weight_average_is_what_is_checkpointed_and_it_resumes(replayed, tmp_pat
 
     split, straight = _split_and_straight(replayed, tmp_path, averaged, init_weights=start)
     assert all(torch.equal(split[k], straight[k]) for k in straight)
+    resumed = load_checkpoint(tmp_path / "split" / "last.pt")[2]  # resumed without init_weights
+    assert resumed["step"] == 4 and resumed["train"] == ["old-drive"]
+    assert resumed["started_from"] == {"file": str(start), "source": "mosmap train", "step": 7}
 
 
 def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path):

@@ -205,6 +205,7 @@ def ship(args: argparse.Namespace) -> None:
         "source": "mosmap train on simulated drives (tools/make_training_drives.py)",
         "train_drives": provenance.get("train", []),
         "averaged_from": provenance.get("averaged_from"),
+        "started_from": provenance.get("started_from"),
         "forced": args.force if reason else None,
         "overrode": reason,
         "val_drives": [str(v) for v in args.val],
