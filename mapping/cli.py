@@ -203,6 +203,10 @@ def train(
         )
     if resume and not (out / STATE).is_file():
         fail(f"{out / STATE}: nothing to resume")
+    if resume and init_weights is not None:
+        fail(
+            f"--init-weights {init_weights}: --resume continues {out / STATE}'s weights; pass one of the two", status=2
+        )
     if not resume and (out / STATE).is_file():
         fail(f"{out}: holds a training run; pass --resume to continue it, or choose another --out", status=2)
     set_thread_count(threads)  # numba's too: validation's fused convs would set torch's to numba's

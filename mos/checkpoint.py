@@ -58,7 +58,7 @@ def load_checkpoint(path: str | Path) -> tuple[dict, MOSConfig, dict]:
         config = MOSConfig(**payload["config"])
     except Exception as exc:
         raise CheckpointError(f"{path}: invalid config in checkpoint: {exc}") from exc
-    return payload["state_dict"], config, payload.get("provenance", {})
+    return payload["state_dict"], config, payload.get("provenance") or {}
 
 
 def network_from_state_dict(state_dict: dict, source: str) -> MinkUNet14:
@@ -92,7 +92,7 @@ def lineage_entry(path: str | Path, provenance: dict, **extra) -> dict:
 
 def merged_drives(*lists: Sequence[str]) -> list[str]:
     """The training drives behind weights derived from several lineages: each drive once, first seen first."""
-    return list(dict.fromkeys(drive for drives in lists for drive in drives))
+    return list(dict.fromkeys(drive for drives in lists for drive in drives or ()))
 
 
 def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str | Path) -> Path:

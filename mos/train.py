@@ -253,6 +253,8 @@ def train(
     dict after every step (step, epoch, loss of that step or nan when skipped, samples_per_s) and after
     every validation (step, epoch, val), for progress display; on resume first the stored validation's.
     """
+    if resume and init_weights is not None:
+        raise ValueError("resume continues train_state.pt's weights: init_weights would be ignored")
     config = config or TrainConfig()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -276,7 +278,7 @@ def train(
         optimizer.load_state_dict(saved["optimizer"])
         scheduler.load_state_dict(saved["scheduler"])
         state = {"validation": None, **saved["counters"]}
-        lineage = saved.get("lineage") or lineage
+        lineage = saved.get("lineage", {})
         _show_validation(state["validation"], on_step)
 
     provenance = {**(provenance or {}), **({"started_from": lineage["started_from"]} if lineage else {})}

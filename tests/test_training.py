@@ -233,7 +233,7 @@ def test_weight_average_is_what_is_checkpointed_and_it_resumes_recording_the_wei
     assert resumed["started_from"] == {"file": str(start), "source": "mosmap train", "step": 7}
 
 
-def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path):
+def test_cli_trains_writes_config_and_refuses_a_missing_or_ambiguous_resume(drives, tmp_path):
     runner = CliRunner()
     out = tmp_path / "run"
     config = tmp_path / "train.yaml"
@@ -252,6 +252,8 @@ def test_cli_trains_writes_config_and_refuses_a_missing_resume(drives, tmp_path)
     assert again.exit_code == 2 and "pass --resume" in again.output
     missing = runner.invoke(app, [*args, "--resume", "--out", str(tmp_path / "none")])
     assert missing.exit_code == 1 and "nothing to resume" in missing.output
+    both = runner.invoke(app, [*args, "--resume", "--init-weights", str(out / "best.pt")])
+    assert both.exit_code == 2 and "pass one of the two" in both.output  # the weights would be ignored
     bad = runner.invoke(app, ["train", str(tmp_path), "--val", str(drives / "b"), "--out", str(out)])
     assert bad.exit_code == 1 and "neither a SemanticKITTI root" in bad.output
 

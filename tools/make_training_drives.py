@@ -56,13 +56,15 @@ def main() -> None:
     parser.add_argument("--scale", type=float, default=1.0)
     parser.add_argument("--train-seed-base", type=int, default=TRAIN_SEED_BASE)
     args = parser.parse_args()
-    if not 0 <= args.train_seed_base < VAL_SEED_BASE - 1000:
+    train = drives(TRAIN_PLAN, args.train_seed_base, args.scale)
+    if args.train_seed_base < 0 or train[-1][1] >= VAL_SEED_BASE:
         parser.error(
-            f"--train-seed-base {args.train_seed_base}: must lie in [0, {VAL_SEED_BASE - 1000}), below validation seeds"
+            f"--train-seed-base {args.train_seed_base}: its seeds run to {train[-1][1]}; "
+            f"they must lie in [0, {VAL_SEED_BASE}), below the validation seeds"
         )
     plan = []
     if args.set in ("train", "all"):
-        plan += [("train", *d) for d in drives(TRAIN_PLAN, args.train_seed_base, args.scale)]
+        plan += [("train", *d) for d in train]
     if args.set in ("val", "all"):
         plan += [("val", *d) for d in drives(VAL_PLAN, VAL_SEED_BASE, args.scale)]
     written = []
