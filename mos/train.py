@@ -281,8 +281,9 @@ def train(
         lineage = saved.get("lineage", {})
         _show_validation(state["validation"], on_step)
 
-    provenance = {**(provenance or {}), **({"started_from": lineage["started_from"]} if lineage else {})}
+    provenance = dict(provenance or {})
     if lineage:
+        provenance["started_from"] = lineage["started_from"]
         provenance["train"] = merged_drives(provenance.get("train", []), lineage["train"])
     pairs = [(k, i) for k, source in enumerate(train_sources) for i in range(len(source))]
     if not pairs:
