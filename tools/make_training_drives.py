@@ -1,7 +1,7 @@
 """Simulate the drives the shipped MOS model trains and validates on: all five sensors, many seeds.
 
     python tools/make_training_drives.py DATA_DIR [--set train|val|all] [--scale 1.0] [--train-seed-base 1000]
-                                         [--sensors livox-mid40,...]
+                                         [--sensors livox-mid40 ...]
 
 Writes one SemanticKITTI root a drive, DATA_DIR/{train,val}/<sensor>-s<seed>-n<scans>/sequences/00;
 drives already there are kept (rerun to continue an interrupted run). Validation seeds never occur
@@ -57,12 +57,9 @@ def main() -> None:
     parser.add_argument("--set", choices=("train", "val", "all"), default="all")
     parser.add_argument("--scale", type=float, default=1.0)
     parser.add_argument("--train-seed-base", type=int, default=TRAIN_SEED_BASE)
-    parser.add_argument("--sensors", help="comma-separated sensors to keep, e.g. livox-mid40,livox-avia")
+    known = sorted({sensor for sensor, _, _ in TRAIN_PLAN + VAL_PLAN})
+    parser.add_argument("--sensors", nargs="+", choices=known, default=known, help="write only these sensors' drives")
     args = parser.parse_args()
-    known = {sensor for sensor, _, _ in TRAIN_PLAN + VAL_PLAN}
-    sensors = known if args.sensors is None else set(args.sensors.split(","))
-    if not sensors <= known:
-        parser.error(f"--sensors: unknown {', '.join(sorted(sensors - known))}; known: {', '.join(sorted(known))}")
     train = drives(TRAIN_PLAN, args.train_seed_base, args.scale)
     if args.train_seed_base < 0 or train[-1][1] >= VAL_SEED_BASE:
         parser.error(
@@ -74,7 +71,7 @@ def main() -> None:
         plan += [("train", *d) for d in train]
     if args.set in ("val", "all"):
         plan += [("val", *d) for d in drives(VAL_PLAN, VAL_SEED_BASE, args.scale)]
-    plan = [drive for drive in plan if drive[1] in sensors]
+    plan = [drive for drive in plan if drive[1] in args.sensors]
     written = []
     with Progress() as bar:
         overall = bar.add_task("drives", total=len(plan))
