@@ -61,7 +61,7 @@ def main() -> None:
     parser.add_argument("--sensors", nargs="+", choices=known, default=known, help="write only these sensors' drives")
     args = parser.parse_args()
     train = drives(TRAIN_PLAN, args.train_seed_base, args.scale)
-    if args.train_seed_base < 0 or train[-1][1] >= VAL_SEED_BASE:
+    if args.set != "val" and (args.train_seed_base < 0 or train[-1][1] >= VAL_SEED_BASE):
         parser.error(
             f"--train-seed-base {args.train_seed_base}: its seeds run to {train[-1][1]}; "
             f"they must lie in [0, {VAL_SEED_BASE}), below the validation seeds"
