@@ -60,14 +60,14 @@ def main() -> None:
     known = sorted({sensor for sensor, _, _ in TRAIN_PLAN + VAL_PLAN})
     parser.add_argument("--sensors", nargs="+", choices=known, default=known, help="write only these sensors' drives")
     args = parser.parse_args()
-    train = drives(TRAIN_PLAN, args.train_seed_base, args.scale)
-    if args.set != "val" and (args.train_seed_base < 0 or train[-1][1] >= VAL_SEED_BASE):
-        parser.error(
-            f"--train-seed-base {args.train_seed_base}: its seeds run to {train[-1][1]}; "
-            f"they must lie in [0, {VAL_SEED_BASE}), below the validation seeds"
-        )
     plan = []
     if args.set in ("train", "all"):
+        train = drives(TRAIN_PLAN, args.train_seed_base, args.scale)
+        if args.train_seed_base < 0 or train[-1][1] >= VAL_SEED_BASE:
+            parser.error(
+                f"--train-seed-base {args.train_seed_base}: its seeds run to {train[-1][1]}; "
+                f"they must lie in [0, {VAL_SEED_BASE}), below the validation seeds"
+            )
         plan += [("train", *d) for d in train]
     if args.set in ("val", "all"):
         plan += [("val", *d) for d in drives(VAL_PLAN, VAL_SEED_BASE, args.scale)]
