@@ -14,6 +14,7 @@ Prints the list of drives as JSON (what mos/weights/default.json records).
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from rich.progress import Progress
@@ -29,7 +30,8 @@ TRAIN_PLAN = [
     ("livox-mid40", 2, 150),
     ("livox-avia", 2, 150),
 ]
-# The second vlp32 drive (seed 900006) is there because the first draws an empty street: no moving point to score.
+# The second vlp32 drive (seed 900006 at --scale 1) is there because the first draws an empty street:
+# no moving point to score.
 VAL_PLAN = [
     ("hdl64", 2, 80),
     ("vlp32", 1, 60),
@@ -51,11 +53,22 @@ def drives(plan: list[tuple[str, int, int]], seed_base: int, scale: float) -> li
     return out
 
 
+def positive_scale(text: str) -> float:
+    """--scale's value: a finite number above 0 (nan or inf would make no drive count)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text}: must be a finite number above 0")
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("data_dir", type=Path)
     parser.add_argument("--set", choices=("train", "val", "all"), default="all")
-    parser.add_argument("--scale", type=float, default=1.0)
+    parser.add_argument("--scale", type=positive_scale, default=1.0)
     parser.add_argument("--train-seed-base", type=int, default=TRAIN_SEED_BASE)
     known = sorted({sensor for sensor, _, _ in TRAIN_PLAN + VAL_PLAN})
     parser.add_argument("--sensors", nargs="+", choices=known, default=known, help="write only these sensors' drives")
