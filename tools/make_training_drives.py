@@ -14,7 +14,6 @@ Prints the list of drives as JSON (what mos/weights/default.json records).
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 from rich.progress import Progress
@@ -53,14 +52,17 @@ def drives(plan: list[tuple[str, int, int]], seed_base: int, scale: float) -> li
     return out
 
 
+MAX_SCALE = 100.0
+
+
 def positive_scale(text: str) -> float:
-    """--scale's value: a finite number above 0 (nan or inf would make no drive count)."""
+    """--scale's value: a number in (0, MAX_SCALE] (nan, inf or a huge scale would make no drive count)."""
     try:
         value = float(text)
     except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text}: must be a finite number above 0")
+        value = float("nan")
+    if not 0 < value <= MAX_SCALE:
+        raise argparse.ArgumentTypeError(f"{text}: must be a number above 0 and at most {MAX_SCALE:g}")
     return value
 
 
