@@ -56,7 +56,7 @@ MAX_SCALE = 100.0
 
 
 def positive_scale(text: str) -> float:
-    """--scale's value: a number in (0, MAX_SCALE] (nan, inf or a huge scale would make no drive count)."""
+    """--scale's value: a number in (0, MAX_SCALE] (nan and inf break the drive counts; a huge one plans days)."""
     try:
         value = float(text)
     except ValueError:
