@@ -62,7 +62,7 @@ def test_shift_by_sixteen_voxels_changes_nothing():
 
 @pytest.fixture
 def fused_calls(monkeypatch) -> list:
-    """Counts the fused numba convs run (conv._fused_conv, wrapped): inference, training forward and grad_x."""
+    """Counts the fused compiled convs run (conv._fused_conv, wrapped): inference, training forward and grad_x."""
     calls, fused = [], conv._fused_conv
     monkeypatch.setattr(conv, "_fused_conv", lambda *args: calls.append(1) or fused(*args))
     return calls

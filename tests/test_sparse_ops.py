@@ -17,11 +17,12 @@ from mos.sparse import (
     submanifold_map,
     transposed_conv,
 )
-from mos.sparse.conv import IM2COL_MAX_COLUMNS, PAIRED_MIN_COUT
+from mos.sparse.conv import IM2COL_MAX_COLUMNS
 from mos.sparse.tensor import unique_inverse
 
 GRID = (7, 6, 5)  # dense x, y, z extent of the random test voxels
 TIMES = 3
+WIDE_COUT = 17  # past two AVX vectors of float32: a compiled kernel's remainder columns on the general loop
 
 
 def random_coords(seed: int, n: int = 120, batches: int = 2, times: int = TIMES) -> torch.Tensor:
@@ -77,7 +78,7 @@ def dense_submanifold(coords, feats, weight, kernel_size):
     "kernel_size, cin",
     [((3, 3, 3, 3), 4), ((3, 3, 3, 3), 2), ((5, 5, 5, 1), 1), ((3, 1, 5, 3), 6), ((1, 1, 1, 1), 3)],
 )
-@pytest.mark.parametrize("cout", [4, PAIRED_MIN_COUT + 1])
+@pytest.mark.parametrize("cout", [4, WIDE_COUT])
 @pytest.mark.parametrize("device_path", [False, True])
 def test_submanifold_conv_matches_dense_conv3d(kernel_size, cin, cout, device_path):
     """With gradients on the CPU, Cin * K above IM2COL_MAX_COLUMNS runs the fused pair kernel (its backward the
@@ -101,10 +102,10 @@ def test_fused_training_conv_in_float32_and_without_an_input_gradient():
     cs, _ = CoordinateSet.from_coords(random_coords(2, n=400))
     kmap = submanifold_map(cs, (3, 3, 3, 3))
     g = torch.Generator().manual_seed(3)
-    w = torch.randn(81, 8, PAIRED_MIN_COUT + 1, generator=g, requires_grad=True)
+    w = torch.randn(81, 8, WIDE_COUT, generator=g, requires_grad=True)
     for frozen in (False, True):
         x = torch.randn(len(cs), 8, generator=g, requires_grad=not frozen)
-        grad = torch.randn(len(cs), PAIRED_MIN_COUT + 1, generator=g)
+        grad = torch.randn(len(cs), WIDE_COUT, generator=g)
         inputs = (w,) if frozen else (w, x)
         fused = torch.autograd.grad(conv._FusedPairsConv.apply(x, w, kmap), inputs, grad)
         loop = torch.autograd.grad(conv._SlotLoopConv.apply(x, w, kmap), inputs, grad)
@@ -115,10 +116,10 @@ def test_fused_training_conv_in_float32_and_without_an_input_gradient():
 @pytest.mark.parametrize(
     "kernel_size, cin", [((3, 3, 3, 3), 4), ((5, 5, 5, 1), 1), ((3, 1, 5, 3), 6), ((1, 1, 1, 1), 3)]
 )
-@pytest.mark.parametrize("cout", [4, PAIRED_MIN_COUT, PAIRED_MIN_COUT + 1])
+@pytest.mark.parametrize("cout", [4, 16, WIDE_COUT])
 def test_fused_inference_conv_matches_dense_conv3d(kernel_size, cin, cout, torch_threads):
-    """Without gradients the conv runs the numba kernel: one row or two rows a step, any Cin remainder, the rows
-    split between threads."""
+    """Without gradients the conv runs the compiled kernel (float64: its general loop), the rows split between
+    threads."""
     cs, _ = CoordinateSet.from_coords(random_coords(0))
     g = torch.Generator().manual_seed(1)
     x = torch.randn(len(cs), cin, dtype=torch.float64, generator=g)
@@ -157,7 +158,7 @@ def test_kernel_map_pairs_are_true_neighbours():
 @pytest.mark.parametrize("kernel_size", [(3, 3, 3, 3), (5, 5, 5, 1), (3, 1, 5, 3)])
 @pytest.mark.parametrize("seed", [7, 8])
 def test_cpu_merge_map_is_the_searchsorted_map(kernel_size, seed):
-    """The CPU build (numba merge) gives the torch build's pairs in the same order, slot by slot."""
+    """The CPU build (the compiled merge walk) gives the torch build's pairs in the same order, slot by slot."""
     coords, _ = CoordinateSet.from_coords(random_coords(seed, n=400, times=4))
     merged = kernel_map._merge_submanifold_map(coords, kernel_size)
     searched = kernel_map._build_submanifold_map(coords, kernel_size)

@@ -7,13 +7,14 @@ A submanifold conv computes out[c] = sum_slots x[c + d_slot] @ W[slot] on the in
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 import torch
 
+from mos.sparse.core import core
 from mos.sparse.tensor import PACKING_MARGIN, CoordinateSet, KeyPacker
 
 KernelSize = tuple[int, int, int, int]
@@ -92,7 +93,8 @@ def _merge_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
 
     The keys of the neighbours of row i in one (dx, dy) column lie in a window starting at
     keys[i] + delta(dx, dy, -rz, -rt) of width 2 (rz * z step + rt), and that start grows with i, so
-    one pointer walks the sorted keys once per column of the positive half (`_positive_pairs`).
+    one pointer walks the sorted keys once per column of the positive half (the compiled core's
+    `submanifold_pairs`, the columns shared among torch's threads): a count pass, then a fill pass.
     """
     offsets = kernel_offsets(kernel_size)
     num_slots = len(offsets)
@@ -103,56 +105,15 @@ def _merge_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     keys, strides = coords.keys.numpy(), coords.packer.strides.numpy()
     sizes = np.array(kernel_size, dtype=np.int64)
     counts, unused = np.zeros(num_slots, dtype=np.int64), np.empty(0, dtype=np.int64)
-    _positive_pairs(keys, strides, radii, sizes, columns, counts, unused, unused, unused, False)
+    walk = functools.partial(core().submanifold_pairs, keys, strides, radii, sizes, columns)
+    threads = torch.get_num_threads()
+    walk(counts, unused, unused, unused, threads)
     starts = np.cumsum(counts) - counts
     pairs = np.empty((2, int(counts.sum())), dtype=np.int64)
-    _positive_pairs(keys, strides, radii, sizes, columns, np.zeros_like(counts), starts, pairs[0], pairs[1], True)
+    if pairs.shape[1]:
+        walk(np.zeros_like(counts), starts, pairs[0], pairs[1], threads)
     bounds = torch.from_numpy(np.append(starts, pairs.shape[1]))
     return KernelMap(torch.from_numpy(pairs), bounds, len(coords))
-
-
-@numba.njit(cache=True, nogil=True)
-def _positive_pairs(keys, strides, radii, sizes, columns, counts, starts, src, dst, fill):  # pragma: no cover
-    """Count (fill=False) or write (fill=True) the pairs src -> dst of every slot after the centre.
-
-    keys (N,) sorted packed keys, strides (5,) of the packing (t step 1), radii and sizes (4,) of the
-    kernel, columns (C, 2) the (dx, dy) of the positive half. Slot k's pairs go to
-    src/dst[starts[k] + j]; counts[k] counts them. A key's offset in the window names its slot.
-    """
-    n = keys.shape[0]
-    z_step = strides[3]
-    for c in range(columns.shape[0]):
-        dx, dy = columns[c, 0], columns[c, 1]
-        origin = dx * strides[1] + dy * strides[2] - radii[2] * z_step - radii[3]
-        slot_at = _window_slots(dx, dy, radii, sizes, z_step)
-        reach = slot_at.shape[0] - 1
-        j = 0
-        for i in range(n):
-            low = keys[i] + origin
-            while j < n and keys[j] < low:
-                j += 1
-            m = j
-            while m < n and keys[m] - low <= reach:
-                slot = slot_at[keys[m] - low]
-                if slot >= 0:
-                    if fill:
-                        src[starts[slot] + counts[slot]] = m
-                        dst[starts[slot] + counts[slot]] = i
-                    counts[slot] += 1
-                m += 1
-
-
-@numba.njit(cache=True, nogil=True)
-def _window_slots(dx, dy, radii, sizes, z_step):  # pragma: no cover
-    """(2 rz z_step + 2 rt + 1,) slot of each key offset dz' z_step + dt' in the (dx, dy) column's window
-    (dz' = dz + rz, dt' = dt + rt), -1 for offsets of no slot or of a slot outside the positive half."""
-    rx, ry, rz, rt = radii[0], radii[1], radii[2], radii[3]
-    slot_at = np.full(2 * rz * z_step + 2 * rt + 1, -1, dtype=np.int64)
-    for z in range(2 * rz + 1):
-        for t in range(2 * rt + 1):
-            if dx != 0 or dy != 0 or z > rz or (z == rz and t > rt):
-                slot_at[z * z_step + t] = (dx + rx) + sizes[0] * ((dy + ry) + sizes[1] * (z + sizes[2] * t))
-    return slot_at
 
 
 def _positive_slots(offsets: torch.Tensor) -> list[int]:

@@ -1,0 +1,31 @@
+# mosmap's compiled core (mos/sparse/_core): the sparse conv's CPU hot loops, built by scikit-build-core.
+cmake_minimum_required(VERSION 3.18)
+project(mosmap_core LANGUAGES NONE)
+include(CheckLanguage)
+check_language(CXX)
+if(NOT CMAKE_CXX_COMPILER)
+  message(FATAL_ERROR "mosmap builds a C++ core and found no C++ compiler: install one (Debian/Ubuntu: apt-get install g++)")
+endif()
+enable_language(CXX)
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+# The core is built where it runs (pip install -e .), so it may use the machine's vector units; turn this
+# off to build a wheel for other machines.
+option(MOSMAP_NATIVE "compile for this machine's CPU (-march=native)" ON)
+
+find_package(Python 3.11 REQUIRED COMPONENTS Interpreter Development.Module)
+find_package(nanobind CONFIG REQUIRED)
+find_package(Threads REQUIRED)
+
+nanobind_add_module(_core NB_STATIC mos/sparse/csrc/core.cpp)
+target_compile_options(_core PRIVATE -O3 -fno-math-errno -Wall -Wextra)
+include(CheckCXXCompilerFlag)
+check_cxx_compiler_flag(-march=native MOSMAP_HAS_MARCH_NATIVE)
+if(MOSMAP_NATIVE AND MOSMAP_HAS_MARCH_NATIVE)
+  target_compile_options(_core PRIVATE -march=native)
+endif()
+target_link_libraries(_core PRIVATE Threads::Threads)
+install(TARGETS _core LIBRARY DESTINATION mos/sparse)

@@ -1,0 +1,277 @@
+// mosmap's compiled core: the CPU hot loops of the sparse 4D conv (mos.sparse.conv, mos.sparse.kernel_map).
+//
+// A kernel map stores the positive half of a submanifold conv's slots as pairs src -> dst (slot k's at
+// bounds[k]:bounds[k + 1], both ascending); slot K-1-k holds the same pairs swapped. The conv kernels walk
+// the output rows in tiles small enough to stay in cache, each tile taking every slot's pairs that write
+// into it, so no two threads write one row and every output row is written from one tile pass.
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+
+#include <immintrin.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <thread>
+#include <tuple>
+#include <type_traits>
+#include <vector>
+
+namespace nb = nanobind;
+using i64 = std::int64_t;
+
+template <typename T, int D>
+using Array = nb::ndarray<T, nb::ndim<D>, nb::c_contig, nb::device::cpu>;
+
+namespace {
+
+template <typename A>
+inline i64 dim(const A &a, int axis) {
+    return static_cast<i64>(a.shape(axis));
+}
+
+constexpr i64 kTileRows = 4096;
+
+// f(first, last) on `parts` contiguous shares of [0, n), one thread each (the caller runs the first).
+template <typename F>
+void parallel_shares(int parts, i64 n, F &&f) {
+    parts = static_cast<int>(std::max<i64>(1, std::min<i64>(parts, n)));
+    std::vector<std::thread> pool;
+    for (int t = 1; t < parts; ++t) pool.emplace_back([&, t] { f(n * t / parts, n * (t + 1) / parts); });
+    f(0, n / parts);
+    for (auto &thread : pool) thread.join();
+}
+
+#if defined(__AVX2__) && defined(__FMA__)
+constexpr bool kSizedKernels = true;
+
+// acc[g] (NV vectors of 8) += row[g] (CIN,) @ w (CIN rows of `stride` floats, NV vectors from the start), G
+// rows at once: each weight load feeds G rows, and G * NV = 8 independent sums hide the FMA latency.
+template <int CIN, int NV, int G>
+inline void add_products(const float *const *row, const float *w, i64 stride, __m256 (&acc)[G][NV]) {
+    for (int i = 0; i < CIN; ++i)
+        for (int v = 0; v < NV; ++v) {
+            __m256 wv = _mm256_loadu_ps(w + i * stride + 8 * v);
+            asm("" : "+x"(wv));  // one load for the G rows: keeps GCC from folding it into each FMA
+            for (int g = 0; g < G; ++g) acc[g][v] = _mm256_fmadd_ps(_mm256_broadcast_ss(row[g] + i), wv, acc[g][v]);
+        }
+}
+
+// out[rows_out[q]] += x[rows_in[q]] @ w (CIN, COUT) for q in [p, end), G pairs at a time, on the output columns
+// [C0, C0 + 8 NV); returns the first pair not done (fewer than G were left). Within a slot every output row
+// appears once, so the G rows differ.
+template <int CIN, int COUT, int C0, int NV, int G>
+inline i64 accumulate_block(const float *x, const float *w, const i64 *rows_in, const i64 *rows_out, i64 p, i64 end,
+                            float *out) {
+    for (; p + G <= end; p += G) {
+        __m256 acc[G][NV];
+        const float *row[G];
+        for (int g = 0; g < G; ++g) {
+            row[g] = x + rows_in[p + g] * CIN;
+            for (int v = 0; v < NV; ++v) acc[g][v] = _mm256_loadu_ps(out + rows_out[p + g] * COUT + C0 + 8 * v);
+        }
+        add_products<CIN, NV, G>(row, w + C0, COUT, acc);
+        for (int g = 0; g < G; ++g)
+            for (int v = 0; v < NV; ++v) _mm256_storeu_ps(out + rows_out[p + g] * COUT + C0 + 8 * v, acc[g][v]);
+    }
+    return p;
+}
+
+// The run for COUT a multiple of 8, in column blocks of at most four vectors from C0 on: G = 8 / NV pairs at a
+// time, the last few one at a time.
+template <int CIN, int COUT, int C0 = 0>
+void accumulate_sized(const float *x, const float *w, const i64 *rows_in, const i64 *rows_out, i64 p, i64 end,
+                      float *out) {
+    constexpr int NV = std::min(4, (COUT - C0) / 8), G = 8 / NV;
+    const i64 rest = accumulate_block<CIN, COUT, C0, NV, G>(x, w, rows_in, rows_out, p, end, out);
+    accumulate_block<CIN, COUT, C0, NV, 1>(x, w, rows_in, rows_out, rest, end, out);
+    if constexpr (C0 + 8 * NV < COUT) accumulate_sized<CIN, COUT, C0 + 8 * NV>(x, w, rows_in, rows_out, p, end, out);
+}
+#else
+constexpr bool kSizedKernels = false;
+
+template <int CIN, int COUT>
+void accumulate_sized(const float *, const float *, const i64 *, const i64 *, i64, i64, float *) {}
+#endif
+
+// The same for channel counts known only at run time.
+template <typename T>
+void accumulate_any(const T *x, const T *w, const i64 *rows_in, const i64 *rows_out, i64 p, i64 end, T *out,
+                    i64 cin, i64 cout) {
+    for (; p < end; ++p) {
+        const T *__restrict row = x + rows_in[p] * cin;
+        T *__restrict acc = out + rows_out[p] * cout;
+        for (i64 i = 0; i < cin; ++i) {
+            const T xi = row[i];
+            for (i64 o = 0; o < cout; ++o) acc[o] += xi * w[i * cout + o];
+        }
+    }
+}
+
+// out (N, Cout) = sum over slots of the pairs' x[in] @ w[slot], the centre slot the identity; `run(w, rows_in,
+// rows_out, p, end)` accumulates one run of pairs.
+template <typename T, typename Run>
+void conv_rows(const i64 *src, const i64 *dst, const i64 *bounds, i64 slots, i64 n, i64 cin, i64 cout,
+               const T *w, T *out, int threads, Run &&run) {
+    const i64 center = slots / 2, last = slots - 1, matrix = cin * cout;
+    parallel_shares(threads, n, [&](i64 first, i64 end) {
+        std::vector<i64> identity(kTileRows);
+        for (i64 low = first; low < end; low += kTileRows) {
+            const i64 high = std::min(end, low + kTileRows);
+            std::memset(out + low * cout, 0, sizeof(T) * (high - low) * cout);
+            for (i64 r = low; r < high; ++r) identity[r - low] = r;
+            run(w + center * matrix, identity.data() - low, identity.data() - low, low, high);
+            for (i64 k = 0; k < slots; ++k) {
+                const i64 start = bounds[k], stop = bounds[k + 1];
+                if (start == stop) continue;
+                const i64 *d0 = dst + start, *d1 = dst + stop, *s0 = src + start, *s1 = src + stop;
+                run(w + k * matrix, src, dst, std::lower_bound(d0, d1, low) - dst, std::lower_bound(d0, d1, high) - dst);
+                run(w + (last - k) * matrix, dst, src, std::lower_bound(s0, s1, low) - src,
+                    std::lower_bound(s0, s1, high) - src);
+            }
+        }
+    });
+}
+
+
+template <int CIN, int COUT>
+struct Sized {};
+
+// The channel pairs of MapMOS's MinkUNet14 (forward and the transposed grad_x pass) in float32 get kernels
+// compiled for their sizes; any other pair or dtype runs the general loop.
+using NetworkSizes = std::tuple<Sized<1, 8>, Sized<8, 8>, Sized<8, 16>, Sized<16, 8>, Sized<16, 16>, Sized<16, 32>, Sized<32, 16>, Sized<32, 32>, Sized<32, 64>, Sized<64, 32>, Sized<64, 64>, Sized<96, 64>, Sized<64, 96>, Sized<48, 32>, Sized<32, 48>, Sized<24, 16>, Sized<16, 24>>;
+
+template <typename T, typename F, int... CIN, int... COUT>
+bool dispatch_sized(i64 cin, i64 cout, F &&f, std::tuple<Sized<CIN, COUT>...>) {
+    return ((cin == CIN && cout == COUT ? (f.template operator()<CIN, COUT>(), true) : false) || ...);
+}
+
+template <typename T>
+void conv_pairs(Array<const T, 2> x, Array<const T, 3> w, Array<const i64, 1> src, Array<const i64, 1> dst,
+                Array<const i64, 1> bounds, Array<T, 2> out, int threads) {
+    const i64 slots = dim(w, 0), cin = dim(w, 1), cout = dim(w, 2), n = dim(x, 0);
+    if (dim(x, 1) != cin || dim(out, 0) != n || dim(out, 1) != cout || dim(bounds, 0) != slots + 1 ||
+        dim(src, 0) != dim(dst, 0))
+        throw nb::value_error("conv_pairs: shapes of x, weight, pairs, bounds and out disagree");
+    nb::gil_scoped_release release;
+    const T *xs = x.data();
+    auto rows = [&](auto &&run) {
+        conv_rows<T>(src.data(), dst.data(), bounds.data(), slots, n, cin, cout, w.data(), out.data(), threads, run);
+    };
+    auto sized = [&]<int CIN, int COUT>() {
+        rows([&](const T *wk, const i64 *in, const i64 *to, i64 p, i64 end) {
+            if constexpr (std::is_same_v<T, float>) accumulate_sized<CIN, COUT>(xs, wk, in, to, p, end, out.data());
+        });
+    };
+    if (kSizedKernels && std::is_same_v<T, float> && dispatch_sized<T>(cin, cout, sized, NetworkSizes{})) return;
+    rows([&](const T *wk, const i64 *in, const i64 *to, i64 p, i64 end) {
+        accumulate_any<T>(xs, wk, in, to, p, end, out.data(), cin, cout);
+    });
+}
+
+// grad_w[k] += sum over slot k's pairs of outer(x[src], g[dst]), the mirrored slot outer(x[dst], g[src]);
+// slots dealt round-robin to the threads, so each slot's two matrices have one writer.
+template <typename T>
+void weight_grad_pairs(Array<const T, 2> x, Array<const T, 2> g, Array<const i64, 1> src, Array<const i64, 1> dst,
+                       Array<const i64, 1> bounds, Array<T, 3> grad_w, int threads) {
+    const i64 slots = dim(grad_w, 0), cin = dim(grad_w, 1), cout = dim(grad_w, 2);
+    if (dim(x, 1) != cin || dim(g, 1) != cout || dim(g, 0) != dim(x, 0) || dim(bounds, 0) != slots + 1 ||
+        dim(src, 0) != dim(dst, 0))
+        throw nb::value_error("weight_grad_pairs: shapes of x, grad, pairs, bounds and grad_w disagree");
+    nb::gil_scoped_release release;
+    const T *xs = x.data(), *gs = g.data();
+    const i64 *s = src.data(), *d = dst.data(), *b = bounds.data();
+    T *gw = grad_w.data();
+    auto outer = [&](const i64 *rows_x, const i64 *rows_g, i64 p, i64 end, T *__restrict acc) {
+        for (; p < end; ++p) {
+            const T *__restrict xr = xs + rows_x[p] * cin;
+            const T *__restrict gr = gs + rows_g[p] * cout;
+            for (i64 i = 0; i < cin; ++i) {
+                const T xi = xr[i];
+                for (i64 o = 0; o < cout; ++o) acc[i * cout + o] += xi * gr[o];
+            }
+        }
+    };
+    const int parts = static_cast<int>(std::max<i64>(1, std::min<i64>(threads, slots)));
+    parallel_shares(parts, parts, [&](i64 first, i64 end) {
+        for (i64 t = first; t < end; ++t)
+            for (i64 k = t; k < slots; k += parts) {
+                if (b[k] == b[k + 1]) continue;
+                outer(s, d, b[k], b[k + 1], gw + k * cin * cout);
+                outer(d, s, b[k], b[k + 1], gw + (slots - 1 - k) * cin * cout);
+            }
+    });
+}
+
+// Slot of each key offset dz' z_step + dt' in a (dx, dy) column's window (dz' = dz + rz, dt' = dt + rt), -1 for
+// offsets of no slot or of a slot outside the positive half.
+std::vector<i64> window_slots(i64 dx, i64 dy, const i64 *radii, const i64 *sizes, i64 z_step) {
+    const i64 rx = radii[0], ry = radii[1], rz = radii[2], rt = radii[3];
+    std::vector<i64> slot_at(2 * rz * z_step + 2 * rt + 1, -1);
+    for (i64 z = 0; z <= 2 * rz; ++z)
+        for (i64 t = 0; t <= 2 * rt; ++t)
+            if (dx != 0 || dy != 0 || z > rz || (z == rz && t > rt))
+                slot_at[z * z_step + t] = (dx + rx) + sizes[0] * ((dy + ry) + sizes[1] * (z + sizes[2] * t));
+    return slot_at;
+}
+
+// Count (src empty) or write the pairs src -> dst of every slot after the centre by a merge walk over the
+// sorted keys, one walk a (dx, dy) column of the positive half, the columns shared among the threads. A slot
+// belongs to one column, so counts[slot] and its pairs have one writer; each walk counts in its own array (no
+// shared cache lines) and adds it to `counts` at the end. Slot k's pairs go to src/dst[starts[k] + j], in the
+// order of their dst row.
+void submanifold_pairs(Array<const i64, 1> keys, Array<const i64, 1> strides, Array<const i64, 1> radii,
+                       Array<const i64, 1> sizes, Array<const i64, 2> columns, Array<i64, 1> counts,
+                       Array<const i64, 1> starts, Array<i64, 1> src, Array<i64, 1> dst, int threads) {
+    if (dim(strides, 0) != 5 || dim(radii, 0) != 4 || dim(sizes, 0) != 4 || dim(columns, 1) != 2 ||
+        dim(starts, 0) != (dim(src, 0) ? dim(counts, 0) : 0) || dim(src, 0) != dim(dst, 0))
+        throw nb::value_error("submanifold_pairs: shapes of strides (5,), radii (4,), sizes (4,), columns (C, 2), "
+                              "counts, starts and pairs disagree");
+    const bool fill = dim(src, 0) > 0;
+    nb::gil_scoped_release release;
+    const i64 n = dim(keys, 0), slots = dim(counts, 0), z_step = strides.data()[3];
+    const i64 *k = keys.data(), *st = strides.data(), *r = radii.data(), *sz = sizes.data(), *cols = columns.data();
+    const i64 *begin = starts.data();
+    i64 *count = counts.data(), *s = src.data(), *d = dst.data();
+    std::vector<std::vector<i64>> found(dim(columns, 0), std::vector<i64>(slots, 0));
+    parallel_shares(threads, dim(columns, 0), [&](i64 first, i64 end) {
+        for (i64 c = first; c < end; ++c) {
+            const i64 dx = cols[2 * c], dy = cols[2 * c + 1];
+            const i64 origin = dx * st[1] + dy * st[2] - r[2] * z_step - r[3];
+            const std::vector<i64> slot_at = window_slots(dx, dy, r, sz, z_step);
+            const i64 reach = static_cast<i64>(slot_at.size()) - 1;
+            i64 *local = found[c].data();
+            i64 j = 0;
+            for (i64 i = 0; i < n; ++i) {
+                const i64 low = k[i] + origin;
+                while (j < n && k[j] < low) ++j;
+                for (i64 m = j; m < n && k[m] - low <= reach; ++m) {
+                    const i64 slot = slot_at[k[m] - low];
+                    if (slot < 0) continue;
+                    if (fill) {
+                        s[begin[slot] + local[slot]] = m;
+                        d[begin[slot] + local[slot]] = i;
+                    }
+                    ++local[slot];
+                }
+            }
+        }
+    });
+    for (const auto &local : found)
+        for (i64 slot = 0; slot < slots; ++slot) count[slot] += local[slot];
+}
+
+}  // namespace
+
+NB_MODULE(_core, m) {
+    m.doc() = "mosmap's compiled sparse-conv kernels (see mos.sparse.conv and mos.sparse.kernel_map)";
+    m.def("conv_pairs", &conv_pairs<float>, nb::arg("x"), nb::arg("weight"), nb::arg("src"), nb::arg("dst"),
+          nb::arg("bounds"), nb::arg("out"), nb::arg("threads"));
+    m.def("conv_pairs", &conv_pairs<double>);
+    m.def("weight_grad_pairs", &weight_grad_pairs<float>, nb::arg("x"), nb::arg("grad"), nb::arg("src"),
+          nb::arg("dst"), nb::arg("bounds"), nb::arg("grad_w"), nb::arg("threads"));
+    m.def("weight_grad_pairs", &weight_grad_pairs<double>);
+    m.def("submanifold_pairs", &submanifold_pairs, nb::arg("keys"), nb::arg("strides"), nb::arg("radii"),
+          nb::arg("sizes"), nb::arg("columns"), nb::arg("counts"), nb::arg("starts"), nb::arg("src"),
+          nb::arg("dst"), nb::arg("threads"));
+}

@@ -1,0 +1,105 @@
+"""The compiled core (mos/sparse/csrc/core.cpp) against the pure-torch reference on random sparse inputs.
+
+float32 runs the kernels compiled for the network's channel pairs; float64 and other sizes the general loop.
+"""
+
+import pytest
+import torch
+
+from mos.network import MinkUNet14
+from mos.sparse import CoordinateSet, conv, kernel_map, submanifold_map
+
+# (Cin, Cout) of every submanifold conv of MinkUNet14, and of the transposed weights its grad_x runs.
+NETWORK_CHANNELS = sorted(
+    {
+        (m.weight.shape[1], m.weight.shape[2])[::flip]
+        for m in MinkUNet14().modules()
+        if type(m).__name__ == "SubmanifoldConv"
+        for flip in (1, -1)
+    }
+)
+ODD_CHANNELS = [(3, 5), (8, 1), (7, 24), (1, 1)]
+
+
+def scattered_coords(seed: int, n: int, spread: int = 12) -> CoordinateSet:
+    """Unique random [b, x, y, z, t] voxels, t in {-1, 0}, spread thin enough that many offsets are empty."""
+    g = torch.Generator().manual_seed(seed)
+    coords = torch.cat(
+        [
+            torch.zeros(n, 1, dtype=torch.int64),
+            torch.randint(-spread, spread, (n, 3), generator=g),
+            torch.randint(-1, 1, (n, 1), generator=g),
+        ],
+        1,
+    )
+    return CoordinateSet.from_coords(coords)[0]
+
+
+def reference_conv(x: torch.Tensor, w: torch.Tensor, kmap) -> torch.Tensor:
+    """The slot loop, one gather-GEMM-scatter a slot: what other devices run."""
+    with torch.no_grad():
+        return conv._SlotLoopConv.apply(x, w, kmap)
+
+
+@pytest.mark.parametrize("cin, cout", NETWORK_CHANNELS + ODD_CHANNELS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_conv_matches_the_slot_loop(cin, cout, dtype, torch_threads):
+    cs = scattered_coords(cin * 100 + cout, 900)
+    kmap = submanifold_map(cs, (3, 3, 3, 3))
+    g = torch.Generator().manual_seed(cout)
+    x = torch.randn(len(cs), cin, generator=g).to(dtype)
+    w = torch.randn(81, cin, cout, generator=g).to(dtype)
+    with torch.no_grad():
+        out = conv._fused_conv(x, w, kmap)
+    ref = reference_conv(x, w, kmap)
+    tolerance = 1e-5 if dtype == torch.float32 else 1e-12
+    assert out.dtype == dtype and out.shape == (len(cs), cout)
+    assert torch.allclose(out, ref, rtol=tolerance, atol=tolerance * cin)
+
+
+def test_compiled_conv_on_a_single_point_and_isolated_points():
+    """With no neighbours every slot but the centre is empty: out = x @ W[centre]."""
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(81, 8, 16, generator=g)
+    for coords in ([[0, 0, 0, 0, 0]], [[0, 0, 0, 0, 0], [0, 5, 0, 0, 0], [0, 0, -7, 3, -1]]):
+        cs, _ = CoordinateSet.from_coords(torch.tensor(coords))
+        kmap = submanifold_map(cs, (3, 3, 3, 3))
+        assert kmap.pairs.shape[1] == 0
+        x = torch.randn(len(cs), 8, generator=g)
+        with torch.no_grad():
+            assert torch.allclose(conv._fused_conv(x, w, kmap), x @ w[40], atol=1e-6)
+
+
+@pytest.mark.parametrize("cin, cout", [(16, 16), (96, 64), (8, 1), (3, 5)])
+def test_compiled_gradients_match_the_slot_loop(cin, cout, torch_threads):
+    """grad_x (the conv on mirrored, transposed weights) and grad_w (the pairs' outer products) in float32."""
+    cs = scattered_coords(cin + cout, 700)
+    kmap = submanifold_map(cs, (3, 3, 3, 3))
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(len(cs), cin, generator=g, requires_grad=True)
+    w = torch.randn(81, cin, cout, generator=g, requires_grad=True)
+    grad = torch.randn(len(cs), cout, generator=g)
+    fused = torch.autograd.grad(conv._FusedPairsConv.apply(x, w, kmap), (x, w), grad)
+    loop = torch.autograd.grad(conv._SlotLoopConv.apply(x, w, kmap), (x, w), grad)
+    for a, b in zip(fused, loop, strict=True):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("kernel_size", [(3, 3, 3, 3), (5, 5, 5, 1)])
+def test_compiled_merge_walk_on_edge_sets(kernel_size, torch_threads):
+    """One voxel (no pairs) and a dense block (every offset found): the same pairs as the searchsorted build."""
+    block = torch.stack(torch.meshgrid(*[torch.arange(4)] * 3, torch.arange(-1, 1), indexing="ij"), -1).reshape(-1, 4)
+    for coords in (torch.zeros(1, 5), torch.cat([torch.zeros(len(block), 1), block], 1)):
+        cs, _ = CoordinateSet.from_coords(coords.long())
+        merged = kernel_map._merge_submanifold_map(cs, kernel_size)
+        searched = kernel_map._build_submanifold_map(cs, kernel_size)
+        assert torch.equal(merged.pairs, searched.pairs) and torch.equal(merged.bounds, searched.bounds)
+
+
+def test_compiled_core_rejects_mismatched_shapes():
+    from mos.sparse.core import core
+
+    x, w = torch.zeros(4, 3).numpy(), torch.zeros(81, 5, 2).numpy()
+    pairs, bounds = torch.zeros(0, dtype=torch.int64).numpy(), torch.zeros(82, dtype=torch.int64).numpy()
+    with pytest.raises(ValueError, match="shapes"):
+        core().conv_pairs(x, w, pairs, pairs, bounds, torch.zeros(4, 2).numpy(), 1)
