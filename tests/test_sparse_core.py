@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mos.network import MinkUNet14
-from mos.sparse import CoordinateSet, conv, kernel_map, submanifold_map
+from mos.sparse import CoordinateSet, conv, downsampling, kernel_map, strided_conv, submanifold_map, transposed_conv
 
 # (Cin, Cout) of every submanifold conv of MinkUNet14, and of the transposed weights its grad_x runs.
 NETWORK_CHANNELS = sorted(
@@ -102,4 +102,23 @@ def test_compiled_core_rejects_mismatched_shapes():
     x, w = torch.zeros(4, 3).numpy(), torch.zeros(81, 5, 2).numpy()
     pairs, bounds = torch.zeros(0, dtype=torch.int64).numpy(), torch.zeros(82, dtype=torch.int64).numpy()
     with pytest.raises(ValueError, match="shapes"):
-        core().conv_pairs(x, w, pairs, pairs, bounds, torch.zeros(4, 2).numpy(), 1)
+        core().conv_pairs(x, w, pairs, pairs, bounds, True, torch.zeros(4, 2).numpy(), 1)
+
+
+@pytest.mark.parametrize("cin, cout", [(8, 8), (32, 32), (64, 32), (3, 5)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compiled_strided_and_transposed_convs_match_the_torch_path(cin, cout, dtype, torch_threads):
+    """Inference on the CPU runs the compiled core on the slot-grouped pairs; with gradients, the torch GEMMs."""
+    cs = scattered_coords(cin * 7 + cout, 800, spread=6)
+    down = downsampling(cs)
+    g = torch.Generator().manual_seed(cin)
+    x = torch.randn(len(cs), cin, generator=g).to(dtype)
+    xc = torch.randn(len(down.child), cin, generator=g).to(dtype)
+    w = torch.randn(8, cin, cout, generator=g).to(dtype)
+    tolerance = 1e-5 if dtype == torch.float32 else 1e-12
+    for conv_fn, features in ((strided_conv, x), (transposed_conv, xc)):
+        with torch.no_grad():
+            compiled = conv_fn(features, w, down)
+        reference = conv_fn(features.clone().requires_grad_(), w, down).detach()
+        assert compiled.shape == reference.shape
+        assert torch.allclose(compiled, reference, rtol=tolerance, atol=tolerance * cin)

@@ -9,7 +9,6 @@ over GEMMs (`_SlotLoopConv`, the pure-torch reference).
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from mos.sparse.core import core
@@ -25,35 +24,48 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
     num_slots, cin, _ = weight.shape
     if len(kernel_map.in_rows) != num_slots:
         raise ValueError(f"kernel map has {len(kernel_map.in_rows)} slots, weight {num_slots}")
-    fused = (
+    if _compiled(x, weight) and not _needs_grad(x, weight):
+        return _fused_conv(x, weight, kernel_map)
+    if cin * num_slots <= IM2COL_MAX_COLUMNS:
+        return _im2col_conv(x, weight, kernel_map)
+    if _compiled(x, weight):
+        return _FusedPairsConv.apply(x, weight, kernel_map)
+    return _SlotLoopConv.apply(x, weight, kernel_map)
+
+
+def _compiled(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether the compiled core runs this conv: CPU, float32/64 alike, no autocast."""
+    return (
         x.device.type == "cpu"
         and x.dtype == weight.dtype
         and x.dtype in (torch.float32, torch.float64)
         and not torch.is_autocast_enabled("cpu")
     )
-    needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
-    if fused and not needs_grad:
-        return _fused_conv(x, weight, kernel_map)
-    if cin * num_slots <= IM2COL_MAX_COLUMNS:
-        return _im2col_conv(x, weight, kernel_map)
-    if fused:
-        return _FusedPairsConv.apply(x, weight, kernel_map)
-    return _SlotLoopConv.apply(x, weight, kernel_map)
+
+
+def _needs_grad(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+
+
+def _core_conv(
+    x: torch.Tensor, weight: torch.Tensor, pairs: torch.Tensor, bounds: torch.Tensor, mirrored: bool, rows: int
+) -> torch.Tensor:
+    """(rows, Cout) = for each slot k, x[pairs[0]] @ weight[k] added into rows pairs[1] of slot k's range
+    bounds[k]:bounds[k + 1] (`mirrored`: the stored half of a submanifold map, see KernelMap), by the compiled
+    core on torch's thread count."""
+    x, weight = x.contiguous(), weight.detach().contiguous()
+    out = x.new_empty(rows, weight.shape[2])
+    src, dst = pairs.numpy()
+    core().conv_pairs(
+        x.numpy(), weight.numpy(), src, dst, bounds.numpy(), mirrored, out.numpy(), torch.get_num_threads()
+    )
+    return out
 
 
 def _fused_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
     """Every slot's pairs, the stored half and its mirror, accumulated by the compiled core into output tiles
-    (see mos/sparse/csrc/core.cpp), on torch's thread count."""
-    x, weight = x.contiguous(), weight.detach().contiguous()
-    out = x.new_empty(x.shape[0], weight.shape[2])
-    core().conv_pairs(x.numpy(), weight.numpy(), *_stored_pairs(kernel_map), out.numpy(), torch.get_num_threads())
-    return out
-
-
-def _stored_pairs(kernel_map: KernelMap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """src, dst and bounds of the kernel map's stored pairs, as the compiled core reads them."""
-    src, dst = kernel_map.pairs.numpy()
-    return src, dst, kernel_map.bounds.numpy()
+    (see mos/sparse/csrc/core.cpp)."""
+    return _core_conv(x, weight, kernel_map.pairs, kernel_map.bounds, True, x.shape[0])
 
 
 def _im2col_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
@@ -98,8 +110,15 @@ def _weight_grad(x: torch.Tensor, grad_out: torch.Tensor, kernel_map: KernelMap)
     GEMM, the stored pairs and their mirrors by the compiled core (slots dealt to the threads)."""
     grad_w = x.new_zeros(len(kernel_map.in_rows), x.shape[1], grad_out.shape[1])
     torch.mm(x.t(), grad_out, out=grad_w[kernel_map.center])
+    src, dst = kernel_map.pairs.numpy()
     core().weight_grad_pairs(
-        x.detach().numpy(), grad_out.numpy(), *_stored_pairs(kernel_map), grad_w.numpy(), torch.get_num_threads()
+        x.detach().numpy(),
+        grad_out.numpy(),
+        src,
+        dst,
+        kernel_map.bounds.numpy(),
+        grad_w.numpy(),
+        torch.get_num_threads(),
     )
     return grad_w
 
@@ -142,9 +161,12 @@ class _SlotLoopConv(torch.autograd.Function):
 def strided_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -> torch.Tensor:
     """Kernel 2x2x2x1, stride 2x2x2x1: x (N, Cin) parents -> (Nc, Cout) children, one GEMM.
 
-    Each parent lands in its child's block of 8 slots; the blocks flatten to (Nc, 8 * Cin).
+    Each parent lands in its child's block of 8 slots; the blocks flatten to (Nc, 8 * Cin). CPU inference runs
+    the compiled core on the slot-grouped pairs instead (no (Nc, 8 Cin) block matrix).
     """
     num_children = len(down.child)
+    if _compiled(x, weight) and not _needs_grad(x, weight):
+        return _core_conv(x, weight, down.slot_pairs, down.slot_bounds, False, num_children)
     slots, cin, cout = weight.shape
     blocks = x.new_zeros(num_children * slots, cin).index_copy(0, down.child_row * slots + down.slot, x)
     return blocks.view(num_children, slots * cin) @ weight.reshape(slots * cin, cout)
@@ -153,8 +175,11 @@ def strided_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -> t
 def transposed_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -> torch.Tensor:
     """The transpose of `strided_conv`: x (Nc, Cin) children -> (N, Cout) on the parents, one GEMM.
 
-    out[p] = x[child(p)] @ weight[slot(p)]: the output voxels are the parent set of `down`.
+    out[p] = x[child(p)] @ weight[slot(p)]: the output voxels are the parent set of `down`. CPU inference runs
+    the compiled core on the slot-grouped pairs, child -> parent.
     """
+    if _compiled(x, weight) and not _needs_grad(x, weight):
+        return _core_conv(x, weight, down.slot_pairs.flip(0), down.slot_bounds, False, len(down.child_row))
     slots, cin, cout = weight.shape
     per_slot = x @ weight.permute(1, 0, 2).reshape(cin, slots * cout)
     return per_slot.view(-1, cout).index_select(0, down.child_row * slots + down.slot)

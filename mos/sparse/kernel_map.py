@@ -70,6 +70,18 @@ class Downsampling:
     child_row: torch.Tensor
     slot: torch.Tensor
 
+    @functools.cached_property
+    def slot_pairs(self) -> torch.Tensor:
+        """(2, N) parent and child rows grouped by slot (the strided conv's kernel map; `slot_bounds` (9,) delimits
+        the slots). Within a slot both ascend: for one parity, parent order is child order."""
+        parents = torch.argsort(self.slot, stable=True)
+        return torch.stack([parents, self.child_row.index_select(0, parents)])
+
+    @functools.cached_property
+    def slot_bounds(self) -> torch.Tensor:
+        counts = torch.bincount(self.slot, minlength=8)
+        return torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
+
 
 def submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> KernelMap:
     """The kernel map of a stride-1 conv whose output voxels are its input voxels (cached).
@@ -94,7 +106,7 @@ def _merge_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     The keys of the neighbours of row i in one (dx, dy) column lie in a window starting at
     keys[i] + delta(dx, dy, -rz, -rt) of width 2 (rz * z step + rt), and that start grows with i, so
     one pointer walks the sorted keys once per column of the positive half (the compiled core's
-    `submanifold_pairs`, the columns shared among torch's threads): a count pass, then a fill pass.
+    `submanifold_pairs`, the columns shared among torch's threads).
     """
     offsets = kernel_offsets(kernel_size)
     num_slots = len(offsets)
@@ -104,16 +116,8 @@ def _merge_submanifold_map(coords: CoordinateSet, kernel_size: KernelSize) -> Ke
     ).reshape(-1, 2)
     keys, strides = coords.keys.numpy(), coords.packer.strides.numpy()
     sizes = np.array(kernel_size, dtype=np.int64)
-    counts, unused = np.zeros(num_slots, dtype=np.int64), np.empty(0, dtype=np.int64)
-    walk = functools.partial(core().submanifold_pairs, keys, strides, radii, sizes, columns)
-    threads = torch.get_num_threads()
-    walk(counts, unused, unused, unused, threads)
-    starts = np.cumsum(counts) - counts
-    pairs = np.empty((2, int(counts.sum())), dtype=np.int64)
-    if pairs.shape[1]:
-        walk(np.zeros_like(counts), starts, pairs[0], pairs[1], threads)
-    bounds = torch.from_numpy(np.append(starts, pairs.shape[1]))
-    return KernelMap(torch.from_numpy(pairs), bounds, len(coords))
+    pairs, bounds = core().submanifold_pairs(keys, strides, radii, sizes, columns, num_slots, torch.get_num_threads())
+    return KernelMap(torch.from_numpy(pairs), torch.from_numpy(bounds), len(coords))
 
 
 def _positive_slots(offsets: torch.Tensor) -> list[int]:

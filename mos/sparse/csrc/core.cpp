@@ -108,31 +108,35 @@ void accumulate_any(const T *x, const T *w, const i64 *rows_in, const i64 *rows_
     }
 }
 
-// out (N, Cout) = sum over slots of the pairs' x[in] @ w[slot], the centre slot the identity; `run(w, rows_in,
-// rows_out, p, end)` accumulates one run of pairs.
+// out (N, Cout) = sum over slots k of the pairs' x[src] @ w[k] into out[dst]; `run(w, rows_in, rows_out, p, end)`
+// accumulates one run of pairs. A submanifold map (`mirrored`) stores the positive half: slot K-1-k adds the same
+// pairs swapped and the centre slot is the identity. The output rows go in tiles, each taking its run of every
+// slot (both row lists ascend within a slot, and a slot writes a row at most once).
 template <typename T, typename Run>
-void conv_rows(const i64 *src, const i64 *dst, const i64 *bounds, i64 slots, i64 n, i64 cin, i64 cout,
-               const T *w, T *out, int threads, Run &&run) {
+void conv_rows(const i64 *src, const i64 *dst, const i64 *bounds, i64 slots, bool mirrored, i64 n, i64 cin,
+               i64 cout, const T *w, T *out, int threads, Run &&run) {
     const i64 center = slots / 2, last = slots - 1, matrix = cin * cout;
     parallel_shares(threads, n, [&](i64 first, i64 end) {
         std::vector<i64> identity(kTileRows);
         for (i64 low = first; low < end; low += kTileRows) {
             const i64 high = std::min(end, low + kTileRows);
             std::memset(out + low * cout, 0, sizeof(T) * (high - low) * cout);
-            for (i64 r = low; r < high; ++r) identity[r - low] = r;
-            run(w + center * matrix, identity.data() - low, identity.data() - low, low, high);
+            if (mirrored) {
+                for (i64 r = low; r < high; ++r) identity[r - low] = r;
+                run(w + center * matrix, identity.data() - low, identity.data() - low, low, high);
+            }
             for (i64 k = 0; k < slots; ++k) {
                 const i64 start = bounds[k], stop = bounds[k + 1];
                 if (start == stop) continue;
                 const i64 *d0 = dst + start, *d1 = dst + stop, *s0 = src + start, *s1 = src + stop;
                 run(w + k * matrix, src, dst, std::lower_bound(d0, d1, low) - dst, std::lower_bound(d0, d1, high) - dst);
-                run(w + (last - k) * matrix, dst, src, std::lower_bound(s0, s1, low) - src,
-                    std::lower_bound(s0, s1, high) - src);
+                if (mirrored)
+                    run(w + (last - k) * matrix, dst, src, std::lower_bound(s0, s1, low) - src,
+                        std::lower_bound(s0, s1, high) - src);
             }
         }
     });
 }
-
 
 template <int CIN, int COUT>
 struct Sized {};
@@ -148,15 +152,16 @@ bool dispatch_sized(i64 cin, i64 cout, F &&f, std::tuple<Sized<CIN, COUT>...>) {
 
 template <typename T>
 void conv_pairs(Array<const T, 2> x, Array<const T, 3> w, Array<const i64, 1> src, Array<const i64, 1> dst,
-                Array<const i64, 1> bounds, Array<T, 2> out, int threads) {
-    const i64 slots = dim(w, 0), cin = dim(w, 1), cout = dim(w, 2), n = dim(x, 0);
-    if (dim(x, 1) != cin || dim(out, 0) != n || dim(out, 1) != cout || dim(bounds, 0) != slots + 1 ||
+                Array<const i64, 1> bounds, bool mirrored, Array<T, 2> out, int threads) {
+    const i64 slots = dim(w, 0), cin = dim(w, 1), cout = dim(w, 2), n = dim(out, 0);
+    if (dim(x, 1) != cin || (mirrored && dim(x, 0) != n) || dim(out, 1) != cout || dim(bounds, 0) != slots + 1 ||
         dim(src, 0) != dim(dst, 0))
         throw nb::value_error("conv_pairs: shapes of x, weight, pairs, bounds and out disagree");
     nb::gil_scoped_release release;
     const T *xs = x.data();
     auto rows = [&](auto &&run) {
-        conv_rows<T>(src.data(), dst.data(), bounds.data(), slots, n, cin, cout, w.data(), out.data(), threads, run);
+        conv_rows<T>(src.data(), dst.data(), bounds.data(), slots, mirrored, n, cin, cout, w.data(), out.data(),
+                     threads, run);
     };
     auto sized = [&]<int CIN, int COUT>() {
         rows([&](const T *wk, const i64 *in, const i64 *to, i64 p, i64 end) {
@@ -215,50 +220,73 @@ std::vector<i64> window_slots(i64 dx, i64 dy, const i64 *radii, const i64 *sizes
     return slot_at;
 }
 
-// Count (src empty) or write the pairs src -> dst of every slot after the centre by a merge walk over the
-// sorted keys, one walk a (dx, dy) column of the positive half, the columns shared among the threads. A slot
-// belongs to one column, so counts[slot] and its pairs have one writer; each walk counts in its own array (no
-// shared cache lines) and adds it to `counts` at the end. Slot k's pairs go to src/dst[starts[k] + j], in the
-// order of their dst row.
-void submanifold_pairs(Array<const i64, 1> keys, Array<const i64, 1> strides, Array<const i64, 1> radii,
-                       Array<const i64, 1> sizes, Array<const i64, 2> columns, Array<i64, 1> counts,
-                       Array<const i64, 1> starts, Array<i64, 1> src, Array<i64, 1> dst, int threads) {
-    if (dim(strides, 0) != 5 || dim(radii, 0) != 4 || dim(sizes, 0) != 4 || dim(columns, 1) != 2 ||
-        dim(starts, 0) != (dim(src, 0) ? dim(counts, 0) : 0) || dim(src, 0) != dim(dst, 0))
-        throw nb::value_error("submanifold_pairs: shapes of strides (5,), radii (4,), sizes (4,), columns (C, 2), "
-                              "counts, starts and pairs disagree");
-    const bool fill = dim(src, 0) > 0;
-    nb::gil_scoped_release release;
-    const i64 n = dim(keys, 0), slots = dim(counts, 0), z_step = strides.data()[3];
-    const i64 *k = keys.data(), *st = strides.data(), *r = radii.data(), *sz = sizes.data(), *cols = columns.data();
-    const i64 *begin = starts.data();
-    i64 *count = counts.data(), *s = src.data(), *d = dst.data();
-    std::vector<std::vector<i64>> found(dim(columns, 0), std::vector<i64>(slots, 0));
-    parallel_shares(threads, dim(columns, 0), [&](i64 first, i64 end) {
-        for (i64 c = first; c < end; ++c) {
-            const i64 dx = cols[2 * c], dy = cols[2 * c + 1];
-            const i64 origin = dx * st[1] + dy * st[2] - r[2] * z_step - r[3];
-            const std::vector<i64> slot_at = window_slots(dx, dy, r, sz, z_step);
-            const i64 reach = static_cast<i64>(slot_at.size()) - 1;
-            i64 *local = found[c].data();
-            i64 j = 0;
-            for (i64 i = 0; i < n; ++i) {
-                const i64 low = k[i] + origin;
-                while (j < n && k[j] < low) ++j;
-                for (i64 m = j; m < n && k[m] - low <= reach; ++m) {
-                    const i64 slot = slot_at[k[m] - low];
-                    if (slot < 0) continue;
-                    if (fill) {
-                        s[begin[slot] + local[slot]] = m;
-                        d[begin[slot] + local[slot]] = i;
+// Growable (src, dst) list of one slot, written without a branch on whether a step found a pair: `at` is the
+// next free pair, and a step that found none writes at 0 of the scratch list and leaves `at` alone.
+struct PairList {
+    std::vector<i64> rows{0, 0};  // (src, dst) interleaved
+    i64 at = 0;
+    void reserve_one() {
+        if (2 * (at + 1) > static_cast<i64>(rows.size())) rows.resize(2 * rows.size());
+    }
+};
+
+// The pairs src -> dst of every slot after the centre of an odd kernel on sorted packed keys, by a merge walk: one
+// walk a (dx, dy) column of the positive half, the columns shared among the threads (a slot belongs to one column,
+// so each list has one writer). Returns (2, P) int64 pairs, slot by slot, each slot's in the order of its dst row,
+// and (K + 1,) bounds.
+nb::tuple submanifold_pairs(Array<const i64, 1> keys, Array<const i64, 1> strides, Array<const i64, 1> radii,
+                            Array<const i64, 1> sizes, Array<const i64, 2> columns, i64 slots, int threads) {
+    if (dim(strides, 0) != 5 || dim(radii, 0) != 4 || dim(sizes, 0) != 4 || dim(columns, 1) != 2 || slots < 1)
+        throw nb::value_error("submanifold_pairs: strides (5,), radii (4,), sizes (4,), columns (C, 2), slots >= 1");
+    std::vector<PairList> lists(slots + 1);  // the last: the scratch list of offsets that are no slot
+    i64 *bounds = new i64[slots + 1];
+    i64 total = 0;
+    {
+        nb::gil_scoped_release release;
+        const i64 n = dim(keys, 0), z_step = strides.data()[3];
+        const i64 *k = keys.data(), *st = strides.data(), *r = radii.data(), *sz = sizes.data();
+        const i64 *cols = columns.data();
+        parallel_shares(threads, dim(columns, 0), [&](i64 first, i64 end) {
+            for (i64 c = first; c < end; ++c) {
+                const i64 dx = cols[2 * c], dy = cols[2 * c + 1];
+                const i64 origin = dx * st[1] + dy * st[2] - r[2] * z_step - r[3];
+                std::vector<i64> slot_at = window_slots(dx, dy, r, sz, z_step);
+                std::replace(slot_at.begin(), slot_at.end(), i64{-1}, slots);
+                const i64 reach = static_cast<i64>(slot_at.size()) - 1;
+                PairList scratch;
+                i64 j = 0;
+                for (i64 i = 0; i < n; ++i) {
+                    const i64 low = k[i] + origin;
+                    while (j < n && k[j] < low) ++j;
+                    for (i64 m = j; m < n && k[m] - low <= reach; ++m) {
+                        const i64 slot = slot_at[k[m] - low];
+                        PairList &list = slot == slots ? scratch : lists[slot];
+                        list.reserve_one();
+                        list.rows[2 * list.at] = m;
+                        list.rows[2 * list.at + 1] = i;
+                        list.at += slot != slots;
                     }
-                    ++local[slot];
                 }
             }
+        });
+        for (i64 slot = 0; slot < slots; ++slot) {
+            bounds[slot] = total;
+            total += lists[slot].at;
         }
-    });
-    for (const auto &local : found)
-        for (i64 slot = 0; slot < slots; ++slot) count[slot] += local[slot];
+        bounds[slots] = total;
+    }
+    i64 *pairs = new i64[2 * std::max<i64>(total, 1)];
+    for (i64 slot = 0; slot < slots; ++slot)
+        for (i64 p = 0; p < lists[slot].at; ++p) {
+            pairs[bounds[slot] + p] = lists[slot].rows[2 * p];
+            pairs[total + bounds[slot] + p] = lists[slot].rows[2 * p + 1];
+        }
+    auto owned = [](i64 *data, std::initializer_list<size_t> shape) {
+        nb::capsule owner(data, [](void *p) noexcept { delete[] static_cast<i64 *>(p); });
+        return nb::ndarray<nb::numpy, i64>(data, shape, owner);
+    };
+    return nb::make_tuple(owned(pairs, {2, static_cast<size_t>(total)}),
+                          owned(bounds, {static_cast<size_t>(slots + 1)}));
 }
 
 }  // namespace
@@ -266,12 +294,11 @@ void submanifold_pairs(Array<const i64, 1> keys, Array<const i64, 1> strides, Ar
 NB_MODULE(_core, m) {
     m.doc() = "mosmap's compiled sparse-conv kernels (see mos.sparse.conv and mos.sparse.kernel_map)";
     m.def("conv_pairs", &conv_pairs<float>, nb::arg("x"), nb::arg("weight"), nb::arg("src"), nb::arg("dst"),
-          nb::arg("bounds"), nb::arg("out"), nb::arg("threads"));
+          nb::arg("bounds"), nb::arg("mirrored"), nb::arg("out"), nb::arg("threads"));
     m.def("conv_pairs", &conv_pairs<double>);
     m.def("weight_grad_pairs", &weight_grad_pairs<float>, nb::arg("x"), nb::arg("grad"), nb::arg("src"),
           nb::arg("dst"), nb::arg("bounds"), nb::arg("grad_w"), nb::arg("threads"));
     m.def("weight_grad_pairs", &weight_grad_pairs<double>);
     m.def("submanifold_pairs", &submanifold_pairs, nb::arg("keys"), nb::arg("strides"), nb::arg("radii"),
-          nb::arg("sizes"), nb::arg("columns"), nb::arg("counts"), nb::arg("starts"), nb::arg("src"),
-          nb::arg("dst"), nb::arg("threads"));
+          nb::arg("sizes"), nb::arg("columns"), nb::arg("slots"), nb::arg("threads"));
 }
