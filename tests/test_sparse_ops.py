@@ -217,8 +217,12 @@ def test_downsampling_floors_negative_coordinates():
 
 
 def test_unique_inverse_is_torch_unique():
-    keys = torch.randint(-50, 50, (5000,), generator=torch.Generator().manual_seed(3))
-    for values in (keys, keys[:1], keys[:0]):
+    """Packed keys: small ones (one radix pass), keys up to 2^50 (several), one key, none; negative ones refused."""
+    g = torch.Generator().manual_seed(3)
+    small, large = torch.randint(0, 100, (5000,), generator=g), torch.randint(0, 2**50, (5000,), generator=g)
+    for values in (small, large, torch.cat([large, large[:700]]), small[:1], small[:0]):
         expected = torch.unique(values, sorted=True, return_inverse=True)
         got = unique_inverse(values)
         assert all(torch.equal(a, b) for a, b in zip(got, expected, strict=True))
+    with pytest.raises(ValueError, match="non-negative"):
+        unique_inverse(torch.tensor([3, -1]))

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
+
+from mos.sparse.core import core
 
 # Kernels up to radius 4 (9 taps per axis) query neighbours; the packing leaves this margin on every
 # axis but the batch so that key(c) + key(d) == key(c + d) never wraps onto another coordinate.
@@ -57,18 +58,12 @@ class KeyPacker:
 
 
 def unique_inverse(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """torch.unique(keys, sorted=True, return_inverse=True); on the CPU by a stable argsort, 2-3x faster."""
-    if keys.device.type != "cpu" or keys.numel() == 0:
+    """torch.unique(keys, sorted=True, return_inverse=True) of packed (non-negative) keys; on the CPU by the
+    compiled core's radix argsort, several times faster."""
+    if keys.device.type != "cpu":
         return torch.unique(keys, sorted=True, return_inverse=True)
-    values = keys.numpy()
-    order = np.argsort(values, kind="stable")
-    ordered = values[order]
-    first = np.empty(len(ordered), dtype=bool)
-    first[0] = True
-    np.not_equal(ordered[1:], ordered[:-1], out=first[1:])
-    inverse = np.empty(len(values), dtype=np.int64)
-    inverse[order] = np.cumsum(first) - 1
-    return torch.from_numpy(ordered[first]), torch.from_numpy(inverse)
+    values, inverse = core().unique_inverse(keys.contiguous().numpy())
+    return torch.from_numpy(values), torch.from_numpy(inverse)
 
 
 class CoordinateSet:
@@ -79,11 +74,12 @@ class CoordinateSet:
     voxels as `coords * stride` in x, y, z.
     """
 
-    def __init__(self, keys: torch.Tensor, packer: KeyPacker, stride: int = 1):
+    def __init__(self, keys: torch.Tensor, packer: KeyPacker, stride: int = 1, coords: torch.Tensor | None = None):
+        """`coords` (N, 5): the coordinates of `keys` where the caller has them, else unpacked from the keys."""
         self.keys = keys
         self.packer = packer
         self.stride = stride
-        self.coords = packer.unpack(keys)
+        self.coords = packer.unpack(keys) if coords is None else coords
         self.cache: dict = {}
 
     @classmethod
@@ -92,7 +88,8 @@ class CoordinateSet:
         coords = coords.long()
         packer = KeyPacker(coords)
         keys, inverse = unique_inverse(packer.pack(coords))
-        return cls(keys, packer, stride), inverse
+        unique = coords.new_empty(len(keys), 5).index_copy_(0, inverse, coords)  # duplicates write equal rows
+        return cls(keys, packer, stride, unique), inverse
 
     def __len__(self) -> int:
         return self.keys.shape[0]

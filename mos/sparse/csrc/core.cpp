@@ -14,6 +14,7 @@
 #include <cstring>
 #include <thread>
 #include <tuple>
+#include <utility>
 #include <type_traits>
 #include <vector>
 
@@ -289,6 +290,52 @@ nb::tuple submanifold_pairs(Array<const i64, 1> keys, Array<const i64, 1> stride
                           owned(bounds, {static_cast<size_t>(slots + 1)}));
 }
 
+// The sorted distinct values of non-negative int64 keys and each key's row among them (torch.unique with
+// sorted=True, return_inverse=True), by a stable least-significant-digit radix argsort, 11 bits a pass, as many
+// passes as the largest key needs.
+nb::tuple unique_inverse(Array<const i64, 1> keys) {
+    const i64 n = dim(keys, 0);
+    const i64 *k = keys.data();
+    i64 *inverse = new i64[std::max<i64>(n, 1)];
+    std::vector<i64> order(n), buffer(n), distinct;
+    {
+        nb::gil_scoped_release release;
+        i64 largest = 0;
+        for (i64 i = 0; i < n; ++i) {
+            if (k[i] < 0) largest = -1;
+            if (largest >= 0) largest = std::max(largest, k[i]);
+        }
+        if (largest < 0) {
+            delete[] inverse;
+            nb::gil_scoped_acquire acquire;
+            throw nb::value_error("unique_inverse: keys must be non-negative");
+        }
+        for (i64 i = 0; i < n; ++i) order[i] = i;
+        constexpr int bits = 11, buckets = 1 << bits;
+        std::vector<i64> counts(buckets);
+        for (int shift = 0; shift < 63 && (largest >> shift) > 0; shift += bits) {
+            std::fill(counts.begin(), counts.end(), 0);
+            for (i64 i = 0; i < n; ++i) ++counts[(k[i] >> shift) & (buckets - 1)];
+            i64 at = 0;
+            for (auto &c : counts) at += std::exchange(c, at);
+            for (i64 i = 0; i < n; ++i) buffer[counts[(k[order[i]] >> shift) & (buckets - 1)]++] = order[i];
+            order.swap(buffer);
+        }
+        for (i64 i = 0; i < n; ++i) {
+            const i64 key = k[order[i]];
+            if (distinct.empty() || distinct.back() != key) distinct.push_back(key);
+            inverse[order[i]] = static_cast<i64>(distinct.size()) - 1;
+        }
+    }
+    i64 *values = new i64[std::max<size_t>(distinct.size(), 1)];
+    std::copy(distinct.begin(), distinct.end(), values);
+    auto owned = [](i64 *data, size_t size) {
+        nb::capsule owner(data, [](void *p) noexcept { delete[] static_cast<i64 *>(p); });
+        return nb::ndarray<nb::numpy, i64>(data, {size}, owner);
+    };
+    return nb::make_tuple(owned(values, distinct.size()), owned(inverse, static_cast<size_t>(n)));
+}
+
 }  // namespace
 
 NB_MODULE(_core, m) {
@@ -299,6 +346,7 @@ NB_MODULE(_core, m) {
     m.def("weight_grad_pairs", &weight_grad_pairs<float>, nb::arg("x"), nb::arg("grad"), nb::arg("src"),
           nb::arg("dst"), nb::arg("bounds"), nb::arg("grad_w"), nb::arg("threads"));
     m.def("weight_grad_pairs", &weight_grad_pairs<double>);
+    m.def("unique_inverse", &unique_inverse, nb::arg("keys"));
     m.def("submanifold_pairs", &submanifold_pairs, nb::arg("keys"), nb::arg("strides"), nb::arg("radii"),
           nb::arg("sizes"), nb::arg("columns"), nb::arg("slots"), nb::arg("threads"));
 }
