@@ -1,11 +1,13 @@
 """Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
 
     python -m benchmarks.bench_mos [--me-python PYTHON] [--baseline CHECKOUT] [--workload {inference,training}]
+                                   [--sizes 100k 300k 330k] [--layers] [--threads T] [--repeats R]
 
 Inputs: real KITTI scans (MOSMAP_DATA/kitti_city_22), scan 10 as the current scan and scans 0-9,
 registered with KISS-ICP and moved into the current sensor frame, as the local map; and the same from
 an 11-scan `mosmap simulate` drive (HDL-64, true poses). Subsampled to 100k (40k scan) and 300k
-(100k scan) points in all. Both implementations run the same MapMOS network with the same random
+(100k scan) points in all, and the KITTI scan to 330k (110k scan: a full HDL-64E scan in the 50 m crop with
+a 220k-point local map). Both implementations run the same MapMOS network with the same random
 weights (MinkowskiEngine layout, converted with mosmap's converter) on the same saved inputs, each in
 its own subprocess with --threads (2) torch threads, taking turns step by step so that both see the same machine
 load: inference (points in, logits out) at 100k and 300k, and a training step (forward, BCE loss,
@@ -14,7 +16,9 @@ the median of the per-round ratios), peak RSS growth over the set-up (VmHWM), an
 difference between the two. Prints a JSON and a table; the MinkowskiEngine columns need its venv
 (tools/build_minkowski.sh, MOSMAP_ME_VENV); without it only mosmap is measured. `--baseline` adds a
 third worker running another checkout's mosmap (e.g. main's, to measure a change) in the same turns,
-with its own ratio (baseline / ours) and largest logit difference.
+with its own ratio (baseline / ours) and largest logit difference; it runs that checkout's .venv/bin/python
+where there is one (this venv's editable install maps `mos` to this checkout). `--layers` times every conv,
+kernel-map build, BatchNorm and ReLU (ours and the baseline's) and prints a table with FLOPs, bytes and GFLOP/s.
 
 Threads: leave OMP_WAIT_POLICY unset (or ACTIVE). With PASSIVE, mosmap's many short parallel ops
 wake sleeping threads each time and run 2.2x slower (KITTI 100k inference 0.32 -> 0.76 s, training
@@ -39,13 +43,14 @@ import torch
 from tools import parity
 
 KITTI_CITY = parity.DATA / "kitti_city_22" / "velodyne"
-SIZES = {"100k": 100_000, "300k": 300_000}
-SCAN_POINTS = {"100k": 40_000, "300k": 100_000}  # the rest is local map
+SIZES = {"100k": 100_000, "300k": 300_000, "330k": 330_000}
+SCAN_POINTS = {"100k": 40_000, "300k": 100_000, "330k": 110_000}  # the rest is local map
 SCAN_ID = 10
 DEFAULT_THREADS = 2
 WORKLOADS = [  # (data, mode, size)
     ("kitti", "inference", "100k"),
     ("kitti", "inference", "300k"),
+    ("kitti", "inference", "330k"),
     ("kitti", "training", "100k"),
     ("sim", "inference", "100k"),
     ("sim", "inference", "300k"),
@@ -111,6 +116,7 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) 
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
     case = np.load(inputs)
     run, network = (_mosmap_runner if impl == "mosmap" else _minkowski_runner)(case, weights, mode)
+    layers = time_layers(network) if impl == "mosmap" and os.environ.get("MOSMAP_BENCH_LAYERS") else []
     optimizer = torch.optim.Adam(network.parameters(), lr=1e-4, weight_decay=1e-4)
     parity.reset_peak_rss()
     baseline = parity.rss_kib("VmRSS") / 1024
@@ -118,6 +124,7 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) 
     for command in sys.stdin:
         if command.strip() == "finish":
             break
+        layers.clear()
         start = time.perf_counter()
         logits = run()
         if mode == "training":
@@ -125,10 +132,56 @@ def worker(impl: str, mode: str, inputs: Path, weights: Path, logits_out: Path) 
             labels = (torch.arange(len(logits)) % 7 == 0).float()
             torch.nn.functional.binary_cross_entropy_with_logits(logits, labels).backward()
             optimizer.step()
-        print(json.dumps({"time_s": time.perf_counter() - start}), flush=True)
+        print(json.dumps({"time_s": time.perf_counter() - start, "layers": layers}), flush=True)
     if mode == "inference":
         np.save(logits_out, logits.detach().numpy())
     print(json.dumps({"peak_rss_mb": parity.rss_kib("VmHWM") / 1024, "setup_rss_mb": baseline}), flush=True)
+
+
+def time_layers(network: torch.nn.Module) -> list[dict]:
+    """Record each conv, BatchNorm and ReLU of a mosmap network as it runs: seconds, rows, channels, pairs.
+
+    Kernel-map builds (`submanifold_map`, cached per voxel set) are recorded as rows of their own, so a conv's
+    time is its arithmetic alone. The list is refilled on every forward pass.
+    """
+    import mos.sparse.nn as sparse_nn
+
+    layers: list[dict] = []
+    build = sparse_nn.submanifold_map
+
+    def timed_build(coords, kernel_size):
+        start, cached = time.perf_counter(), ("submanifold", tuple(kernel_size)) in coords.cache
+        kernel_map = build(coords, kernel_size)
+        if not cached:
+            pairs = kernel_map.pairs.shape[1]
+            layers.append({"name": f"map {kernel_size}", "kind": "map", "rows": len(coords), "pairs": pairs})
+            layers[-1]["seconds"] = time.perf_counter() - start
+        return kernel_map
+
+    sparse_nn.submanifold_map = timed_build
+    for name, module in network.named_modules():
+        kind = type(module).__name__
+        if kind not in ("SubmanifoldConv", "StridedConv", "TransposedConv", "BatchNorm", "ReLU", "PointwiseConv"):
+            continue
+
+        def before(module, inputs, name=name, kind=kind):
+            if kind == "SubmanifoldConv":  # build (or find) the kernel map outside the conv's time
+                sparse_nn.submanifold_map(inputs[0].coords, module.kernel_size)
+            module._started = time.perf_counter()
+
+        def after(module, inputs, output, name=name, kind=kind):
+            seconds = time.perf_counter() - module._started
+            rows, cout = output.feats.shape
+            row = {"name": name, "kind": kind, "rows": rows, "cin": inputs[0].feats.shape[1], "cout": cout}
+            if kind == "SubmanifoldConv":
+                row["pairs"] = 2 * inputs[0].coords.cache[("submanifold", module.kernel_size)].pairs.shape[1] + rows
+            elif kind in ("StridedConv", "TransposedConv"):
+                row["pairs"] = max(rows, inputs[0].feats.shape[0])  # one product per parent voxel
+            layers.append({**row, "seconds": seconds})
+
+        module.register_forward_pre_hook(before)
+        module.register_forward_hook(after)
+    return layers
 
 
 def _network_inputs(case) -> tuple[torch.Tensor, torch.Tensor]:
@@ -184,7 +237,11 @@ def make_minkowski_weights(path: Path) -> None:
 
 
 class Worker:
-    """A `worker` subprocess (mosmap in this venv, MinkowskiEngine in its own) answering one JSON line a command."""
+    """A `worker` subprocess (mosmap in this venv, MinkowskiEngine in its own) answering one JSON line a command.
+
+    It runs this file with `root` first on its path, so that a baseline checkout's packages are measured by this
+    harness; with `layers` it also times every layer (`time_layers`).
+    """
 
     def __init__(
         self,
@@ -195,11 +252,14 @@ class Worker:
         paths: tuple[Path, Path, Path, Path],
         threads: int,
         root: Path = parity.ROOT,
+        layers: bool = False,
     ):
         """`paths`: inputs, weights, logits out, log; `root`: the checkout whose code the worker runs."""
         inputs, weights, logits, log = paths
-        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-        cmd = [python, "-m", __spec__.name, "--worker", impl, mode, str(inputs), str(weights), str(logits)]
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), PYTHONPATH=str(root))
+        if layers:
+            env["MOSMAP_BENCH_LAYERS"] = "1"
+        cmd = [python, str(Path(__file__).resolve()), "--worker", impl, mode, str(inputs), str(weights), str(logits)]
         self.name, self.log = name, log
         self.process = subprocess.Popen(
             cmd,
@@ -225,11 +285,13 @@ class Worker:
 def measure(workers: list[Worker], repeats: int) -> dict[str, dict]:
     """Alternate one step per worker (order flipped each round); first round is warm-up."""
     times: dict[str, list[float]] = {w.name: [] for w in workers}
+    layers: dict[str, list[list[dict]]] = {w.name: [] for w in workers}
     for round_index in range(repeats + 1):
         for w in workers if round_index % 2 == 0 else workers[::-1]:
-            t = w.ask("run")["time_s"]
+            answer = w.ask("run")
             if round_index:
-                times[w.name].append(t)
+                times[w.name].append(answer["time_s"])
+                layers[w.name].append(answer.get("layers", []))
     out = {}
     for w in workers:
         memory = w.ask("finish")
@@ -240,7 +302,30 @@ def measure(workers: list[Worker], repeats: int) -> dict[str, dict]:
             "peak_rss_mb": memory["peak_rss_mb"],
             "workload_rss_mb": memory["peak_rss_mb"] - memory["setup_rss_mb"],
         }
+        if layers[w.name] and layers[w.name][0]:
+            out[w.name]["layers"] = median_layers(layers[w.name])
     return out
+
+
+def median_layers(rounds: list[list[dict]]) -> list[dict]:
+    """One row a layer: its first round's description with the median seconds over rounds, FLOPs, bytes and GFLOP/s.
+
+    FLOPs: 2 Cin Cout a pair (convs; a submanifold conv's pairs count both halves and the centre). Bytes: what
+    the layer must move if nothing stays cached: per pair an input row read and an output row read and written
+    (4-byte floats) plus 16 bytes of row indices; BatchNorm and ReLU read and write every row.
+    """
+    rows = []
+    for i, row in enumerate(rounds[0]):
+        row = dict(row, seconds=statistics.median(r[i]["seconds"] for r in rounds))
+        if "cin" in row and "pairs" in row:
+            row["gflop"] = 2 * row["pairs"] * row["cin"] * row["cout"] / 1e9
+            row["mbytes"] = row["pairs"] * (4 * (row["cin"] + 2 * row["cout"]) + 16) / 1e6
+        elif "cin" in row:
+            row["mbytes"] = 8 * row["rows"] * row["cout"] / 1e6
+        if "gflop" in row:
+            row["gflops_per_s"] = row["gflop"] / row["seconds"]
+        rows.append(row)
+    return rows
 
 
 def compare(row: dict, other: str, other_logits: Path, our_logits: Path) -> dict:
@@ -264,6 +349,8 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--baseline", type=Path, help="another checkout (e.g. main's) measured in the same turns")
     parser.add_argument("--workload", choices=["inference", "training"], help="measure only these rows")
+    parser.add_argument("--sizes", nargs="+", choices=list(SIZES), help="measure only these input sizes")
+    parser.add_argument("--layers", action="store_true", help="also time every layer (table of FLOPs and GFLOP/s)")
     args = parser.parse_args()
     with_me = Path(args.me_python).is_file()
     with tempfile.TemporaryDirectory() as tmp:
@@ -291,11 +378,16 @@ def main() -> None:
             torch.manual_seed(0)
             save_checkpoint(ours_weights, MinkUNet14(), MOSConfig(), {"source": "benchmark random weights"})
         results = []
-        for data, mode, size in (w for w in WORKLOADS if args.workload in (None, w[1])):
+        chosen = [w for w in WORKLOADS if args.workload in (None, w[1]) and (args.sizes is None or w[2] in args.sizes)]
+        for data, mode, size in chosen:
             row = {"data": data, "workload": mode, "points": SIZES[size]}
             impls = [("mosmap", sys.executable, "mosmap", ours_weights, parity.ROOT)]
             impls += [("minkowski", args.me_python, "minkowski", me_weights, parity.ROOT)] if with_me else []
-            impls += [("baseline", sys.executable, "mosmap", ours_weights, args.baseline)] if args.baseline else []
+            impls += (
+                [("baseline", baseline_python(args.baseline), "mosmap", ours_weights, args.baseline)]
+                if args.baseline
+                else []
+            )
             workers = [
                 Worker(
                     name,
@@ -305,6 +397,7 @@ def main() -> None:
                     (inputs[data][size], weights, tmp / f"{name}_{data}_{size}.npy", tmp / f"{name}.log"),
                     args.threads,
                     root,
+                    args.layers,
                 )
                 for name, python, impl, weights, root in impls
             ]
@@ -325,6 +418,43 @@ def main() -> None:
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
     print_table(results)
+    for row in results:
+        if "layers" in row["mosmap"]:
+            print_layers(row)
+
+
+def baseline_python(checkout: Path) -> str:
+    """The checkout's own venv where it has one (an editable install of this checkout would shadow its packages
+    in this venv), else this interpreter."""
+    python = checkout / ".venv" / "bin" / "python"
+    return str(python) if python.is_file() else sys.executable
+
+
+def print_layers(row: dict) -> None:
+    """Per-layer table of one workload: ms, GFLOP/s (and the baseline's where measured), FLOPs and bytes."""
+    ours, base = row["mosmap"]["layers"], row.get("baseline", {}).get("layers")
+    print(f"\nlayers, {row['data']} {row['workload']} {row['points']} points (medians):")
+    header = [f"{'layer':28}", f"{'rows':>7}", f"{'cin':>4}", f"{'cout':>4}", f"{'GFLOP':>6}", f"{'MB':>6}"]
+    print(" ".join(header + [f"{'ms':>7}", f"{'GF/s':>6}", f"{'base ms':>8}", f"{'base GF/s':>9}"]))
+    for i, layer in enumerate(ours):
+        other = base[i] if base and i < len(base) and base[i]["name"] == layer["name"] else None
+        cells = [
+            f"{layer['name'][:28]:28}",
+            f"{layer['rows']:7d}",
+            f"{layer.get('cin', ''):>4}",
+            f"{layer.get('cout', ''):>4}",
+            f"{layer['gflop']:6.2f}" if "gflop" in layer else f"{'':6}",
+            f"{layer['mbytes']:6.0f}" if "mbytes" in layer else f"{'':6}",
+            f"{layer['seconds'] * 1e3:7.1f}",
+            f"{layer['gflops_per_s']:6.1f}" if "gflops_per_s" in layer else f"{'':6}",
+            f"{other['seconds'] * 1e3:8.1f}" if other else f"{'-':>8}",
+            f"{other['gflops_per_s']:9.1f}" if other and "gflops_per_s" in other else f"{'':9}",
+        ]
+        print(" ".join(cells))
+    for kind in ("map", "SubmanifoldConv", "StridedConv", "TransposedConv", "BatchNorm", "ReLU", "PointwiseConv"):
+        mine = sum(layer["seconds"] for layer in ours if layer["kind"] == kind)
+        theirs = sum(layer["seconds"] for layer in base or [] if layer["kind"] == kind)
+        print(f"  {kind:18} {mine * 1e3:7.1f} ms" + (f"   baseline {theirs * 1e3:7.1f} ms" if base else ""))
 
 
 def print_table(results: list[dict]) -> None:

@@ -88,11 +88,50 @@ void accumulate_sized(const float *x, const float *w, const i64 *rows_in, const 
     accumulate_block<CIN, COUT, C0, NV, 1>(x, w, rows_in, rows_out, rest, end, out);
     if constexpr (C0 + 8 * NV < COUT) accumulate_sized<CIN, COUT, C0 + 8 * NV>(x, w, rows_in, rows_out, p, end, out);
 }
+
+// acc (cin, 8 NV) += sum over q in [p, end) of outer(x[rows_x[q]], g[rows_g[q]]), four pairs a step: each
+// accumulator row is loaded and stored once for four products.
+template <int NV>
+void outer_sized(const float *x, const float *g, const i64 *rows_x, const i64 *rows_g, i64 p, i64 end, i64 cin,
+                 float *acc) {
+    constexpr int cout = 8 * NV;
+    for (; p + 4 <= end; p += 4) {
+        const float *xr[4], *gr[4];
+        for (int q = 0; q < 4; ++q) {
+            xr[q] = x + rows_x[p + q] * cin;
+            gr[q] = g + rows_g[p + q] * cout;
+        }
+        for (i64 i = 0; i < cin; ++i) {
+            const __m256 a0 = _mm256_broadcast_ss(xr[0] + i), a1 = _mm256_broadcast_ss(xr[1] + i);
+            const __m256 a2 = _mm256_broadcast_ss(xr[2] + i), a3 = _mm256_broadcast_ss(xr[3] + i);
+            float *row = acc + i * cout;
+            for (int v = 0; v < NV; ++v) {
+                __m256 sum = _mm256_mul_ps(a0, _mm256_loadu_ps(gr[0] + 8 * v));
+                sum = _mm256_fmadd_ps(a1, _mm256_loadu_ps(gr[1] + 8 * v), sum);
+                __m256 more = _mm256_mul_ps(a2, _mm256_loadu_ps(gr[2] + 8 * v));
+                more = _mm256_fmadd_ps(a3, _mm256_loadu_ps(gr[3] + 8 * v), more);
+                _mm256_storeu_ps(row + 8 * v, _mm256_add_ps(_mm256_loadu_ps(row + 8 * v), _mm256_add_ps(sum, more)));
+            }
+        }
+    }
+    for (; p < end; ++p) {
+        const float *xr = x + rows_x[p] * cin, *gr = g + rows_g[p] * cout;
+        for (i64 i = 0; i < cin; ++i) {
+            const __m256 a = _mm256_broadcast_ss(xr + i);
+            for (int v = 0; v < NV; ++v)
+                _mm256_storeu_ps(acc + i * cout + 8 * v,
+                                 _mm256_fmadd_ps(a, _mm256_loadu_ps(gr + 8 * v), _mm256_loadu_ps(acc + i * cout + 8 * v)));
+        }
+    }
+}
 #else
 constexpr bool kSizedKernels = false;
 
 template <int CIN, int COUT>
 void accumulate_sized(const float *, const float *, const i64 *, const i64 *, i64, i64, float *) {}
+
+template <int NV>
+void outer_sized(const float *, const float *, const i64 *, const i64 *, i64, i64, i64, float *) {}
 #endif
 
 // The same for channel counts known only at run time.
@@ -189,6 +228,15 @@ void weight_grad_pairs(Array<const T, 2> x, Array<const T, 2> g, Array<const i64
     const i64 *s = src.data(), *d = dst.data(), *b = bounds.data();
     T *gw = grad_w.data();
     auto outer = [&](const i64 *rows_x, const i64 *rows_g, i64 p, i64 end, T *__restrict acc) {
+        if constexpr (std::is_same_v<T, float>) {
+            if (kSizedKernels && cout % 8 == 0 && cout <= 96) {
+                constexpr void (*sized[])(const float *, const float *, const i64 *, const i64 *, i64, i64, i64,
+                                          float *) = {outer_sized<1>, outer_sized<2>, outer_sized<3>, outer_sized<4>,
+                                                      outer_sized<5>, outer_sized<6>, outer_sized<7>, outer_sized<8>,
+                                                      outer_sized<9>, outer_sized<10>, outer_sized<11>, outer_sized<12>};
+                return sized[cout / 8 - 1](xs, gs, rows_x, rows_g, p, end, cin, acc);
+            }
+        }
         for (; p < end; ++p) {
             const T *__restrict xr = xs + rows_x[p] * cin;
             const T *__restrict gr = gs + rows_g[p] * cout;
