@@ -2,6 +2,7 @@
 
     python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--threads N] [--workers W ...]
                                         [--no-baselines] [--long 0] [--memory-only]
+                                        [--baseline CHECKOUT] [--dufomap-python PYTHON]
 
 Drives: the real ../shared/data/kitti_traffic_78 (HDL-64E, 78 scans; MOSMAP_DATA) and a simulated hdl64
 drive of --sim-scans scans, each with the default config, without and with --baselines (same process,
@@ -11,11 +12,17 @@ threads' time, which overlaps the other stages: total Hz is the wall clock's. --
 N-scan simulated drive without baselines and samples the process's resident memory every 50 scans (the
 belief and the local map are bounded by range; the TSDF grows with the mapped area); --memory-only runs
 just that drive (memory needs no quiet machine, speed does) and prints each sample to stderr as it is taken.
+`--baseline CHECKOUT` also runs another checkout's `mosmap run` (its .venv, default config, no baselines) on
+each speed drive, and `--dufomap-python` DUFOMap (tools/dufomap_run.py in a venv with `pip install dufomap`;
+default $MOSMAP_DUFOMAP_VENV/bin/python, ../dufomap-venv beside the checkout) on the same scans with the poses
+our run wrote, resolution 0.1, d_s 0.2, d_p 2, all cores: wall seconds and the ratio to ours, same run.
 Prints a table and a JSON document.
 """
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -25,7 +32,9 @@ import torch
 from mapping.datasets import open_drive
 from mapping.pipeline import PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
 from mapping.simulation import simulate
-from tools.parity import DATA
+from tools.parity import DATA, ROOT
+
+DUFOMAP_PYTHON = Path(os.environ.get("MOSMAP_DUFOMAP_VENV", ROOT.parent / "dufomap-venv")) / "bin" / "python"
 
 STAGES = ("read", "odometry", "mos", "belief", "tsdf", "baseline", "write", "total")
 
@@ -59,6 +68,29 @@ def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, m
     }
 
 
+def run_baseline(checkout: Path, drive_path: Path, out: Path, workers: int) -> dict:
+    """Another checkout's `mosmap run` (its own .venv) on the drive, default config: its pipeline seconds (the same
+    clock as ours: the scans, not the process start or the meshes after them) and timings."""
+    python = checkout / ".venv" / "bin" / "python"
+    if not python.is_file():
+        raise SystemExit(f"error: {checkout}: no .venv/bin/python (install that checkout into its own venv)")
+    command = [str(python), "-m", "mapping.cli", "run", str(drive_path), "--out", str(out), "--overwrite"]
+    subprocess.run([*command, "--workers", str(workers)], cwd=checkout, check=True, capture_output=True)
+    metrics = json.loads((out / "metrics.json").read_text())
+    return {
+        "seconds": metrics["timings"]["total"]["seconds"],
+        "timings": metrics["timings"],
+        "peak_mb": metrics["peak_memory_mb"],
+    }
+
+
+def run_dufomap(python: Path, drive_path: Path, poses: Path) -> dict:
+    """tools/dufomap_run.py in DUFOMap's venv on the drive's scans with our poses."""
+    velodyne = next(p for p in (drive_path / "velodyne", drive_path) if p.is_dir() and any(p.glob("*.bin")))
+    command = [str(python), str(ROOT / "tools" / "dufomap_run.py"), str(velodyne), str(poses)]
+    return json.loads(subprocess.run(command, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", type=Path, default=None)
@@ -68,6 +100,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="scans predicted at once")
     parser.add_argument("--no-baselines", action="store_true", help="skip the runs with --baselines")
     parser.add_argument("--memory-only", action="store_true", help="skip the speed drives (needs --long)")
+    parser.add_argument("--baseline", type=Path, help="another checkout (with its own .venv) run on the same drives")
+    parser.add_argument("--dufomap-python", type=Path, default=DUFOMAP_PYTHON, help="a venv's python with dufomap")
     args = parser.parse_args()
     if args.memory_only and not args.long:
         parser.error("--memory-only needs --long N")
@@ -85,6 +119,14 @@ def main() -> None:
                 for workers in args.workers:
                     key = f"{name}{' + baselines' if baselines else ''}, {workers} at once"
                     results[key] = run(path, work / "out", predictor, baselines, workers)
+                    if baselines or workers != max(args.workers):
+                        continue
+                    if args.baseline:
+                        results[key]["baseline"] = run_baseline(args.baseline, path, work / "base_out", workers)
+                    if args.dufomap_python.is_file():
+                        results[key]["dufomap"] = run_dufomap(
+                            args.dufomap_python, path, work / "out" / "poses_kitti.txt"
+                        )
         if args.long:
             long_drive = simulate(work / "long", "hdl64", args.long, seed=4)
             workers = max(args.workers)
@@ -96,6 +138,12 @@ def main() -> None:
     for key, r in results.items():
         hz = [f"{r['timings'][s]['hz']:.2f}" if s in r["timings"] else "-" for s in STAGES]
         print(f"| {key} | {r['scans']} | " + " | ".join(hz) + f" | {r['peak_mb']:.0f} |")
+    for key, r in results.items():
+        ours = r["timings"]["total"]["seconds"]
+        for name, other in (("baseline", r.get("baseline")), ("DUFOMap", r.get("dufomap"))):
+            if other:
+                seconds = other["seconds"]
+                print(f"{key}: {name} {seconds:.1f} s, ours {ours:.1f} s ({seconds / ours:.2f}x ours)")
     for key, r in results.items():
         if r["memory_mb"]:
             print(f"{key}: resident MB every 50 scans: " + ", ".join(f"{mb:.0f}" for _, mb in r["memory_mb"]))
