@@ -47,10 +47,13 @@ from mapping.io.semantic_kitti import STATIC, moving_targets, write_labels, writ
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, OdometryResult, transform
 from mapping.tsdf import TSDFVolume
+from mapping.tsdf.tiles import merge_tiles
 from mos.metrics import MOVING, IoUCounts
 from mosmap_common import DataError, numba_is_threadsafe, set_thread_count, within_range, write_text_atomic
 
 MOVING_LABEL = 251
+# A merged mesh of more triangles is left as tiles alone: ~1 GB of PLY and as much memory to build it.
+MERGE_MAX_FACES = 20_000_000
 OUTPUT_FILES = (
     "meshes",
     "labels",
@@ -127,6 +130,12 @@ class OutputsSection(BaseModel):
     save_static_scans: bool = False
     static_map_voxel: float = Field(0.1, gt=0, description="voxel of static_map.ply's downsampling (metres)")
     report: bool = True
+    tile_size: float = Field(
+        51.2, gt=0, description="side of the square mesh tiles in meshes/tiles/ (metres, rounded to whole blocks)"
+    )
+    merge_meshes: bool = Field(
+        True, description=f"also write meshes/NAME.* merged from the tiles while under {MERGE_MAX_FACES:,} triangles"
+    )
 
 
 class PipelineConfig(BaseModel):
@@ -503,26 +512,57 @@ class StaticMapPipeline:
         write_labels(self.out / "labels" / folder / f"{name}.label", labels)
 
     def _write_outputs(self) -> dict:
+        """Everything but the labels (written scan by scan): first what needs no meshing (static map, poses,
+        config, metrics), so that a failure while meshing loses none of it; then each volume's mesh tile by
+        tile (meshes/tiles/NAME/IX_IY.ply, meshes/tiles/index.json), merged into meshes/NAME.* while it fits,
+        and the metrics again with the mesh scores, and the report."""
         from mapping.report import metrics_document, write_report
 
         out, c, t = self.out, self.config, time.perf_counter()
-        meshes = {}
-        for name, volume in self.volumes.items():
-            mesh = volume.extract_mesh(min_weight=c.tsdf.min_weight)
-            meshes[name] = mesh
-            save_mesh(mesh, out / "meshes" / f"{name}.{c.outputs.mesh_format}")
         write_ply_points(out / "static_map.ply", self.static_map.points())
         poses = np.array(self.poses)
         write_kitti_poses(out / "poses_kitti.txt", poses)
         write_tum_poses(out / "poses_tum.txt", poses, np.array(self.times))
-        self.state.timed("write", t)
-        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        metrics = metrics_document(self, meshes, peak_mb)
         write_text_atomic(out / "config.yaml", c.to_yaml())
-        write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=1))
+        self._write_metrics(metrics_document(self, {}, self._peak_mb()))
+        meshes = self._write_meshes()
+        self.state.timed("write", t)
+        metrics = metrics_document(self, meshes, self._peak_mb())
+        self._write_metrics(metrics)
         if c.outputs.report:
             write_report(out, metrics, meshes, self.removed.points())
         return metrics
+
+    def _write_meshes(self) -> dict:
+        """Each volume's tiles and tile index; returns the merged meshes (empty where over MERGE_MAX_FACES)."""
+        out, c = self.out, self.config
+        tile_blocks = max(1, round(c.outputs.tile_size / (8 * c.tsdf.voxel_size)))
+        index, meshes = {"tile_size_m": tile_blocks * 8 * c.tsdf.voxel_size, "meshes": {}}, {}
+        for name, volume in self.volumes.items():
+            tiles, entries = [], []
+            for tile in volume.extract_tiles(c.tsdf.min_weight, tile_blocks):
+                if len(tile.mesh.faces) == 0:
+                    continue
+                path = save_mesh(tile.mesh, out / "meshes" / "tiles" / name / f"{tile.name}.ply")
+                low, high = tile.mesh.bounds
+                bounds = [[*tile.low_xy, float(low[2])], [*tile.high_xy, float(high[2])]]
+                entries.append({"tile": list(tile.index), "file": str(path.relative_to(out / "meshes" / "tiles"))})
+                entries[-1].update(bounds=bounds, triangles=len(tile.mesh.faces))
+                tiles.append(tile.mesh)
+            index["meshes"][name] = entries
+            faces = sum(len(m.faces) for m in tiles)
+            meshes[name] = merge_tiles(tiles if c.outputs.merge_meshes and faces <= MERGE_MAX_FACES else [])
+            if len(meshes[name].faces) or not faces:
+                save_mesh(meshes[name], out / "meshes" / f"{name}.{c.outputs.mesh_format}")
+        write_text_atomic(out / "meshes" / "tiles" / "index.json", json.dumps(index, indent=1))
+        return meshes
+
+    def _write_metrics(self, metrics: dict) -> None:
+        write_text_atomic(self.out / "metrics.json", json.dumps(metrics, indent=1))
+
+    @staticmethod
+    def _peak_mb() -> float:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def prepare_output(out: str | os.PathLike, config: PipelineConfig, overwrite: bool = False) -> Path:

@@ -75,7 +75,7 @@ def metrics_document(pipeline, meshes: dict, peak_mb: float) -> dict:
         "static_map": {name: static_map_scores(counts) for name, counts in state.map_counts.items()},
     }
     reference = pipeline.drive.static_mesh
-    if reference is not None and state.scores:
+    if reference is not None and state.scores and meshes:
         truth = pipeline.truth
         document["meshes"] = mesh_scores(meshes, reference, truth["moving"].points(), truth["static"].points())
     return document

@@ -2,6 +2,10 @@
 
 import json
 import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -62,6 +66,45 @@ def test_every_output_is_written_with_one_label_per_input_point(drive, oracle_ru
     assert "## Moving object segmentation" in (out / "report.md").read_text()
     assert (out / "figures" / "meshes_top.png").stat().st_size > 10000
     assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+
+
+def test_meshes_are_written_as_tiles_with_an_index(drive, tmp_path):
+    """Tiles of 8 m (10 blocks): several a mesh, each file listed with its bounds; together the merged mesh."""
+    out = tmp_path / "run"
+    _run(drive, out, outputs={"tile_size": 8.0, "report": False})
+    index = json.loads((out / "meshes" / "tiles" / "index.json").read_text())
+    assert index["tile_size_m"] == pytest.approx(8.0)
+    for name in ("belief", "raw"):
+        merged, tiles = load_mesh(out / "meshes" / f"{name}.ply"), index["meshes"][name]
+        assert len(tiles) > 3 and sum(t["triangles"] for t in tiles) == len(merged.faces)
+        for tile in tiles:
+            mesh = load_mesh(out / "meshes" / "tiles" / tile["file"])
+            (low, high), (x0, y0, z0), (x1, y1, z1) = mesh.bounds, *tile["bounds"]
+            assert len(mesh.faces) == tile["triangles"] and low[2] == pytest.approx(z0) and high[2] == pytest.approx(z1)
+            assert x0 - 0.2 <= low[0] and high[0] <= x1 + 0.2 and y0 - 0.2 <= low[1] and high[1] <= y1 + 0.2
+
+
+def test_a_crash_while_meshing_loses_no_label_pose_or_metric(drive, tmp_path):
+    """The process killed by SIGSEGV when meshing starts (as Open3D did on huge volumes): labels, poses, the
+    static map and metrics are already complete on disk."""
+    out = tmp_path / "run"
+    script = f"""
+import os, signal
+from mapping.datasets import open_drive
+from mapping.pipeline import PipelineConfig, StaticMapPipeline, prepare_output
+from tests.oracle import OraclePredictor
+StaticMapPipeline._write_meshes = lambda self: os.kill(os.getpid(), signal.SIGSEGV)
+config = PipelineConfig()
+prepare_output({str(out)!r}, config)
+StaticMapPipeline(open_drive({str(drive)!r}), {str(out)!r}, config, OraclePredictor({str(drive)!r})).run()
+"""
+    result = subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).parents[1], capture_output=True)
+    assert result.returncode == -signal.SIGSEGV
+    assert len(read_kitti_poses(out / "poses_kitti.txt")) == SCANS
+    assert len(list((out / "labels" / "belief").glob("*.label"))) == SCANS
+    assert json.loads((out / "metrics.json").read_text())["scans"] == SCANS
+    assert len(read_ply_points(out / "static_map.ply")) > 10000
+    assert not (out / "meshes").exists()
 
 
 def test_labels_follow_the_belief_the_scan_and_the_mask(drive, oracle_run):

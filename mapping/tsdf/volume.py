@@ -9,10 +9,14 @@ so memory grows with the observed surface, never with the scene's bounding box. 
 (Python <= 3.10, numpy < 2) is only the reference of the parity fixtures: tools/vdbfusion_parity.py.
 """
 
+from collections.abc import Iterator
+
 import numpy as np
 import trimesh
 
 from belief.voxel_hash import AXIS_OFFSET, unpack_keys
+from mapping.tsdf.mesh import mesh_from_blocks
+from mapping.tsdf.tiles import Tile, merge_tiles, tile_meshes
 
 # Measured with benchmarks/bench_tsdf.py on 2 cores (see the README): one thread integrates KITTI-sized
 # scans faster than two, because the two-thread path records and then fuses every update.
@@ -27,6 +31,11 @@ _POOL_GROWTH = 4
 _MAX_RECORDS = 1 << 22
 # Block coordinates fit the 21 bits an axis of the packed keys (belief.voxel_hash), voxel indices 24.
 MAX_BLOCK_COORD = AXIS_OFFSET - 1
+# Open3D's VoxelBlockGrid meshing crashed the process (SIGSEGV) on 300k+ blocks in one call, and ran on 200k: a
+# volume of more blocks than this is meshed tile by tile (mapping.tsdf.tiles) and the tiles merged.
+MAX_BLOCKS_PER_MESHING = 100_000
+# Tiles of a large volume's mesh: squares of this many blocks a side (64 blocks = 51.2 m at 0.1 m voxels).
+MESH_TILE_BLOCKS = 64
 
 
 def _check_points(points: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -96,8 +105,16 @@ class TSDFVolume:
 
     def extract_mesh(self, min_weight: float = 0.0) -> trimesh.Trimesh:
         """Marching-cubes mesh of the zero crossing (world metres), VDBFusion's fill_holes=False rules:
-        a cube is meshed only when all 8 corner voxels are observed with weight >= min_weight."""
-        return self._impl.extract_mesh(float(min_weight))
+        a cube is meshed only when all 8 corner voxels are observed with weight >= min_weight. A volume of
+        more than MAX_BLOCKS_PER_MESHING blocks is meshed in tiles and merged: the same triangles."""
+        if self.n_blocks <= MAX_BLOCKS_PER_MESHING:
+            return mesh_from_blocks(*self._impl.blocks(), self.voxel_size, float(min_weight))
+        return merge_tiles([tile.mesh for tile in self.extract_tiles(min_weight)])
+
+    def extract_tiles(self, min_weight: float = 0.0, tile_blocks: int = MESH_TILE_BLOCKS) -> Iterator[Tile]:
+        """The mesh in square tiles of `tile_blocks` x `tile_blocks` blocks (mapping.tsdf.tiles), one Open3D
+        call a tile: their union is `extract_mesh`'s triangles, each exactly once."""
+        yield from tile_meshes(*self._impl.blocks(), self.voxel_size, float(min_weight), tile_blocks)
 
     @property
     def n_blocks(self) -> int:
@@ -230,7 +247,7 @@ class _BlockHash:
                 self._max_blocks(),
             )
 
-    def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""
         partition, slot = np.nonzero(self._keys != self._k.EMPTY_KEY)
         rows = self._index[partition, slot]
@@ -239,12 +256,7 @@ class _BlockHash:
         return coords, pool[..., 0], pool[..., 1]
 
     def voxels(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        block_coords, tsdf, weights = self._blocks()
+        block_coords, tsdf, weights = self.blocks()
         block, local = np.nonzero(weights > 0)
         offsets = np.stack([local & 7, (local >> 3) & 7, (local >> 6) & 7], 1)
         return block_coords[block] * 8 + offsets, tsdf[block, local], weights[block, local]
-
-    def extract_mesh(self, min_weight: float) -> trimesh.Trimesh:
-        from mapping.tsdf.mesh import mesh_from_blocks
-
-        return mesh_from_blocks(*self._blocks(), self._volume.voxel_size, min_weight)
