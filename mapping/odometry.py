@@ -186,9 +186,15 @@ class Odometry:
                 kernel=sigma,
             )
         else:
-            new_pose = np.asarray(pose, dtype=np.float64)
+            new_pose = np.array(pose, dtype=np.float64)
             if new_pose.shape != (4, 4) or not np.isfinite(new_pose).all():
                 raise ValueError(f"pose must be a finite (4, 4) matrix, got shape {new_pose.shape}")
+            # Poses read from text (and composed) drift from orthogonal by ~1e-12, which KISS-ICP's Sophus
+            # aborts the process on: the nearest rotation instead.
+            u, _, vt = np.linalg.svd(new_pose[:3, :3])
+            if np.linalg.det(u @ vt) < 0 or not np.allclose(u @ vt, new_pose[:3, :3], atol=1e-4):
+                raise ValueError("pose's upper-left 3x3 block is not a rotation")
+            new_pose[:3, :3] = u @ vt
         kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
         kiss.local_map.update(frame_downsample, new_pose)
         kiss.last_delta = np.linalg.inv(kiss.last_pose) @ new_pose

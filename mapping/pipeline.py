@@ -46,8 +46,9 @@ from mapping.io.poses import write_kitti_poses, write_tum_poses
 from mapping.io.semantic_kitti import STATIC, moving_targets, write_labels, write_scan
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, OdometryResult, transform
+from mapping.spill import TileSpill
 from mapping.tsdf import TSDFVolume
-from mapping.tsdf.tiles import merge_tiles
+from mapping.tsdf.tiles import merge_tiles, mesh_tiles
 from mos.metrics import MOVING, IoUCounts
 from mosmap_common import DataError, numba_is_threadsafe, set_thread_count, within_range, write_text_atomic
 
@@ -65,7 +66,10 @@ OUTPUT_FILES = (
     "report.md",
     "figures",
     "config.yaml",
+    ".tiles",
 )
+# Every this many scans the stores write out the tiles the sensor has left (mapping.spill).
+SPILL_EVERY = 20
 
 
 class DataConfig(BaseModel):
@@ -312,6 +316,44 @@ class VoxelPoints:
         rows = self._hash.live_rows()
         return self._hash.columns["sum"][rows] / self._hash.columns["count"][rows, None]
 
+    def _tiles(self, side: float) -> tuple[np.ndarray, np.ndarray]:
+        """Live rows and the (R, 2) tile of each voxel centre."""
+        rows = self._hash.live_rows()
+        return rows, np.floor(self._hash.voxel_centers(rows)[:, :2] / side).astype(np.int64)
+
+    def resident_tiles(self, side: float) -> np.ndarray:
+        """(T, 2) tiles of `side` metres holding voxels: mapping.spill's store interface."""
+        return np.unique(self._tiles(side)[1], axis=0)
+
+    def pop_tiles(self, side: float, tiles: set[tuple[int, int]]) -> dict[tuple[int, int], dict[str, np.ndarray]]:
+        """Remove these tiles' voxels; returns each tile's keys, point sums and counts."""
+        rows, tile = self._tiles(side)
+        out, taken = {}, []
+        for ix, iy in sorted(tiles):
+            mine = rows[(tile[:, 0] == ix) & (tile[:, 1] == iy)]
+            if len(mine):
+                columns = self._hash.columns
+                out[(ix, iy)] = {
+                    "keys": self._hash.row_keys[mine],
+                    "sum": columns["sum"][mine],
+                    "count": columns["count"][mine],
+                }
+                taken.append(mine)
+        if taken:
+            self._hash.remove(np.concatenate(taken))
+        return out
+
+    def put(self, arrays: dict[str, np.ndarray]) -> None:
+        """Take back voxels `pop_tiles` gave (none of them present)."""
+        rows = self._hash.find_or_insert(arrays["keys"])
+        self._hash.columns["sum"][rows] += arrays["sum"]
+        self._hash.columns["count"][rows] += arrays["count"]
+
+    @staticmethod
+    def points_of(arrays: dict[str, np.ndarray]) -> np.ndarray:
+        """The mean points of one tile as `pop_tiles` gives it."""
+        return arrays["sum"] / arrays["count"][:, None]
+
 
 class StaticMapPipeline:
     """`mosmap run` on one drive: `StaticMapPipeline(drive, out, config).run()` writes OUT and returns metrics.
@@ -340,6 +382,16 @@ class StaticMapPipeline:
         self.times: list[float] = []
         self.removed = VoxelPoints(0.2)
         self.truth = {"moving": VoxelPoints(0.1), "static": VoxelPoints(0.1)}
+        self.tile_blocks = max(1, round(c.outputs.tile_size / (8 * c.tsdf.voxel_size)))
+        stores = {f"tsdf_{name}": volume for name, volume in self.volumes.items()}
+        stores.update(
+            static_map=self.static_map, removed=self.removed, **{f"truth_{k}": v for k, v in self.truth.items()}
+        )
+        # A store is updated with points within max_range of a sensor position (plus the truncation band).
+        side, reach = self.tile_blocks * 8 * c.tsdf.voxel_size, c.odometry.max_range + c.tsdf.sdf_trunc + 1.0
+        self.spills = {
+            name: TileSpill(store, self.out / ".tiles" / name, side, reach) for name, store in stores.items()
+        }
 
     def _volume(self) -> TSDFVolume:
         t = self.config.tsdf
@@ -438,6 +490,7 @@ class StaticMapPipeline:
         (scan_logits, map_logits), seconds = scan.prediction.result()
         state.add_seconds("mos", seconds)
         t = time.perf_counter()
+        self._visit(result.position, "truth_moving", "truth_static", "tsdf_raw")
         if scan.targets is not None:
             self.truth["moving"].add(world[scan.targets == MOVING])
             self.truth["static"].add(world[scan.targets == 0])
@@ -466,6 +519,11 @@ class StaticMapPipeline:
         stamp = self.drive.scan_time(scan.index)
         self.times.append(scan.index * self.config.data.scan_period if stamp is None else stamp)
         state.processed += 1
+        if state.processed % SPILL_EVERY == 0:
+            t = time.perf_counter()
+            for spill in self.spills.values():
+                spill.leave(result.position)
+            state.timed("write", t)
         pending = PendingScan(
             scan.index, scan.name, scan.n_input, scan.rows, world, result.pose, scan_logits, scan.targets, scan.labels
         )
@@ -487,6 +545,7 @@ class StaticMapPipeline:
         self.state.score("belief with delay", predicted["belief"], scan.labels)
         self.state.count_map("belief", static, scan.targets)
         t = self.state.timed("belief", t)
+        self._visit(scan.pose[:3, 3], "tsdf_belief", "static_map", "removed")
         self.volumes["belief"].integrate(scan.world[static], scan.pose[:3, 3])
         self.static_map.add(scan.world[static])
         self.removed.add(scan.world[~static])
@@ -504,8 +563,18 @@ class StaticMapPipeline:
         predicted = scan_labels(n_input, rows, moving)
         self.state.score("4DMOS-style", predicted, truth)
         self.state.count_map("4dmos", ~moving, targets)
+        self._visit(pose[:3, 3], "tsdf_4dmos")
         self.volumes["4dmos"].integrate(world[~moving], pose[:3, 3])
         self._write_labels("4dmos", name, predicted)
+
+    def _visit(self, position: np.ndarray, *stores: str) -> None:
+        """Read back the tiles of these stores near `position` (3,) before they are updated from there."""
+        for name in stores:
+            self.spills[name].visit(position)
+
+    @property
+    def tiles_on_disk(self) -> int:
+        return sum(len(spill.on_disk) for spill in self.spills.values())
 
     def _write_labels(self, folder: str, name: str, labels: np.ndarray) -> None:
         """labels/FOLDER/NAME.label: one label a point of the input scan (`scan_labels`)."""
@@ -519,6 +588,10 @@ class StaticMapPipeline:
         from mapping.report import metrics_document, write_report
 
         out, c, t = self.out, self.config, time.perf_counter()
+        for name in ("static_map", "removed", "truth_moving", "truth_static"):
+            tiles, read = self.spills[name].everything()
+            for tile in tiles:
+                self.spills[name].store.put(read(tile))
         write_ply_points(out / "static_map.ply", self.static_map.points())
         poses = np.array(self.poses)
         write_kitti_poses(out / "poses_kitti.txt", poses)
@@ -526,6 +599,7 @@ class StaticMapPipeline:
         write_text_atomic(out / "config.yaml", c.to_yaml())
         self._write_metrics(metrics_document(self, {}, self._peak_mb()))
         meshes = self._write_meshes()
+        shutil.rmtree(out / ".tiles", ignore_errors=True)
         self.state.timed("write", t)
         metrics = metrics_document(self, meshes, self._peak_mb())
         self._write_metrics(metrics)
@@ -535,12 +609,17 @@ class StaticMapPipeline:
 
     def _write_meshes(self) -> dict:
         """Each volume's tiles and tile index; returns the merged meshes (empty where over MERGE_MAX_FACES)."""
-        out, c = self.out, self.config
-        tile_blocks = max(1, round(c.outputs.tile_size / (8 * c.tsdf.voxel_size)))
+        out, c, tile_blocks = self.out, self.config, self.tile_blocks
         index, meshes = {"tile_size_m": tile_blocks * 8 * c.tsdf.voxel_size, "meshes": {}}, {}
-        for name, volume in self.volumes.items():
+        for name in self.volumes:
             tiles, entries = [], []
-            for tile in volume.extract_tiles(c.tsdf.min_weight, tile_blocks):
+            stored, read = self.spills[f"tsdf_{name}"].everything()
+
+            def blocks_of(tile, read=read):
+                arrays = read(tile)
+                return None if arrays is None else (arrays["coords"], arrays["tsdf"], arrays["weights"])
+
+            for tile in mesh_tiles(stored, blocks_of, c.tsdf.voxel_size, c.tsdf.min_weight, tile_blocks):
                 if len(tile.mesh.faces) == 0:
                     continue
                 path = save_mesh(tile.mesh, out / "meshes" / "tiles" / name / f"{tile.name}.ply")

@@ -97,6 +97,19 @@ def test_bad_input_is_rejected_clearly():
         Odometry(OdometryConfig(deskew=True)).register(np.full((10, 3), 5.0), np.zeros(3))
     with pytest.raises(ValueError, match="min_range"):
         OdometryConfig(min_range=50.0, max_range=10.0)
+    with pytest.raises(ValueError, match="not a rotation"):
+        Odometry().register(np.random.default_rng(0).normal(size=(500, 3)) * 10, pose=np.diag([1.0, 1.0, -1.0, 1.0]))
+
+
+def test_a_given_pose_a_hair_off_orthogonal_is_taken_as_its_rotation():
+    """Ground-truth poses from text are orthogonal to ~1e-12 only; KISS-ICP's Sophus aborted the process on them."""
+    pose = np.eye(4)
+    pose[:3, :3] += np.array([[0, -3e-14, 1.4e-12], [-3e-14, 0, -7e-13], [1.4e-12, -7e-13, 0]])
+    pose[:3, 3] = [1.0, 2.0, 0.0]
+    points = np.random.default_rng(1).normal(size=(2000, 3)) * 10
+    result = Odometry().register(points, pose=pose)
+    np.testing.assert_allclose(result.pose, pose, atol=1e-9)
+    np.testing.assert_allclose(result.pose[:3, :3] @ result.pose[:3, :3].T, np.eye(3), atol=1e-15)
 
 
 def simulate_drive(root, sensor: str, scans: int, seed: int = 3):

@@ -267,3 +267,58 @@ def test_a_root_of_several_sequences_needs_a_sequence_and_a_root_of_one_runs_it(
     assert result.stderr == f"error: {tmp_path / 'kitti'} holds sequences 00, 01: pass --sequence NN\n"
     assert open_drive(tmp_path / "kitti", sequence="01").folder == tmp_path / "kitti" / "sequences" / "01"
     assert open_drive(tmp_path / "one").folder == tmp_path / "one" / "sequences" / "07"
+
+
+def there_and_back(drive, folder):
+    """A sequence of the drive's scans forwards, then backwards to the start (labels and poses with them)."""
+    source = SemanticKittiSequence(drive)
+    order = [*range(len(source)), *range(len(source) - 1, -1, -1)]
+    (folder / "velodyne").mkdir(parents=True)
+    (folder / "labels").mkdir()
+    for new, old in enumerate(order):
+        name = source.scan_files[old].stem
+        shutil.copy(source.scan_files[old], folder / "velodyne" / f"{new:06d}.bin")
+        shutil.copy(drive / "labels" / f"{name}.label", folder / "labels" / f"{new:06d}.label")
+    rows = (drive / "poses.txt").read_text().splitlines()
+    (folder / "poses.txt").write_text("\n".join(rows[i] for i in order) + "\n")
+    shutil.copy(drive / "calib.txt", folder / "calib.txt")
+    return folder
+
+
+def test_a_drive_that_comes_back_reads_its_tiles_back_and_changes_nothing(tmp_path, monkeypatch):
+    """Tiles of 3.2 m and a 12 m range: the start's tiles go to disk on the way out and come back on the way
+    home. Labels, poses and the static map equal those of a run that kept every tile in memory; the meshes
+    have the same triangles."""
+    drive = there_and_back(simulate(tmp_path / "sim", "hdl64", 24, seed=8), tmp_path / "back")
+    monkeypatch.setattr("mapping.pipeline.SPILL_EVERY", 2)
+    runs = {}
+    for name, tile_size in (("spilled", 3.2), ("in memory", 1000.0)):
+        out = tmp_path / name.replace(" ", "_")
+        config = PipelineConfig.model_validate(
+            {"data": {"gt_poses": True}, "odometry": {"max_range": 12.0}, "outputs": {"tile_size": tile_size}}
+        )
+        prepare_output(out, config)
+        pipeline = StaticMapPipeline(open_drive(drive), out, config, OraclePredictor(drive))
+        pipeline.run()
+        runs[name] = out, pipeline
+    (spilled, pipeline), (kept, _) = runs["spilled"], runs["in memory"]
+    tsdf = pipeline.spills["tsdf_belief"]
+    assert tsdf.written > 5 and tsdf.recalled > 5 and not (spilled / ".tiles").exists()
+    for folder in ("belief", "scan", "map"):
+        for path in sorted((kept / "labels" / folder).glob("*.label")):
+            assert path.read_bytes() == (spilled / "labels" / folder / path.name).read_bytes()
+    assert (kept / "poses_kitti.txt").read_bytes() == (spilled / "poses_kitti.txt").read_bytes()
+    ours, theirs = (np.sort(read_ply_points(out / "static_map.ply"), axis=0) for out in (spilled, kept))
+    np.testing.assert_allclose(ours, theirs, atol=1e-9)
+    for name in ("belief", "raw"):
+        ours, theirs = (load_mesh(out / "meshes" / f"{name}.ply") for out in (spilled, kept))
+        assert len(ours.faces) == len(theirs.faces) > 1000
+        np.testing.assert_allclose(triangle_rows(ours), triangle_rows(theirs), atol=1e-3)
+
+
+def triangle_rows(mesh) -> np.ndarray:
+    """(F, 9) each triangle's corners, corners and rows sorted: a mesh as a set of triangles."""
+    corners = np.round(mesh.vertices[mesh.faces], 6)
+    corners = corners[np.arange(len(corners))[:, None], np.lexsort(corners.transpose(2, 0, 1)[::-1], axis=1)]
+    rows = corners.reshape(len(corners), 9)
+    return rows[np.lexsort(rows.T[::-1])]

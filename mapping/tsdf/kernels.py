@@ -56,6 +56,27 @@ def rehash(old_keys, old_index, new_keys, new_index):
             new_index[s] = old_index[i]
 
 
+@nb.njit(cache=True, nogil=True)
+def block_owners(keys, n_partitions):
+    """(N,) partition of each block key (`block_owner`)."""
+    owners = np.empty(keys.shape[0], np.int64)
+    for i in range(keys.shape[0]):
+        owners[i] = block_owner(keys[i], n_partitions)
+    return owners
+
+
+@nb.njit(cache=True, nogil=True)
+def insert_keys(table_keys, table_index, keys, rows):
+    """Put keys (absent from the table) at their slots with their pool rows; False if one was present."""
+    for i in range(keys.shape[0]):
+        s = _find_slot(table_keys, keys[i])
+        if table_keys[s] != EMPTY_KEY:
+            return False
+        table_keys[s] = keys[i]
+        table_index[s] = rows[i]
+    return True
+
+
 @nb.njit(cache=True, inline="always", error_model="numpy")
 def _axis_setup(direction, inv_dir, voxel, pos, t0):
     """One axis of OpenVDB's DDA::init in float32: (step, next crossing time, time between crossings)."""

@@ -11,7 +11,7 @@ cracks.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +43,9 @@ def tile_of_blocks(block_coords: np.ndarray, tile_blocks: int) -> np.ndarray:
     return np.floor_divide(block_coords[:, :2], tile_blocks)
 
 
+Blocks = tuple[np.ndarray, np.ndarray, np.ndarray]  # coords (B,3) int64, tsdf and weights (B,512) float32
+
+
 def tile_meshes(
     block_coords: np.ndarray,
     tsdf: np.ndarray,
@@ -51,39 +54,50 @@ def tile_meshes(
     min_weight: float,
     tile_blocks: int,
 ) -> Iterator[Tile]:
-    """Mesh every tile that holds blocks, in (ix, iy) order; block arrays as `mesh_from_blocks` takes them.
-
-    Each Open3D call sees at most one tile's blocks and its one-block ring: (tile_blocks + 2)^2 columns.
-    """
-    if tile_blocks < 1:
-        raise ValueError(f"tile_blocks must be at least 1, got {tile_blocks}")
+    """Mesh every tile that holds blocks, in (ix, iy) order; block arrays as `mesh_from_blocks` takes them."""
     if len(block_coords) == 0:
         return
-    tiles = tile_of_blocks(block_coords, tile_blocks)
+    tiles = tile_of_blocks(block_coords, max(1, tile_blocks))
     order = np.lexsort((tiles[:, 1], tiles[:, 0]))
     unique, starts = np.unique(tiles[order], axis=0, return_index=True)
-    # Blocks of the ring around a tile may belong to any of its 8 neighbours: look them up by column.
-    columns = {}
-    for row, (bx, by) in enumerate(block_coords[:, :2].tolist()):
-        columns.setdefault((bx, by), []).append(row)
-    ends = np.append(starts[1:], len(order))
+    rows_of = {tuple(t): order[a:b] for t, a, b in zip(unique.tolist(), starts, [*starts[1:], len(order)], strict=True)}
+
+    def blocks_of(tile: tuple[int, int]) -> Blocks | None:
+        rows = rows_of.get(tile)
+        return None if rows is None else (block_coords[rows], tsdf[rows], weights[rows])
+
+    yield from mesh_tiles(sorted(rows_of), blocks_of, voxel_size, min_weight, tile_blocks)
+
+
+def mesh_tiles(
+    tiles: list[tuple[int, int]],
+    blocks_of: Callable[[tuple[int, int]], Blocks | None],
+    voxel_size: float,
+    min_weight: float,
+    tile_blocks: int,
+) -> Iterator[Tile]:
+    """Mesh `tiles` (sorted) whose blocks `blocks_of(tile)` gives (None: a tile without blocks), each from its
+    blocks and the ring of one block around it that its neighbours hold: one Open3D call a tile, seeing at
+    most (tile_blocks + 2)^2 columns of blocks."""
+    if tile_blocks < 1:
+        raise ValueError(f"tile_blocks must be at least 1, got {tile_blocks}")
     voxel = float(np.float32(voxel_size))
-    for (ix, iy), start, end in zip(unique.tolist(), starts, ends, strict=True):
-        own = order[start:end]
-        low_x, low_y = ix * tile_blocks - 1, iy * tile_blocks - 1
-        high_x, high_y = (ix + 1) * tile_blocks, (iy + 1) * tile_blocks
-        ring = [
-            row
-            for bx in range(low_x, high_x + 1)
-            for by in range(low_y, high_y + 1)
-            if bx in (low_x, high_x) or by in (low_y, high_y)
-            for row in columns.get((bx, by), ())
-        ]
-        rows = np.concatenate([own, np.asarray(ring, dtype=np.int64)])
-        mesh = mesh_from_blocks(block_coords[rows], tsdf[rows], weights[rows], voxel_size, min_weight)
+    for ix, iy in tiles:
+        own = blocks_of((ix, iy))
+        if own is None:
+            continue
+        low, high = np.array([ix, iy]) * tile_blocks - 1, np.array([ix + 1, iy + 1]) * tile_blocks
+        parts = [own]
+        for nx, ny in ((x, y) for x in (ix - 1, ix, ix + 1) for y in (iy - 1, iy, iy + 1) if (x, y) != (ix, iy)):
+            neighbour = blocks_of((nx, ny))
+            if neighbour is not None:
+                near = ((neighbour[0][:, :2] >= low) & (neighbour[0][:, :2] <= high)).all(1)
+                parts.append(tuple(a[near] for a in neighbour))
+        coords, values, weights = (np.concatenate(arrays) for arrays in zip(*parts, strict=True))
+        mesh = mesh_from_blocks(coords, values, weights, voxel_size, min_weight)
         side = tile_blocks * BLOCK * voxel
-        low, high = (ix * side, iy * side), ((ix + 1) * side, (iy + 1) * side)
-        yield Tile((ix, iy), _owned_faces(mesh, (ix, iy), tile_blocks, voxel), len(own), low, high)
+        square = ((ix * side, iy * side), ((ix + 1) * side, (iy + 1) * side))
+        yield Tile((ix, iy), _owned_faces(mesh, (ix, iy), tile_blocks, voxel), len(own[0]), *square)
 
 
 def _owned_faces(mesh: trimesh.Trimesh, index: tuple[int, int], tile_blocks: int, voxel: float) -> trimesh.Trimesh:

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import numpy as np
 import trimesh
 
-from belief.voxel_hash import AXIS_OFFSET, unpack_keys
+from belief.voxel_hash import AXIS_OFFSET, pack_coords, unpack_keys
 from mapping.tsdf.mesh import mesh_from_blocks
 from mapping.tsdf.tiles import Tile, merge_tiles, tile_meshes
 
@@ -121,6 +121,38 @@ class TSDFVolume:
         """Allocated 8^3 voxel blocks: the memory footprint is n_blocks * 4 KiB."""
         return self._impl.n_blocks
 
+    def tile_blocks(self, side: float) -> int:
+        """Blocks along a tile of `side` metres, which must be a whole number of blocks (8 voxels)."""
+        blocks = round(side / (8 * self.voxel_size))
+        if blocks < 1 or not np.isclose(blocks * 8 * self.voxel_size, side, rtol=1e-6):
+            raise ValueError(f"tile side {side} m is not a whole number of {8 * self.voxel_size:g} m blocks")
+        return blocks
+
+    def resident_tiles(self, side: float) -> np.ndarray:
+        """(T, 2) tiles of `side` metres (x, y) holding blocks: mapping.spill's store interface."""
+        coords = unpack_keys(self._impl.live_keys())
+        return np.unique(np.floor_divide(coords[:, :2], self.tile_blocks(side)), axis=0)
+
+    def pop_tiles(self, side: float, tiles: set[tuple[int, int]]) -> dict[tuple[int, int], dict[str, np.ndarray]]:
+        """Remove the blocks of these tiles; returns each tile's block coords (B,3), tsdf and weights (B,512)."""
+        coords, tsdf, weights = self._impl.blocks()
+        tile = np.floor_divide(coords[:, :2], self.tile_blocks(side))
+        wanted = np.array(sorted(tiles), dtype=np.int64).reshape(-1, 2)
+        chosen = (tile[:, None, :] == wanted[None]).all(2) if len(wanted) else np.zeros((len(coords), 0), bool)
+        out = {}
+        for t, (ix, iy) in enumerate(wanted.tolist()):
+            rows = np.flatnonzero(chosen[:, t])
+            if len(rows):
+                out[(ix, iy)] = {"coords": coords[rows], "tsdf": tsdf[rows], "weights": weights[rows]}
+        kept = ~chosen.any(1)
+        if not kept.all():
+            self._impl.replace(coords[kept], tsdf[kept], weights[kept])
+        return out
+
+    def put(self, arrays: dict[str, np.ndarray]) -> None:
+        """Take back blocks `pop_tiles` gave (none of them may be in the volume)."""
+        self._impl.insert(arrays["coords"], arrays["tsdf"], arrays["weights"])
+
     def __repr__(self) -> str:
         return (
             f"TSDFVolume(voxel_size={self.voxel_size:g}, sdf_trunc={self.sdf_trunc:g}, "
@@ -163,10 +195,15 @@ class _BlockHash:
         self._keys, self._index = keys, index
         used = int(self._n_blocks.max())
         if used + self._ray_blocks >= self._pool.shape[1]:
-            rows = max(_POOL_GROWTH * self._pool.shape[1], used + 2 * self._ray_blocks)
-            pool = np.zeros((len(keys), rows, *self._pool.shape[2:]), np.float32)
-            pool[:, :used] = self._pool[:, :used]
-            self._pool = pool
+            self._grow_pool(used + 2 * self._ray_blocks)
+
+    def _grow_pool(self, rows: int) -> None:
+        """Pools of at least `rows` rows (4x the old size or more), the used rows copied."""
+        used = int(self._n_blocks.max())
+        rows = max(_POOL_GROWTH * self._pool.shape[1], rows)
+        pool = np.zeros((len(self._keys), rows, *self._pool.shape[2:]), np.float32)
+        pool[:, :used] = self._pool[:, :used]
+        self._pool = pool
 
     def _max_blocks(self) -> int:
         """Blocks a partition may hold before the kernel pauses: one more ray could then overfill it."""
@@ -246,6 +283,43 @@ class _BlockHash:
                 progress,
                 self._max_blocks(),
             )
+
+    def live_keys(self) -> np.ndarray:
+        return self._keys[self._keys != self._k.EMPTY_KEY]
+
+    def replace(self, coords: np.ndarray, tsdf: np.ndarray, weights: np.ndarray) -> None:
+        """Hold exactly these blocks (B,3) with their (B,512) tsdf and weights: tables and pools rebuilt."""
+        self._clear()
+        self.insert(coords, tsdf, weights)
+
+    def insert(self, coords: np.ndarray, tsdf: np.ndarray, weights: np.ndarray) -> None:
+        """Add blocks (B,3) with their (B,512) tsdf and weights; a block already present is an error."""
+        self.insert_keys(pack_coords(coords), tsdf, weights)
+
+    def insert_keys(self, keys: np.ndarray, tsdf: np.ndarray, weights: np.ndarray) -> None:
+        parts = len(self._keys)
+        owner = self._k.block_owners(keys, parts)
+        for p in range(parts):
+            mine = np.flatnonzero(owner == p)
+            while int(_MAX_LOAD * self._keys.shape[1]) <= self._n_blocks[p] + len(mine) + self._ray_blocks:
+                self._grow()
+            start = int(self._n_blocks[p])
+            rows = np.arange(start, start + len(mine))
+            if rows[-1:].size and rows[-1] >= self._pool.shape[1]:
+                self._grow_pool(rows[-1] + 1)
+            if not self._k.insert_keys(self._keys[p], self._index[p], keys[mine], rows):
+                raise ValueError("insert: a block is already in the volume")
+            self._pool[p, rows, :, 0] = tsdf[mine]
+            self._pool[p, rows, :, 1] = weights[mine]
+            self._n_blocks[p] = start + len(mine)
+        self._cache = self._k.new_block_cache()
+
+    def _clear(self) -> None:
+        self._keys[:] = self._k.EMPTY_KEY
+        self._index[:] = 0
+        self._pool[:, : int(self._n_blocks.max())] = 0
+        self._n_blocks[:] = 0
+        self._cache = self._k.new_block_cache()
 
     def blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All partitions' blocks: coordinates (B,3) int64 and their tsdf, weights (B,512) float32."""

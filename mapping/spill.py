@@ -1,0 +1,111 @@
+"""Tiles of a growing store that the sensor has left, kept on disk and read back when it comes near again.
+
+A store (a TSDF volume's voxel blocks, a set of voxel points) is cut into squares of `side` metres in x and y.
+`TileSpill` keeps in memory the tiles within `reach` metres of where the store is updated, and writes the
+others, once the sensor is more than reach + side away (so a tile does not go back and forth on a boundary),
+to compressed files in `folder` (one `IX_IY.npz` a tile, atomically). Before every update near a tile on disk
+the tile is read back whole, so a drive that loops back fuses into exactly the volume that never left memory.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from mosmap_common import atomic_path
+
+Tile = tuple[int, int]
+# Disk tiles `TileSpill.everything` keeps read: three rows of neighbours and then some.
+RECENT_TILES = 12
+
+
+class SpillableStore(Protocol):
+    """What a store offers `TileSpill`: its tiles in memory, and whole tiles out and back in."""
+
+    def resident_tiles(self, side: float) -> np.ndarray:
+        """(T, 2) int64 indices of the tiles holding data in memory."""
+
+    def pop_tiles(self, side: float, tiles: set[Tile]) -> dict[Tile, dict[str, np.ndarray]]:
+        """Remove these tiles' data from memory and return it, arrays by name, a tile each."""
+
+    def put(self, arrays: dict[str, np.ndarray]) -> None:
+        """Take back one tile's data as `pop_tiles` gave it (its voxels are not in memory)."""
+
+
+def square_distance(tiles: np.ndarray, side: float, position: np.ndarray) -> np.ndarray:
+    """(T,) distance in x, y from `position` (3,) metres to each tile's square (0 inside it)."""
+    low = tiles * side
+    gap = np.maximum(np.maximum(low - position[:2], 0.0), position[:2] - (low + side))
+    return np.hypot(gap[:, 0], gap[:, 1])
+
+
+class TileSpill:
+    """The tiles of one store on disk under `folder`; `visit(position)` before updating the store from there,
+    `leave(position)` to write out what is far; `tiles()` every tile's data at the end, memory or disk."""
+
+    def __init__(self, store: SpillableStore, folder: Path, side: float, reach: float):
+        if not side > 0 or not reach > 0:
+            raise ValueError(f"tile side and reach must be positive, got {side} and {reach}")
+        self.store, self.folder, self.side, self.reach = store, Path(folder), float(side), float(reach)
+        self.on_disk: set[Tile] = set()
+        self.written = self.recalled = 0  # tiles written out and read back so far
+
+    def path(self, tile: Tile) -> Path:
+        return self.folder / f"{tile[0]}_{tile[1]}.npz"
+
+    def visit(self, position: np.ndarray) -> None:
+        """Read back every tile on disk within reach of `position` (3,) metres."""
+        if not self.on_disk:
+            return
+        tiles = np.array(sorted(self.on_disk), dtype=np.int64)
+        for tile in tiles[square_distance(tiles, self.side, position) <= self.reach].tolist():
+            tile = tuple(tile)
+            self.store.put(self.read(tile))
+            self.path(tile).unlink()
+            self.on_disk.discard(tile)
+            self.recalled += 1
+
+    def leave(self, position: np.ndarray) -> int:
+        """Write out the tiles in memory farther than reach + side from `position`; returns how many."""
+        tiles = self.store.resident_tiles(self.side)
+        if len(tiles) == 0:
+            return 0
+        far = tiles[square_distance(tiles, self.side, position) > self.reach + self.side]
+        if len(far) == 0:
+            return 0
+        self.folder.mkdir(parents=True, exist_ok=True)
+        for tile, arrays in self.store.pop_tiles(self.side, {tuple(t) for t in far.tolist()}).items():
+            with atomic_path(self.path(tile)) as tmp, open(tmp, "wb") as file:
+                np.savez_compressed(file, **arrays)
+            self.on_disk.add(tile)
+            self.written += 1
+        return len(far)
+
+    def read(self, tile: Tile) -> dict[str, np.ndarray]:
+        with np.load(self.path(tile)) as stored:
+            return {name: stored[name] for name in stored.files}
+
+    def everything(self) -> tuple[list[Tile], Callable[[Tile], dict[str, np.ndarray] | None]]:
+        """At the end of a drive: every tile (sorted) and a reader of a tile's data (None for a tile without
+        any). The store's tiles move out of it; disk tiles are read on demand, the last few kept, so that
+        neighbouring tiles can be read together while memory holds few of them."""
+        resident = self.store.pop_tiles(self.side, {tuple(t) for t in self.store.resident_tiles(self.side).tolist()})
+        recent: OrderedDict[Tile, dict[str, np.ndarray]] = OrderedDict()
+
+        def read(tile: Tile) -> dict[str, np.ndarray] | None:
+            if tile in resident:
+                return resident[tile]
+            if tile not in self.on_disk:
+                return None
+            if tile not in recent:
+                recent[tile] = self.read(tile)
+                if len(recent) > RECENT_TILES:
+                    recent.popitem(last=False)
+            recent.move_to_end(tile)
+            return recent[tile]
+
+        return sorted(set(resident) | self.on_disk), read
