@@ -16,7 +16,10 @@ endif()
 # off to build a wheel for other machines.
 option(MOSMAP_NATIVE "compile for this machine's CPU (-march=native)" ON)
 
-find_package(Python 3.11 REQUIRED COMPONENTS Interpreter Development.Module)
+find_package(Python 3.11 COMPONENTS Interpreter Development.Module)
+if(NOT Python_Development.Module_FOUND)
+  message(FATAL_ERROR "mosmap builds a C++ core and found no Python headers: install them (Debian/Ubuntu: apt-get install python3-dev)")
+endif()
 find_package(nanobind CONFIG REQUIRED)
 find_package(Threads REQUIRED)
 

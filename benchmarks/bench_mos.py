@@ -1,4 +1,4 @@
-"""Speed and peak memory of the MOS network: mosmap's pure-PyTorch sparse conv vs MinkowskiEngine CPU.
+"""Speed and peak memory of the MOS network: mosmap's sparse conv (its compiled CPU core) vs MinkowskiEngine CPU.
 
     python -m benchmarks.bench_mos [--me-python PYTHON] [--baseline CHECKOUT] [--workload {inference,training}]
                                    [--sizes 100k 300k 330k] [--layers] [--threads T] [--repeats R]

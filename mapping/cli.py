@@ -209,7 +209,7 @@ def train(
         )
     if not resume and (out / STATE).is_file():
         fail(f"{out}: holds a training run; pass --resume to continue it, or choose another --out", status=2)
-    set_thread_count(threads)  # numba's too: validation's fused convs would set torch's to numba's
+    set_thread_count(threads)  # numba's too: a numba parallel call resets OpenMP's count, which torch then takes
     cache_dir = cache or out / "cache"
     document = {
         "train": [str(s.folder) for s in train_sequences],

@@ -1,4 +1,4 @@
-"""Scan2Map moving object segmentation (MapMOS) in pure PyTorch, on CPU or GPU.
+"""Scan2Map moving object segmentation (MapMOS) on PyTorch (a compiled core for the CPU's hot loops), CPU or GPU.
 
     >>> from mos import ScanToMapMOS
     >>> model = ScanToMapMOS.from_checkpoint("mapmos.pt")        # ScanToMapMOS(): default.pt, once it ships

@@ -286,16 +286,16 @@ def there_and_back(drive, folder):
 
 
 def test_a_drive_that_comes_back_reads_its_tiles_back_and_changes_nothing(tmp_path, monkeypatch):
-    """Tiles of 3.2 m and a 12 m range: the start's tiles go to disk on the way out and come back on the way
+    """Tiles of 3.2 m and a 6 m range: the start's tiles go to disk on the way out and come back on the way
     home. Labels, poses and the static map equal those of a run that kept every tile in memory; the meshes
     have the same triangles."""
-    drive = there_and_back(simulate(tmp_path / "sim", "hdl64", 24, seed=8), tmp_path / "back")
+    drive = there_and_back(simulate(tmp_path / "sim", "hdl64", 16, seed=8), tmp_path / "back")
     monkeypatch.setattr("mapping.pipeline.SPILL_EVERY", 2)
     runs = {}
     for name, tile_size in (("spilled", 3.2), ("in memory", 1000.0)):
         out = tmp_path / name.replace(" ", "_")
         config = PipelineConfig.model_validate(
-            {"data": {"gt_poses": True}, "odometry": {"max_range": 12.0}, "outputs": {"tile_size": tile_size}}
+            {"data": {"gt_poses": True}, "odometry": {"max_range": 6.0}, "outputs": {"tile_size": tile_size}}
         )
         prepare_output(out, config)
         pipeline = StaticMapPipeline(open_drive(drive), out, config, OraclePredictor(drive))

@@ -3,6 +3,7 @@
 float32 runs the kernels compiled for the network's channel pairs; float64 and other sizes the general loop.
 """
 
+import numpy as np
 import pytest
 import torch
 
@@ -96,13 +97,48 @@ def test_compiled_merge_walk_on_edge_sets(kernel_size, torch_threads):
         assert torch.equal(merged.pairs, searched.pairs) and torch.equal(merged.bounds, searched.bounds)
 
 
-def test_compiled_core_rejects_mismatched_shapes():
+def test_compiled_core_rejects_bad_arguments_with_an_error_not_a_crash():
+    """Shapes, rows out of range, bounds out of order, both halves of a mirrored pair, unsorted keys, an output
+    it would have to copy: a ValueError or TypeError each, never a segfault or lost results."""
     from mos.sparse.core import core
 
-    x, w = torch.zeros(4, 3).numpy(), torch.zeros(81, 5, 2).numpy()
-    pairs, bounds = torch.zeros(0, dtype=torch.int64).numpy(), torch.zeros(82, dtype=torch.int64).numpy()
+    c = core()
+    x, w, out = np.zeros((4, 3), np.float32), np.zeros((81, 3, 2), np.float32), np.zeros((4, 2), np.float32)
+    bounds = np.zeros(82, np.int64)
+    pair = np.zeros(1, np.int64)
+    one_pair = np.r_[np.zeros(42, np.int64), np.ones(40, np.int64)]  # one pair in slot 41
     with pytest.raises(ValueError, match="shapes"):
-        core().conv_pairs(x, w, pairs, pairs, bounds, True, torch.zeros(4, 2).numpy(), 1)
+        c.conv_pairs(x, np.zeros((81, 5, 2), np.float32), pair[:0], pair[:0], bounds, True, out, 1)
+    with pytest.raises(ValueError, match="rows"):
+        c.conv_pairs(x, w, pair + 10**9, pair, one_pair, True, out, 1)
+    with pytest.raises(ValueError, match="ascend"):
+        c.conv_pairs(x, w, pair, pair, one_pair[::-1].copy(), True, out, 1)
+    both_halves = np.r_[np.zeros(40, np.int64), np.ones(1, np.int64), np.ones(1, np.int64), np.full(40, 2)]
+    with pytest.raises(ValueError, match="centre"):
+        c.conv_pairs(x, w, np.zeros(2, np.int64), np.ones(2, np.int64), both_halves, True, out, 1)
+    with pytest.raises(TypeError):
+        c.conv_pairs(x, w, pair[:0], pair[:0], bounds, True, np.zeros((2, 4), np.float32).T, 1)
+    c.conv_pairs(x + 1, w + 1, pair[:0], pair[:0], bounds, True, out, 10**6)  # a huge thread count is capped
+    assert (out == 3).all()
+    keys = np.array([5, 3, 9], np.int64)
+    args = (np.array([1000, 100, 10, 2, 1]), np.array([1, 1, 1, 1]), np.array([3, 3, 3, 3]))
+    with pytest.raises(ValueError, match="ascend"):
+        c.submanifold_pairs(keys, *args, np.array([[0, 1]]), 81, 1)
+    with pytest.raises(ValueError, match="columns distinct"):
+        c.submanifold_pairs(np.sort(keys), *args, np.array([[0, 1], [0, 1]]), 81, 1)
+    with pytest.raises(ValueError, match="product"):
+        c.submanifold_pairs(np.sort(keys), *args, np.array([[0, 1]]), 80, 1)
+
+
+def test_convs_refuse_features_of_another_voxel_set():
+    cs = scattered_coords(3, 300, spread=5)
+    x = torch.zeros(len(cs) - 1, 4)
+    with pytest.raises(ValueError, match="feature rows"):
+        conv.submanifold_conv(x, torch.zeros(81, 4, 4), submanifold_map(cs, (3, 3, 3, 3)))
+    with pytest.raises(ValueError, match="feature rows"):
+        strided_conv(x, torch.zeros(8, 4, 4), downsampling(cs))
+    with pytest.raises(ValueError, match="feature rows"):
+        transposed_conv(torch.zeros(len(downsampling(cs).child) + 1, 4), torch.zeros(8, 4, 4), downsampling(cs))
 
 
 @pytest.mark.parametrize("cin, cout", [(8, 8), (32, 32), (64, 32), (3, 5)])

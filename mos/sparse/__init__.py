@@ -1,4 +1,5 @@
-"""Sparse 4D convolution in pure PyTorch: sorted packed-key coordinates, kernel maps, convs, modules."""
+"""Sparse 4D convolution on PyTorch: sorted packed-key coordinates, kernel maps, convs, modules; on the CPU
+the hot loops run in the compiled core (mos.sparse.core)."""
 
 from mos.sparse.conv import strided_conv, submanifold_conv, transposed_conv
 from mos.sparse.kernel_map import Downsampling, KernelMap, downsampling, kernel_offsets, submanifold_map

@@ -24,6 +24,8 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
     num_slots, cin, _ = weight.shape
     if len(kernel_map.in_rows) != num_slots:
         raise ValueError(f"kernel map has {len(kernel_map.in_rows)} slots, weight {num_slots}")
+    if x.shape[0] != kernel_map.num_rows:
+        raise ValueError(f"{x.shape[0]} feature rows for a kernel map of {kernel_map.num_rows} voxels")
     if _compiled(x, weight) and not _needs_grad(x, weight):
         return _fused_conv(x, weight, kernel_map)
     if cin * num_slots <= IM2COL_MAX_COLUMNS:
@@ -165,6 +167,8 @@ def strided_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -> t
     the compiled core on the slot-grouped pairs instead (no (Nc, 8 Cin) block matrix).
     """
     num_children = len(down.child)
+    if x.shape[0] != len(down.child_row):
+        raise ValueError(f"{x.shape[0]} feature rows for a downsampling of {len(down.child_row)} voxels")
     if _compiled(x, weight) and not _needs_grad(x, weight):
         return _core_conv(x, weight, down.slot_pairs, down.slot_bounds, False, num_children)
     slots, cin, cout = weight.shape
@@ -178,6 +182,8 @@ def transposed_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -
     out[p] = x[child(p)] @ weight[slot(p)]: the output voxels are the parent set of `down`. CPU inference runs
     the compiled core on the slot-grouped pairs, child -> parent.
     """
+    if x.shape[0] != len(down.child):
+        raise ValueError(f"{x.shape[0]} feature rows for a downsampling to {len(down.child)} voxels")
     if _compiled(x, weight) and not _needs_grad(x, weight):
         return _core_conv(x, weight, down.slot_pairs.flip(0), down.slot_bounds, False, len(down.child_row))
     slots, cin, cout = weight.shape

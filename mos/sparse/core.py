@@ -1,8 +1,9 @@
 """The compiled core (mos/sparse/_core, C++ built by scikit-build-core on `pip install -e .`), loaded once.
 
-It holds the CPU hot loops of the sparse conv: the fused pair accumulation (forward and grad_x), the pairs'
-weight gradient and the kernel-map merge walk. The pure-torch path in mos.sparse is the reference the tests
-compare it with and the one other devices run.
+It holds the CPU hot loops of the sparse conv: the fused pair accumulation (forward and grad_x; the stride-2 and
+transposed convs in inference), the pairs' weight gradient, the kernel-map merge walk and the voxel sets' radix
+sort (unique_inverse). It checks its arguments' shapes and row indices and raises ValueError on bad ones. The
+pure-torch path in mos.sparse is the reference the tests compare it with and the one other devices run.
 """
 
 from __future__ import annotations

@@ -7,11 +7,16 @@
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 
+#if defined(__x86_64__) || defined(__i386__)
 #include <immintrin.h>
+#endif
 
 #include <algorithm>
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
+#include <exception>
+#include <string>
 #include <thread>
 #include <tuple>
 #include <utility>
@@ -33,14 +38,57 @@ inline i64 dim(const A &a, int axis) {
 
 constexpr i64 kTileRows = 4096;
 
-// f(first, last) on `parts` contiguous shares of [0, n), one thread each (the caller runs the first).
+// More threads than this are never started (torch's count is passed in; a huge one would fail to spawn).
+constexpr int kMaxThreads = 256;
+
+// f(first, last) on `parts` contiguous shares of [0, n), one thread each (the caller runs the first). An
+// exception in any share is rethrown here after every thread has joined.
 template <typename F>
 void parallel_shares(int parts, i64 n, F &&f) {
-    parts = static_cast<int>(std::max<i64>(1, std::min<i64>(parts, n)));
+    parts = static_cast<int>(std::max<i64>(1, std::min<i64>({parts, n, kMaxThreads})));
+    std::vector<std::exception_ptr> errors(parts);
+    auto share = [&](int t) {
+        try {
+            f(n * t / parts, n * (t + 1) / parts);
+        } catch (...) {
+            errors[t] = std::current_exception();
+        }
+    };
     std::vector<std::thread> pool;
-    for (int t = 1; t < parts; ++t) pool.emplace_back([&, t] { f(n * t / parts, n * (t + 1) / parts); });
-    f(0, n / parts);
+    try {
+        for (int t = 1; t < parts; ++t) pool.emplace_back(share, t);
+    } catch (...) {  // could not start a thread: the caller runs the shares that have none
+        for (int t = static_cast<int>(pool.size()) + 1; t < parts; ++t) share(t);
+    }
+    share(0);
     for (auto &thread : pool) thread.join();
+    for (auto &error : errors)
+        if (error) std::rethrow_exception(error);
+}
+
+// Raises unless a submanifold map stores at most one slot of each mirrored pair (k, K-1-k) and not the centre:
+// the kernels write a stored slot's pairs both ways, and give each pair of slots to one thread.
+void check_half(const char *name, const i64 *bounds, i64 slots) {
+    for (i64 k = 0; k <= slots / 2; ++k) {
+        const bool own = bounds[k] < bounds[k + 1], mirror = bounds[slots - 1 - k] < bounds[slots - k];
+        if ((own && mirror) || (k == slots / 2 && slots % 2 && own))
+            throw nb::value_error((std::string(name) + ": a mirrored map stores one slot of each pair k, K-1-k and "
+                                                       "not the centre")
+                                      .c_str());
+    }
+}
+
+// Raises unless bounds (slots + 1,) ascend from 0 to the pair count and every pair's rows are in range: the
+// kernels below index with them unchecked.
+void check_pairs(const char *name, const i64 *src, const i64 *dst, i64 pairs, const i64 *bounds, i64 slots,
+                 i64 src_rows, i64 dst_rows) {
+    bool ok = bounds[0] == 0 && bounds[slots] == pairs;
+    for (i64 k = 0; ok && k < slots; ++k) ok = bounds[k] <= bounds[k + 1];
+    for (i64 p = 0; ok && p < pairs; ++p) ok = src[p] >= 0 && src[p] < src_rows && dst[p] >= 0 && dst[p] < dst_rows;
+    if (!ok)
+        throw nb::value_error((std::string(name) + ": bounds must ascend from 0 to the pair count and every pair "
+                               "must name rows of the input and output")
+                                  .c_str());
 }
 
 #if defined(__AVX2__) && defined(__FMA__)
@@ -163,7 +211,7 @@ void conv_rows(const i64 *src, const i64 *dst, const i64 *bounds, i64 slots, boo
             std::memset(out + low * cout, 0, sizeof(T) * (high - low) * cout);
             if (mirrored) {
                 for (i64 r = low; r < high; ++r) identity[r - low] = r;
-                run(w + center * matrix, identity.data() - low, identity.data() - low, low, high);
+                run(w + center * matrix, identity.data(), identity.data(), 0, high - low);
             }
             for (i64 k = 0; k < slots; ++k) {
                 const i64 start = bounds[k], stop = bounds[k + 1];
@@ -197,6 +245,8 @@ void conv_pairs(Array<const T, 2> x, Array<const T, 3> w, Array<const i64, 1> sr
     if (dim(x, 1) != cin || (mirrored && dim(x, 0) != n) || dim(out, 1) != cout || dim(bounds, 0) != slots + 1 ||
         dim(src, 0) != dim(dst, 0))
         throw nb::value_error("conv_pairs: shapes of x, weight, pairs, bounds and out disagree");
+    check_pairs("conv_pairs", src.data(), dst.data(), dim(src, 0), bounds.data(), slots, dim(x, 0), n);
+    if (mirrored) check_half("conv_pairs", bounds.data(), slots);
     nb::gil_scoped_release release;
     const T *xs = x.data();
     auto rows = [&](auto &&run) {
@@ -223,6 +273,8 @@ void weight_grad_pairs(Array<const T, 2> x, Array<const T, 2> g, Array<const i64
     if (dim(x, 1) != cin || dim(g, 1) != cout || dim(g, 0) != dim(x, 0) || dim(bounds, 0) != slots + 1 ||
         dim(src, 0) != dim(dst, 0))
         throw nb::value_error("weight_grad_pairs: shapes of x, grad, pairs, bounds and grad_w disagree");
+    check_pairs("weight_grad_pairs", src.data(), dst.data(), dim(src, 0), bounds.data(), slots, dim(x, 0), dim(g, 0));
+    check_half("weight_grad_pairs", bounds.data(), slots);
     nb::gil_scoped_release release;
     const T *xs = x.data(), *gs = g.data();
     const i64 *s = src.data(), *d = dst.data(), *b = bounds.data();
@@ -287,6 +339,22 @@ nb::tuple submanifold_pairs(Array<const i64, 1> keys, Array<const i64, 1> stride
                             Array<const i64, 1> sizes, Array<const i64, 2> columns, i64 slots, int threads) {
     if (dim(strides, 0) != 5 || dim(radii, 0) != 4 || dim(sizes, 0) != 4 || dim(columns, 1) != 2 || slots < 1)
         throw nb::value_error("submanifold_pairs: strides (5,), radii (4,), sizes (4,), columns (C, 2), slots >= 1");
+    {
+        const i64 *k = keys.data(), *r = radii.data(), *sz = sizes.data(), *cols = columns.data();
+        bool ok = sz[0] * sz[1] * sz[2] * sz[3] == slots;
+        for (int a = 0; ok && a < 4; ++a) ok = sz[a] >= 1 && sz[a] % 2 == 1 && r[a] == sz[a] / 2;
+        for (i64 i = 0; ok && i < dim(keys, 0); ++i) ok = k[i] >= 0 && (i == 0 || k[i - 1] < k[i]);
+        std::vector<std::pair<i64, i64>> seen;
+        for (i64 c = 0; ok && c < dim(columns, 0); ++c) {
+            seen.emplace_back(cols[2 * c], cols[2 * c + 1]);
+            ok = std::abs(cols[2 * c]) <= r[0] && std::abs(cols[2 * c + 1]) <= r[1];
+        }
+        std::sort(seen.begin(), seen.end());
+        ok = ok && std::adjacent_find(seen.begin(), seen.end()) == seen.end();
+        if (!ok)
+            throw nb::value_error("submanifold_pairs: keys must ascend strictly, sizes be odd with radii = sizes // 2 "
+                                  "and slots their product, columns distinct and within the radii");
+    }
     std::vector<PairList> lists(slots + 1);  // the last: the scratch list of offsets that are no slot
     i64 *bounds = new i64[slots + 1];
     i64 total = 0;
@@ -388,12 +456,19 @@ nb::tuple unique_inverse(Array<const i64, 1> keys) {
 
 NB_MODULE(_core, m) {
     m.doc() = "mosmap's compiled sparse-conv kernels (see mos.sparse.conv and mos.sparse.kernel_map)";
-    m.def("conv_pairs", &conv_pairs<float>, nb::arg("x"), nb::arg("weight"), nb::arg("src"), nb::arg("dst"),
-          nb::arg("bounds"), nb::arg("mirrored"), nb::arg("out"), nb::arg("threads"));
-    m.def("conv_pairs", &conv_pairs<double>);
-    m.def("weight_grad_pairs", &weight_grad_pairs<float>, nb::arg("x"), nb::arg("grad"), nb::arg("src"),
-          nb::arg("dst"), nb::arg("bounds"), nb::arg("grad_w"), nb::arg("threads"));
-    m.def("weight_grad_pairs", &weight_grad_pairs<double>);
+    // Outputs are written in place: never converted to a temporary copy (the results would be lost).
+    auto conv_args = [] {
+        return std::make_tuple(nb::arg("x"), nb::arg("weight"), nb::arg("src"), nb::arg("dst"), nb::arg("bounds"),
+                               nb::arg("mirrored"), nb::arg("out").noconvert(), nb::arg("threads"));
+    };
+    auto grad_args = [] {
+        return std::make_tuple(nb::arg("x"), nb::arg("grad"), nb::arg("src"), nb::arg("dst"), nb::arg("bounds"),
+                               nb::arg("grad_w").noconvert(), nb::arg("threads"));
+    };
+    std::apply([&](auto... a) { m.def("conv_pairs", &conv_pairs<float>, a...); }, conv_args());
+    std::apply([&](auto... a) { m.def("conv_pairs", &conv_pairs<double>, a...); }, conv_args());
+    std::apply([&](auto... a) { m.def("weight_grad_pairs", &weight_grad_pairs<float>, a...); }, grad_args());
+    std::apply([&](auto... a) { m.def("weight_grad_pairs", &weight_grad_pairs<double>, a...); }, grad_args());
     m.def("unique_inverse", &unique_inverse, nb::arg("keys"));
     m.def("submanifold_pairs", &submanifold_pairs, nb::arg("keys"), nb::arg("strides"), nb::arg("radii"),
           nb::arg("sizes"), nb::arg("columns"), nb::arg("slots"), nb::arg("threads"));
