@@ -46,7 +46,7 @@ from mapping.io.poses import write_kitti_poses, write_tum_poses
 from mapping.io.semantic_kitti import STATIC, moving_targets, write_labels, write_scan
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, OdometryResult, transform
-from mapping.spill import TileSpill
+from mapping.spill import TileSpill, group_by_tile, unique_tiles
 from mapping.tsdf import TSDFVolume
 from mapping.tsdf.tiles import merge_tiles, mesh_tiles
 from mos.metrics import MOVING, IoUCounts
@@ -323,24 +323,19 @@ class VoxelPoints:
 
     def resident_tiles(self, side: float) -> np.ndarray:
         """(T, 2) tiles of `side` metres holding voxels: mapping.spill's store interface."""
-        return np.unique(self._tiles(side)[1], axis=0)
+        return unique_tiles(self._tiles(side)[1])
 
     def pop_tiles(self, side: float, tiles: set[tuple[int, int]]) -> dict[tuple[int, int], dict[str, np.ndarray]]:
         """Remove these tiles' voxels; returns each tile's keys, point sums and counts."""
         rows, tile = self._tiles(side)
-        out, taken = {}, []
-        for ix, iy in sorted(tiles):
-            mine = rows[(tile[:, 0] == ix) & (tile[:, 1] == iy)]
-            if len(mine):
-                columns = self._hash.columns
-                out[(ix, iy)] = {
-                    "keys": self._hash.row_keys[mine],
-                    "sum": columns["sum"][mine],
-                    "count": columns["count"][mine],
-                }
-                taken.append(mine)
-        if taken:
-            self._hash.remove(np.concatenate(taken))
+        groups = {t: rows[r] for t, r in group_by_tile(tile, tiles).items()}
+        columns = self._hash.columns
+        out = {
+            t: {"keys": self._hash.row_keys[r], "sum": columns["sum"][r], "count": columns["count"][r]}
+            for t, r in groups.items()
+        }
+        if groups:
+            self._hash.remove(np.concatenate(list(groups.values())))
         return out
 
     def put(self, arrays: dict[str, np.ndarray]) -> None:

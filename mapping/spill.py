@@ -9,6 +9,7 @@ the tile is read back whole, so a drive that loops back fuses into exactly the v
 
 from __future__ import annotations
 
+import zipfile
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
@@ -16,7 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
-from mosmap_common import atomic_path
+from mosmap_common import DataError, atomic_path
 
 Tile = tuple[int, int]
 # Disk tiles `TileSpill.everything` keeps read: three rows of neighbours and then some.
@@ -36,6 +37,35 @@ class SpillableStore(Protocol):
         """Take back one tile's data as `pop_tiles` gave it (its voxels are not in memory)."""
 
 
+def tile_codes(tiles: np.ndarray) -> np.ndarray:
+    """(N, 2) int64 tile indices -> (N,) int64 codes, one a tile (for sorting and set tests in one dimension)."""
+    return (tiles[:, 0] << 32) + (tiles[:, 1] & 0xFFFFFFFF)
+
+
+def code_tiles(codes: np.ndarray) -> np.ndarray:
+    """The inverse of `tile_codes`."""
+    iy = codes & 0xFFFFFFFF
+    return np.stack([(codes - iy) >> 32, np.where(iy >= 1 << 31, iy - (1 << 32), iy)], 1)
+
+
+def group_by_tile(tiles: np.ndarray, wanted: set[Tile]) -> dict[Tile, np.ndarray]:
+    """Rows of (N, 2) `tiles` that lie in each wanted tile (ascending), for the wanted tiles that have any."""
+    wanted_codes = tile_codes(np.array(sorted(wanted), dtype=np.int64).reshape(-1, 2))
+    codes = tile_codes(tiles)
+    rows = np.flatnonzero(np.isin(codes, wanted_codes))
+    if len(rows) == 0:
+        return {}
+    rows = rows[np.argsort(codes[rows], kind="stable")]
+    unique, starts = np.unique(codes[rows], return_index=True)
+    ends = np.append(starts[1:], len(rows))
+    return {tuple(t): rows[a:b] for t, a, b in zip(code_tiles(unique).tolist(), starts, ends, strict=True)}
+
+
+def unique_tiles(tiles: np.ndarray) -> np.ndarray:
+    """(T, 2) distinct rows of (N, 2) tile indices."""
+    return code_tiles(np.unique(tile_codes(tiles)))
+
+
 def square_distance(tiles: np.ndarray, side: float, position: np.ndarray) -> np.ndarray:
     """(T,) distance in x, y from `position` (3,) metres to each tile's square (0 inside it)."""
     low = tiles * side
@@ -53,6 +83,7 @@ class TileSpill:
         self.store, self.folder, self.side, self.reach = store, Path(folder), float(side), float(reach)
         self.on_disk: set[Tile] = set()
         self.written = self.recalled = 0  # tiles written out and read back so far
+        self._looked: np.ndarray | None = None  # (x, y) where `leave` last looked
 
     def path(self, tile: Tile) -> Path:
         return self.folder / f"{tile[0]}_{tile[1]}.npz"
@@ -70,7 +101,11 @@ class TileSpill:
             self.recalled += 1
 
     def leave(self, position: np.ndarray) -> int:
-        """Write out the tiles in memory farther than reach + side from `position`; returns how many."""
+        """Write out the tiles in memory farther than reach + side from `position`; returns how many. Nothing
+        can have become far before the sensor moved half a tile from where this last looked."""
+        if self._looked is not None and np.hypot(*(position[:2] - self._looked)) < self.side / 2:
+            return 0
+        self._looked = np.array(position[:2], dtype=np.float64)
         tiles = self.store.resident_tiles(self.side)
         if len(tiles) == 0:
             return 0
@@ -86,8 +121,13 @@ class TileSpill:
         return len(far)
 
     def read(self, tile: Tile) -> dict[str, np.ndarray]:
-        with np.load(self.path(tile)) as stored:
-            return {name: stored[name] for name in stored.files}
+        """A tile's arrays from its file; DataError naming the file when it is missing or unreadable."""
+        path = self.path(tile)
+        try:
+            with np.load(path) as stored:
+                return {name: stored[name] for name in stored.files}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+            raise DataError(f"{path}: cannot read this tile of the run ({error})") from None
 
     def everything(self) -> tuple[list[Tile], Callable[[Tile], dict[str, np.ndarray] | None]]:
         """At the end of a drive: every tile (sorted) and a reader of a tile's data (None for a tile without

@@ -15,6 +15,7 @@ import numpy as np
 import trimesh
 
 from belief.voxel_hash import AXIS_OFFSET, pack_coords, unpack_keys
+from mapping.spill import group_by_tile, unique_tiles
 from mapping.tsdf.mesh import mesh_from_blocks
 from mapping.tsdf.tiles import Tile, merge_tiles, tile_meshes
 
@@ -131,21 +132,16 @@ class TSDFVolume:
     def resident_tiles(self, side: float) -> np.ndarray:
         """(T, 2) tiles of `side` metres (x, y) holding blocks: mapping.spill's store interface."""
         coords = unpack_keys(self._impl.live_keys())
-        return np.unique(np.floor_divide(coords[:, :2], self.tile_blocks(side)), axis=0)
+        return unique_tiles(np.floor_divide(coords[:, :2], self.tile_blocks(side)))
 
     def pop_tiles(self, side: float, tiles: set[tuple[int, int]]) -> dict[tuple[int, int], dict[str, np.ndarray]]:
         """Remove the blocks of these tiles; returns each tile's block coords (B,3), tsdf and weights (B,512)."""
         coords, tsdf, weights = self._impl.blocks()
-        tile = np.floor_divide(coords[:, :2], self.tile_blocks(side))
-        wanted = np.array(sorted(tiles), dtype=np.int64).reshape(-1, 2)
-        chosen = (tile[:, None, :] == wanted[None]).all(2) if len(wanted) else np.zeros((len(coords), 0), bool)
-        out = {}
-        for t, (ix, iy) in enumerate(wanted.tolist()):
-            rows = np.flatnonzero(chosen[:, t])
-            if len(rows):
-                out[(ix, iy)] = {"coords": coords[rows], "tsdf": tsdf[rows], "weights": weights[rows]}
-        kept = ~chosen.any(1)
-        if not kept.all():
+        groups = group_by_tile(np.floor_divide(coords[:, :2], self.tile_blocks(side)), tiles)
+        out = {tile: {"coords": coords[r], "tsdf": tsdf[r], "weights": weights[r]} for tile, r in groups.items()}
+        if groups:
+            kept = np.ones(len(coords), bool)
+            kept[np.concatenate(list(groups.values()))] = False
             self._impl.replace(coords[kept], tsdf[kept], weights[kept])
         return out
 
