@@ -50,7 +50,14 @@ from mapping.spill import TileSpill, group_by_tile, unique_tiles
 from mapping.tsdf import TSDFVolume
 from mapping.tsdf.tiles import merge_tiles, mesh_tiles
 from mos.metrics import MOVING, IoUCounts
-from mosmap_common import DataError, numba_is_threadsafe, set_thread_count, within_range, write_text_atomic
+from mosmap_common import (
+    DataError,
+    numba_is_threadsafe,
+    release_free_memory,
+    set_thread_count,
+    within_range,
+    write_text_atomic,
+)
 
 MOVING_LABEL = 251
 # A merged mesh of more triangles is left as tiles alone: ~1 GB of PLY and as much memory to build it.
@@ -518,6 +525,7 @@ class StaticMapPipeline:
             t = time.perf_counter()
             for spill in self.spills.values():
                 spill.leave(result.position)
+            release_free_memory()
             state.timed("write", t)
         pending = PendingScan(
             scan.index, scan.name, scan.n_input, scan.rows, world, result.pose, scan_logits, scan.targets, scan.labels

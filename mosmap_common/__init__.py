@@ -113,3 +113,19 @@ def numba_is_threadsafe() -> bool:
 
     parallel._launch_threads()  # numba's own start of its threading layer, run before a first parallel call
     return numba.threading_layer() != "workqueue"
+
+
+def release_free_memory() -> None:
+    """Hand the C heap's free pages back to the system (glibc's malloc_trim; nothing elsewhere).
+
+    A long run frees many scan-sized arrays (a few MB each, below glibc's mmap threshold once large arrays
+    have raised it), and glibc keeps their pages: resident memory then climbs although the run's data does not.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is not None:
+        trim = getattr(ctypes.CDLL(name), "malloc_trim", None)
+        if trim is not None:
+            trim(0)
