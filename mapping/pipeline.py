@@ -77,6 +77,8 @@ OUTPUT_FILES = (
 )
 # Every this many scans the stores write out the tiles the sensor has left (mapping.spill).
 SPILL_EVERY = 20
+# Stores updated from scans leaving the delay buffer (or the 4DMOS-style one), behind the newest scan.
+DELAYED_STORES = ("tsdf_belief", "tsdf_4dmos", "static_map", "removed")
 
 
 class DataConfig(BaseModel):
@@ -142,7 +144,11 @@ class OutputsSection(BaseModel):
     static_map_voxel: float = Field(0.1, gt=0, description="voxel of static_map.ply's downsampling (metres)")
     report: bool = True
     tile_size: float = Field(
-        51.2, gt=0, description="side of the square mesh tiles in meshes/tiles/ (metres, rounded to whole blocks)"
+        51.2,
+        gt=0,
+        le=100_000,
+        allow_inf_nan=False,
+        description="side of the square tiles of the meshes and of what is kept on disk (metres, whole TSDF blocks)",
     )
     merge_meshes: bool = Field(
         True, description=f"also write meshes/NAME.* merged from the tiles while under {MERGE_MAX_FACES:,} triangles"
@@ -310,6 +316,7 @@ class VoxelPoints:
     """Voxel-downsampled points (the mean point of each voxel); memory follows the mapped extent."""
 
     def __init__(self, voxel_size: float):
+        self.voxel_size = voxel_size
         self._hash = VoxelHash(voxel_size, {"sum": ((3,), np.float64), "count": ((), np.int64)})
 
     def add(self, points: np.ndarray) -> None:
@@ -389,10 +396,18 @@ class StaticMapPipeline:
         stores.update(
             static_map=self.static_map, removed=self.removed, **{f"truth_{k}": v for k, v in self.truth.items()}
         )
-        # A store is updated with points within max_range of a sensor position (plus the truncation band).
-        side, reach = self.tile_blocks * 8 * c.tsdf.voxel_size, c.odometry.max_range + c.tsdf.sdf_trunc + 1.0
+        # A store is updated with points within max_range of a sensor position; its cells (a TSDF block, a voxel
+        # whose centre picks the tile) reach a cell beyond them.
+        side = self.tile_blocks * 8 * c.tsdf.voxel_size
+        cell = {
+            name: 8 * c.tsdf.voxel_size if name.startswith("tsdf") else store.voxel_size
+            for name, store in stores.items()
+        }
         self.spills = {
-            name: TileSpill(store, self.out / ".tiles" / name, side, reach) for name, store in stores.items()
+            name: TileSpill(
+                store, self.out / ".tiles" / name, side, c.odometry.max_range + c.tsdf.sdf_trunc + cell[name]
+            )
+            for name, store in stores.items()
         }
 
     def _volume(self) -> TSDFVolume:
@@ -523,8 +538,9 @@ class StaticMapPipeline:
         state.processed += 1
         if state.processed % SPILL_EVERY == 0:
             t = time.perf_counter()
-            for spill in self.spills.values():
-                spill.leave(result.position)
+            delayed = self.waiting[0].pose[:3, 3] if self.waiting else result.position
+            for name, spill in self.spills.items():  # the stores fed from the delay buffer, from where it is
+                spill.leave(delayed if name in DELAYED_STORES else result.position)
             release_free_memory()
             state.timed("write", t)
         pending = PendingScan(
@@ -601,8 +617,10 @@ class StaticMapPipeline:
         write_tum_poses(out / "poses_tum.txt", poses, np.array(self.times))
         write_text_atomic(out / "config.yaml", c.to_yaml())
         self._write_metrics(metrics_document(self, {}, self._peak_mb()))
-        meshes = self._write_meshes()
-        shutil.rmtree(out / ".tiles", ignore_errors=True)
+        try:
+            meshes = self._write_meshes()
+        finally:
+            shutil.rmtree(out / ".tiles", ignore_errors=True)
         self.state.timed("write", t)
         metrics = metrics_document(self, meshes, self._peak_mb())
         self._write_metrics(metrics)
@@ -611,7 +629,8 @@ class StaticMapPipeline:
         return metrics
 
     def _write_meshes(self) -> dict:
-        """Each volume's tiles and tile index; returns the merged meshes (empty where over MERGE_MAX_FACES)."""
+        """Each volume's tiles and tile index; returns the merged meshes (those not merged, by
+        `outputs.merge_meshes` or MERGE_MAX_FACES, are left out: they are scored and drawn nowhere)."""
         out, c, tile_blocks = self.out, self.config, self.tile_blocks
         index, meshes = {"tile_size_m": tile_blocks * 8 * c.tsdf.voxel_size, "meshes": {}}, {}
         for name in self.volumes:
@@ -626,15 +645,15 @@ class StaticMapPipeline:
                 if len(tile.mesh.faces) == 0:
                     continue
                 path = save_mesh(tile.mesh, out / "meshes" / "tiles" / name / f"{tile.name}.ply")
-                low, high = tile.mesh.bounds
-                bounds = [[*tile.low_xy, float(low[2])], [*tile.high_xy, float(high[2])]]
+                bounds = tile.mesh.bounds.tolist()  # the tile's square, and up to a voxel beyond where cubes end
                 entries.append({"tile": list(tile.index), "file": str(path.relative_to(out / "meshes" / "tiles"))})
                 entries[-1].update(bounds=bounds, triangles=len(tile.mesh.faces))
                 tiles.append(tile.mesh)
-            index["meshes"][name] = entries
             faces = sum(len(m.faces) for m in tiles)
-            meshes[name] = merge_tiles(tiles if c.outputs.merge_meshes and faces <= MERGE_MAX_FACES else [])
-            if len(meshes[name].faces) or not faces:
+            merged = c.outputs.merge_meshes and faces <= MERGE_MAX_FACES
+            index["meshes"][name] = {"merged": merged, "triangles": faces, "tiles": entries}
+            if merged:
+                meshes[name] = merge_tiles(tiles)
                 save_mesh(meshes[name], out / "meshes" / f"{name}.{c.outputs.mesh_format}")
         write_text_atomic(out / "meshes" / "tiles" / "index.json", json.dumps(index, indent=1))
         return meshes

@@ -175,6 +175,7 @@ def render_meshes(path: Path, meshes: dict, removed: np.ndarray) -> None:
 
 def write_report(out: Path, metrics: dict, meshes: dict, removed: np.ndarray) -> None:
     """OUT/report.md and OUT/figures/meshes_top.png."""
-    figure = "figures/meshes_top.png"
-    render_meshes(out / figure, meshes, removed)
+    figure = "figures/meshes_top.png" if meshes else None  # no merged mesh (outputs.merge_meshes): no figure
+    if figure:
+        render_meshes(out / figure, meshes, removed)
     write_text_atomic(out / "report.md", report_markdown(metrics, figure))

@@ -20,8 +20,8 @@ import numpy as np
 from mosmap_common import DataError, atomic_path
 
 Tile = tuple[int, int]
-# Disk tiles `TileSpill.everything` keeps read: three rows of neighbours and then some.
-RECENT_TILES = 12
+# Disk tiles `TileSpill.everything` keeps read: three columns of neighbours of a long drive's tiles.
+RECENT_TILES = 96
 
 
 class SpillableStore(Protocol):
@@ -94,15 +94,18 @@ class TileSpill:
             return
         tiles = np.array(sorted(self.on_disk), dtype=np.int64)
         for tile in tiles[square_distance(tiles, self.side, position) <= self.reach].tolist():
-            tile = tuple(tile)
-            self.store.put(self.read(tile))
-            self.path(tile).unlink()
-            self.on_disk.discard(tile)
-            self.recalled += 1
+            self._recall(tuple(tile))
+
+    def _recall(self, tile: Tile) -> None:
+        self.store.put(self.read(tile))
+        self.path(tile).unlink()
+        self.on_disk.discard(tile)
+        self.recalled += 1
 
     def leave(self, position: np.ndarray) -> int:
-        """Write out the tiles in memory farther than reach + side from `position`; returns how many. Nothing
-        can have become far before the sensor moved half a tile from where this last looked."""
+        """Write out the tiles in memory farther than reach + side from `position`; returns how many. Looks again
+        only once the sensor moved half a tile from where it last looked (so tiles up to reach + 1.5 sides away
+        can stay in memory)."""
         if self._looked is not None and np.hypot(*(position[:2] - self._looked)) < self.side / 2:
             return 0
         self._looked = np.array(position[:2], dtype=np.float64)
@@ -113,6 +116,8 @@ class TileSpill:
         if len(far) == 0:
             return 0
         self.folder.mkdir(parents=True, exist_ok=True)
+        for tile in {tuple(t) for t in far.tolist()} & self.on_disk:
+            self._recall(tile)  # its file and the new cells leave together
         for tile, arrays in self.store.pop_tiles(self.side, {tuple(t) for t in far.tolist()}).items():
             with atomic_path(self.path(tile)) as tmp, open(tmp, "wb") as file:
                 np.savez_compressed(file, **arrays)
@@ -133,6 +138,8 @@ class TileSpill:
         """At the end of a drive: every tile (sorted) and a reader of a tile's data (None for a tile without
         any). The store's tiles move out of it; disk tiles are read on demand, the last few kept, so that
         neighbouring tiles can be read together while memory holds few of them."""
+        for tile in {tuple(t) for t in self.store.resident_tiles(self.side).tolist()} & self.on_disk:
+            self._recall(tile)  # a tile both places (cells reached past `reach`): one whole, or an error
         resident = self.store.pop_tiles(self.side, {tuple(t) for t in self.store.resident_tiles(self.side).tolist()})
         recent: OrderedDict[Tile, dict[str, np.ndarray]] = OrderedDict()
 

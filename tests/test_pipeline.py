@@ -75,13 +75,27 @@ def test_meshes_are_written_as_tiles_with_an_index(drive, tmp_path):
     index = json.loads((out / "meshes" / "tiles" / "index.json").read_text())
     assert index["tile_size_m"] == pytest.approx(8.0)
     for name in ("belief", "raw"):
-        merged, tiles = load_mesh(out / "meshes" / f"{name}.ply"), index["meshes"][name]
-        assert len(tiles) > 3 and sum(t["triangles"] for t in tiles) == len(merged.faces)
+        merged, entry = load_mesh(out / "meshes" / f"{name}.ply"), index["meshes"][name]
+        tiles = entry["tiles"]
+        assert entry["merged"] and len(tiles) > 3 and sum(t["triangles"] for t in tiles) == len(merged.faces)
+        assert entry["triangles"] == len(merged.faces)
         for tile in tiles:
             mesh = load_mesh(out / "meshes" / "tiles" / tile["file"])
-            (low, high), (x0, y0, z0), (x1, y1, z1) = mesh.bounds, *tile["bounds"]
-            assert len(mesh.faces) == tile["triangles"] and low[2] == pytest.approx(z0) and high[2] == pytest.approx(z1)
-            assert x0 - 0.2 <= low[0] and high[0] <= x1 + 0.2 and y0 - 0.2 <= low[1] and high[1] <= y1 + 0.2
+            assert len(mesh.faces) == tile["triangles"]
+            np.testing.assert_allclose(mesh.bounds, tile["bounds"])
+            side = index["tile_size_m"]
+            square = np.array(tile["tile"]) * side
+            assert (mesh.bounds[0, :2] >= square - 0.2).all() and (mesh.bounds[1, :2] <= square + side + 0.2).all()
+
+
+def test_tiles_alone_when_meshes_are_not_merged(drive, tmp_path):
+    """outputs.merge_meshes false: tiles and index only; the metrics and report score and draw no mesh."""
+    out = tmp_path / "run"
+    metrics = _run(drive, out, outputs={"merge_meshes": False})
+    index = json.loads((out / "meshes" / "tiles" / "index.json").read_text())
+    assert not index["meshes"]["belief"]["merged"] and index["meshes"]["belief"]["triangles"] > 1000
+    assert not (out / "meshes" / "belief.ply").exists() and "meshes" not in metrics
+    assert "## Moving object segmentation" in (out / "report.md").read_text()
 
 
 def test_a_crash_while_meshing_loses_no_label_pose_or_metric(drive, tmp_path):

@@ -52,3 +52,24 @@ def test_a_damaged_tile_file_is_named(tmp_path):
     path.write_bytes(b"not a tile")
     with pytest.raises(DataError, match=path.name):
         spill.visit(np.array([0.0, 0.0, 0.0]))
+
+
+def test_voxel_points_with_coarse_voxels_lose_nothing(tmp_path):
+    """A voxel's centre (which picks its tile) lies up to half a voxel diagonal beyond its points: with the
+    reach the pipeline gives (range + a voxel) a drive there and back keeps every voxel and every mean."""
+    from mapping.pipeline import VoxelPoints
+
+    whole, spilled = VoxelPoints(6.0), VoxelPoints(6.0)
+    spill = TileSpill(spilled, tmp_path / "tiles", side=6.4, reach=10.0 + 6.0)
+    rng = np.random.default_rng(2)
+    for x in [*range(0, 120, 2), *range(120, -1, -2)]:
+        position = np.array([float(x), 0.0, 0.0])
+        points = position + rng.uniform(-1, 1, size=(400, 3)) * [7, 7, 2]  # within 10 m in x, y
+        whole.add(points)
+        spill.visit(position)
+        spilled.add(points)
+        spill.leave(position)
+    assert spill.written > 5 and spill.recalled > 0
+    tiles, read = spill.everything()
+    kept = np.concatenate([VoxelPoints.points_of(read(t)) for t in tiles])
+    np.testing.assert_allclose(np.sort(kept, axis=0), np.sort(whole.points(), axis=0), atol=1e-9)

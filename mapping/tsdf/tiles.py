@@ -106,7 +106,7 @@ def _owned_faces(mesh: trimesh.Trimesh, index: tuple[int, int], tile_blocks: int
         return mesh
     # Vertices are at voxel centres (i + 0.5) * voxel along their edge: back to voxel units first.
     grid = mesh.vertices[:, :2] / voxel - 0.5
-    cube = np.floor(grid[mesh.faces].min(axis=1) + 1e-6).astype(np.int64)
+    cube = np.floor(grid[mesh.faces].min(axis=1) + 1e-3).astype(np.int64)  # float32 vertices: ~1e-5 voxels off
     tile = np.floor_divide(cube, tile_blocks * BLOCK)
     keep = (tile[:, 0] == index[0]) & (tile[:, 1] == index[1])
     faces = mesh.faces[keep]
