@@ -591,10 +591,6 @@ class StaticMapPipeline:
         for name in stores:
             self.spills[name].visit(position)
 
-    @property
-    def tiles_on_disk(self) -> int:
-        return sum(len(spill.on_disk) for spill in self.spills.values())
-
     def _write_labels(self, folder: str, name: str, labels: np.ndarray) -> None:
         """labels/FOLDER/NAME.label: one label a point of the input scan (`scan_labels`)."""
         write_labels(self.out / "labels" / folder / f"{name}.label", labels)
@@ -608,9 +604,7 @@ class StaticMapPipeline:
 
         out, c, t = self.out, self.config, time.perf_counter()
         for name in ("static_map", "removed", "truth_moving", "truth_static"):
-            tiles, read = self.spills[name].everything()
-            for tile in tiles:
-                self.spills[name].store.put(read(tile))
+            self.spills[name].recall_all()
         write_ply_points(out / "static_map.ply", self.static_map.points())
         poses = np.array(self.poses)
         write_kitti_poses(out / "poses_kitti.txt", poses)

@@ -96,6 +96,11 @@ class TileSpill:
         for tile in tiles[square_distance(tiles, self.side, position) <= self.reach].tolist():
             self._recall(tuple(tile))
 
+    def recall_all(self) -> None:
+        """Read every tile on disk back into the store (the end of a drive, for stores written out whole)."""
+        for tile in sorted(self.on_disk):
+            self._recall(tile)
+
     def _recall(self, tile: Tile) -> None:
         self.store.put(self.read(tile))
         self.path(tile).unlink()
@@ -138,9 +143,10 @@ class TileSpill:
         """At the end of a drive: every tile (sorted) and a reader of a tile's data (None for a tile without
         any). The store's tiles move out of it; disk tiles are read on demand, the last few kept, so that
         neighbouring tiles can be read together while memory holds few of them."""
-        for tile in {tuple(t) for t in self.store.resident_tiles(self.side).tolist()} & self.on_disk:
+        in_memory = {tuple(t) for t in self.store.resident_tiles(self.side).tolist()}
+        for tile in in_memory & self.on_disk:
             self._recall(tile)  # a tile both places (cells reached past `reach`): one whole, or an error
-        resident = self.store.pop_tiles(self.side, {tuple(t) for t in self.store.resident_tiles(self.side).tolist()})
+        resident = self.store.pop_tiles(self.side, in_memory)
         recent: OrderedDict[Tile, dict[str, np.ndarray]] = OrderedDict()
 
         def read(tile: Tile) -> dict[str, np.ndarray] | None:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from mapping.spill import group_by_tile, unique_tiles
 from mapping.tsdf.mesh import mesh_from_blocks
 
 BLOCK = 8  # voxels along a block's edge
@@ -40,6 +41,8 @@ class Tile:
 
 def tile_of_blocks(block_coords: np.ndarray, tile_blocks: int) -> np.ndarray:
     """(B, 2) int64 tile index (ix, iy) of each block (B, 3) block coordinates."""
+    if tile_blocks < 1:
+        raise ValueError(f"tile_blocks must be at least 1, got {tile_blocks}")
     return np.floor_divide(block_coords[:, :2], tile_blocks)
 
 
@@ -57,10 +60,8 @@ def tile_meshes(
     """Mesh every tile that holds blocks, in (ix, iy) order; block arrays as `mesh_from_blocks` takes them."""
     if len(block_coords) == 0:
         return
-    tiles = tile_of_blocks(block_coords, max(1, tile_blocks))
-    order = np.lexsort((tiles[:, 1], tiles[:, 0]))
-    unique, starts = np.unique(tiles[order], axis=0, return_index=True)
-    rows_of = {tuple(t): order[a:b] for t, a, b in zip(unique.tolist(), starts, [*starts[1:], len(order)], strict=True)}
+    tiles = tile_of_blocks(block_coords, tile_blocks)
+    rows_of = group_by_tile(tiles, {tuple(t) for t in unique_tiles(tiles).tolist()})
 
     def blocks_of(tile: tuple[int, int]) -> Blocks | None:
         rows = rows_of.get(tile)

@@ -17,7 +17,7 @@ import trimesh
 from belief.voxel_hash import AXIS_OFFSET, pack_coords, unpack_keys
 from mapping.spill import group_by_tile, unique_tiles
 from mapping.tsdf.mesh import mesh_from_blocks
-from mapping.tsdf.tiles import Tile, merge_tiles, tile_meshes
+from mapping.tsdf.tiles import Tile, merge_tiles, tile_meshes, tile_of_blocks
 
 # Measured with benchmarks/bench_tsdf.py on 2 cores (see the README): one thread integrates KITTI-sized
 # scans faster than two, because the two-thread path records and then fuses every update.
@@ -132,12 +132,12 @@ class TSDFVolume:
     def resident_tiles(self, side: float) -> np.ndarray:
         """(T, 2) tiles of `side` metres (x, y) holding blocks: mapping.spill's store interface."""
         coords = unpack_keys(self._impl.live_keys())
-        return unique_tiles(np.floor_divide(coords[:, :2], self.tile_blocks(side)))
+        return unique_tiles(tile_of_blocks(coords, self.tile_blocks(side)))
 
     def pop_tiles(self, side: float, tiles: set[tuple[int, int]]) -> dict[tuple[int, int], dict[str, np.ndarray]]:
         """Remove the blocks of these tiles; returns each tile's block coords (B,3), tsdf and weights (B,512)."""
         coords, tsdf, weights = self._impl.blocks()
-        groups = group_by_tile(np.floor_divide(coords[:, :2], self.tile_blocks(side)), tiles)
+        groups = group_by_tile(tile_of_blocks(coords, self.tile_blocks(side)), tiles)
         out = {tile: {"coords": coords[r], "tsdf": tsdf[r], "weights": weights[r]} for tile, r in groups.items()}
         if groups:
             kept = np.ones(len(coords), bool)
@@ -290,10 +290,7 @@ class _BlockHash:
 
     def insert(self, coords: np.ndarray, tsdf: np.ndarray, weights: np.ndarray) -> None:
         """Add blocks (B,3) with their (B,512) tsdf and weights; a block already present is an error."""
-        self.insert_keys(pack_coords(coords), tsdf, weights)
-
-    def insert_keys(self, keys: np.ndarray, tsdf: np.ndarray, weights: np.ndarray) -> None:
-        parts = len(self._keys)
+        keys, parts = pack_coords(coords), len(self._keys)
         owner = self._k.block_owners(keys, parts)
         for p in range(parts):
             mine = np.flatnonzero(owner == p)

@@ -26,7 +26,7 @@ def submanifold_conv(x: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMa
         raise ValueError(f"kernel map has {len(kernel_map.in_rows)} slots, weight {num_slots}")
     if x.shape[0] != kernel_map.num_rows:
         raise ValueError(f"{x.shape[0]} feature rows for a kernel map of {kernel_map.num_rows} voxels")
-    if _compiled(x, weight) and not _needs_grad(x, weight):
+    if _compiled_inference(x, weight):
         return _fused_conv(x, weight, kernel_map)
     if cin * num_slots <= IM2COL_MAX_COLUMNS:
         return _im2col_conv(x, weight, kernel_map)
@@ -45,8 +45,9 @@ def _compiled(x: torch.Tensor, weight: torch.Tensor) -> bool:
     )
 
 
-def _needs_grad(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    return torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)
+def _compiled_inference(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether the compiled core runs this conv without autograd: `_compiled`, and no gradient is wanted."""
+    return _compiled(x, weight) and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
 
 
 def _core_conv(
@@ -169,7 +170,7 @@ def strided_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -> t
     num_children = len(down.child)
     if x.shape[0] != len(down.child_row):
         raise ValueError(f"{x.shape[0]} feature rows for a downsampling of {len(down.child_row)} voxels")
-    if _compiled(x, weight) and not _needs_grad(x, weight):
+    if _compiled_inference(x, weight):
         return _core_conv(x, weight, down.slot_pairs, down.slot_bounds, False, num_children)
     slots, cin, cout = weight.shape
     blocks = x.new_zeros(num_children * slots, cin).index_copy(0, down.child_row * slots + down.slot, x)
@@ -184,7 +185,7 @@ def transposed_conv(x: torch.Tensor, weight: torch.Tensor, down: Downsampling) -
     """
     if x.shape[0] != len(down.child):
         raise ValueError(f"{x.shape[0]} feature rows for a downsampling to {len(down.child)} voxels")
-    if _compiled(x, weight) and not _needs_grad(x, weight):
+    if _compiled_inference(x, weight):
         return _core_conv(x, weight, down.slot_pairs.flip(0), down.slot_bounds, False, len(down.child_row))
     slots, cin, cout = weight.shape
     per_slot = x @ weight.permute(1, 0, 2).reshape(cin, slots * cout)
