@@ -17,7 +17,7 @@ difference between the two. Prints a JSON and a table; the MinkowskiEngine colum
 (tools/build_minkowski.sh, MOSMAP_ME_VENV); without it only mosmap is measured. `--baseline` adds a
 third worker running another checkout's mosmap (e.g. main's, to measure a change) in the same turns,
 with its own ratio (baseline / ours) and largest logit difference; it runs that checkout's .venv/bin/python
-where there is one (this venv's editable install maps `mos` to this checkout). `--layers` times every conv,
+(this venv's editable install maps `mos` to this checkout). `--layers` times every conv,
 kernel-map build, BatchNorm and ReLU (ours and the baseline's) and prints a table with FLOPs, bytes and GFLOP/s.
 
 Threads: leave OMP_WAIT_POLICY unset (or ACTIVE). With PASSIVE, mosmap's many short parallel ops
@@ -384,7 +384,7 @@ def main() -> None:
             impls = [("mosmap", sys.executable, "mosmap", ours_weights, parity.ROOT)]
             impls += [("minkowski", args.me_python, "minkowski", me_weights, parity.ROOT)] if with_me else []
             impls += (
-                [("baseline", baseline_python(args.baseline), "mosmap", ours_weights, args.baseline)]
+                [("baseline", str(parity.checkout_python(args.baseline)), "mosmap", ours_weights, args.baseline)]
                 if args.baseline
                 else []
             )
@@ -421,13 +421,6 @@ def main() -> None:
     for row in results:
         if "layers" in row["mosmap"]:
             print_layers(row)
-
-
-def baseline_python(checkout: Path) -> str:
-    """The checkout's own venv where it has one (an editable install of this checkout would shadow its packages
-    in this venv), else this interpreter."""
-    python = checkout / ".venv" / "bin" / "python"
-    return str(python) if python.is_file() else sys.executable
 
 
 def print_layers(row: dict) -> None:

@@ -32,7 +32,7 @@ import torch
 from mapping.datasets import open_drive
 from mapping.pipeline import PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
 from mapping.simulation import simulate
-from tools.parity import DATA, ROOT
+from tools.parity import DATA, ROOT, checkout_python
 
 DUFOMAP_PYTHON = Path(os.environ.get("MOSMAP_DUFOMAP_VENV", ROOT.parent / "dufomap-venv")) / "bin" / "python"
 
@@ -71,10 +71,16 @@ def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, m
 def run_baseline(checkout: Path, drive_path: Path, out: Path, workers: int) -> dict:
     """Another checkout's `mosmap run` (its own .venv) on the drive, default config: its pipeline seconds (the same
     clock as ours: the scans, not the process start or the meshes after them) and timings."""
-    python = checkout / ".venv" / "bin" / "python"
-    if not python.is_file():
-        raise SystemExit(f"error: {checkout}: no .venv/bin/python (install that checkout into its own venv)")
-    command = [str(python), "-m", "mapping.cli", "run", str(drive_path), "--out", str(out), "--overwrite"]
+    command = [
+        str(checkout_python(checkout)),
+        "-m",
+        "mapping.cli",
+        "run",
+        str(drive_path),
+        "--out",
+        str(out),
+        "--overwrite",
+    ]
     subprocess.run([*command, "--workers", str(workers)], cwd=checkout, check=True, capture_output=True)
     metrics = json.loads((out / "metrics.json").read_text())
     return {

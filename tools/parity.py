@@ -93,6 +93,15 @@ def compare_voxels(ours: Voxels, reference: Voxels) -> dict[str, float]:
     }
 
 
+def checkout_python(checkout: Path) -> Path:
+    """Another checkout's own venv interpreter, for a baseline measured beside this one (this venv's editable
+    install maps `mos`, `mapping` and `belief` to this checkout, so it cannot run another's); exits naming it."""
+    python = Path(checkout) / ".venv" / "bin" / "python"
+    if not python.is_file():
+        raise SystemExit(f"error: {checkout}: no .venv/bin/python (install that checkout into its own venv)")
+    return python
+
+
 def rss_kib(field: str) -> int:
     """This process's resident memory from /proc/self/status: VmRSS (now) or VmHWM (peak), KiB."""
     for line in Path("/proc/self/status").read_text().splitlines():
