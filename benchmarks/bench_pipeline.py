@@ -1,7 +1,8 @@
 """End-to-end `mosmap run` speed and memory: per-stage Hz on KITTI-size drives, with and without baselines.
 
     python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--threads N] [--workers W ...]
-                                        [--no-baselines] [--long 0] [--memory-only]
+                                        [--no-baselines] [--long 0] [--long-drive DIR] [--memory-only]
+                                        [--curve PNG]
                                         [--baseline CHECKOUT] [--dufomap-python PYTHON]
 
 Drives: the real ../shared/data/kitti_traffic_78 (HDL-64E, 78 scans; MOSMAP_DATA) and a simulated hdl64
@@ -9,9 +10,11 @@ drive of --sim-scans scans, each with the default config, without and with --bas
 one after the other), once for each --workers count (scans predicted at once; default 1 and 2, so the
 same run measures the overlap against one at a time). The mos and baseline stages are their worker
 threads' time, which overlaps the other stages: total Hz is the wall clock's. --long N also runs an
-N-scan simulated drive without baselines and samples the process's resident memory every 50 scans (the
-belief and the local map are bounded by range; the TSDF grows with the mapped area); --memory-only runs
-just that drive (memory needs no quiet machine, speed does) and prints each sample to stderr as it is taken.
+N-scan simulated drive without baselines (default config: tiles leave memory for OUT/.tiles, a checkpoint
+every 100 scans) and samples the process's resident memory every 50 scans; `--long-drive DIR` keeps that
+drive in DIR (simulated there in a child process when DIR holds none, so the simulator's memory is not
+counted) for reruns; --memory-only runs just that drive (memory needs no quiet machine, speed does) and
+prints each sample to stderr as it is taken; `--curve PNG` draws the samples (resident MB against scans).
 `--baseline CHECKOUT` also runs another checkout's `mosmap run` (its .venv, default config, no baselines) on
 each speed drive, and `--dufomap-python` DUFOMap (tools/dufomap_run.py in a venv with `pip install dufomap`;
 default $MOSMAP_DUFOMAP_VENV/bin/python, ../dufomap-venv beside the checkout) on the same scans with the poses
@@ -27,24 +30,17 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from mapping.datasets import open_drive
-from mapping.pipeline import PipelineConfig, StaticMapPipeline, load_predictor, prepare_output
+from mapping.pipeline import PipelineConfig, RunProgress, StaticMapPipeline, load_predictor, prepare_output
 from mapping.simulation import simulate
 from tools.parity import DATA, ROOT, checkout_python
 
 DUFOMAP_PYTHON = Path(os.environ.get("MOSMAP_DUFOMAP_VENV", ROOT.parent / "dufomap-venv")) / "bin" / "python"
 
-STAGES = ("read", "odometry", "mos", "belief", "tsdf", "baseline", "write", "total")
-
-
-def resident_mb() -> float:
-    """This process's resident set size now, MB (Linux /proc)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+STAGES = ("read", "odometry", "mos", "belief", "tsdf", "baseline", "write", "checkpoint", "total")
 
 
 def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, memory_every: int = 0) -> dict:
@@ -54,10 +50,15 @@ def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, m
     prepare_output(out, config, overwrite=True)
     samples = []
 
-    def progress(done: int, total: int, hz: float) -> None:
-        if memory_every and done % memory_every == 0:
-            samples.append((done, resident_mb()))
-            print(f"{done}/{total} scans, {hz:.2f} Hz, resident {samples[-1][1]:.0f} MB", file=sys.stderr, flush=True)
+    def progress(p: RunProgress) -> None:
+        if memory_every and p.done % memory_every == 0:
+            samples.append((p.done, p.memory_mb))
+            print(
+                f"{p.done}/{p.total} scans, {p.hz:.2f} Hz, resident {p.memory_mb:.0f} MB, "
+                f"{p.tiles_on_disk} tiles on disk",
+                file=sys.stderr,
+                flush=True,
+            )
 
     metrics = StaticMapPipeline(open_drive(drive_path), out, config, predictor).run(progress)
     return {
@@ -66,6 +67,32 @@ def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, m
         "peak_mb": metrics["peak_memory_mb"],
         "memory_mb": samples,
     }
+
+
+def long_simulated_drive(folder: Path, scans: int) -> Path:
+    """The long hdl64 drive (seed 4) in `folder`, simulated in a child process when it holds no such drive."""
+    if len(list((folder / "velodyne").glob("*.bin"))) != scans:
+        code = f"from mapping.simulation import simulate; simulate({str(folder)!r}, 'hdl64', {scans}, seed=4)"
+        subprocess.run([sys.executable, "-c", code], check=True)
+    return folder
+
+
+def memory_curve(path: Path, label: str, samples: list[tuple[int, float]]) -> None:
+    """Resident memory (MB) against scans done, one line, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scans, mb = np.array(samples).T
+    figure, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(scans, mb / 1024, label=label)
+    ax.set(xlabel="scans", ylabel="resident memory (GB)", ylim=(0, None), title="mosmap run, default config")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
 
 
 def run_baseline(checkout: Path, drive_path: Path, out: Path, workers: int) -> dict:
@@ -105,7 +132,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="the network's torch threads (default: the config's)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="scans predicted at once")
     parser.add_argument("--no-baselines", action="store_true", help="skip the runs with --baselines")
+    parser.add_argument("--long-drive", type=Path, help="folder of the long drive (simulated there if missing)")
     parser.add_argument("--memory-only", action="store_true", help="skip the speed drives (needs --long)")
+    parser.add_argument("--curve", type=Path, help="PNG of the long drive's resident memory against scans")
     parser.add_argument("--baseline", type=Path, help="another checkout (with its own .venv) run on the same drives")
     parser.add_argument("--dufomap-python", type=Path, default=DUFOMAP_PYTHON, help="a venv's python with dufomap")
     args = parser.parse_args()
@@ -134,10 +163,12 @@ def main() -> None:
                             args.dufomap_python, path, work / "out" / "poses_kitti.txt"
                         )
         if args.long:
-            long_drive = simulate(work / "long", "hdl64", args.long, seed=4)
+            long_drive = long_simulated_drive(args.long_drive or work / "long", args.long)
             workers = max(args.workers)
             key = f"sim hdl64 {args.long} scans, {workers} at once"
             results[key] = run(long_drive, work / "out", predictor, False, workers, memory_every=50)
+            if args.curve:
+                memory_curve(args.curve, key, results[key]["memory_mb"])
     print(json.dumps({"threads": torch.get_num_threads(), "drives": results}, indent=1))
     print("\n| drive | scans | " + " | ".join(f"{s} Hz" for s in STAGES) + " | peak MB |")
     print("|---|---|" + "---|" * (len(STAGES) + 1))
@@ -153,6 +184,13 @@ def main() -> None:
     for key, r in results.items():
         if r["memory_mb"]:
             print(f"{key}: resident MB every 50 scans: " + ", ".join(f"{mb:.0f}" for _, mb in r["memory_mb"]))
+            scans, mb = np.array(r["memory_mb"]).T
+            tail = mb[scans >= scans[-1] - 2000]
+            span = min(2000, scans[-1] - scans[0])
+            print(
+                f"{key}: peak {r['peak_mb']:.0f} MB; the last {span:.0f} scans add {tail[-1] - tail[0]:.0f} MB "
+                f"(largest sample there {tail.max():.0f} MB)"
+            )
 
 
 if __name__ == "__main__":

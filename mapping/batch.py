@@ -10,8 +10,9 @@ existing cluster (`address`), so a campaign of hundreds of drives spreads over i
   count, so a node runs cores / cpus_per_drive drives at once.
 - The task calls `mapping.pipeline.run_drive`, the function `mosmap run` calls, into OUT/<name>/, then
   writes OUT/<name>/done.json, atomically and last, with the source, the config's hash and the weights'.
-- Resume: a drive whose done.json matches source, config and weights is skipped; whatever else is in
-  OUT/<name> (a run killed half-way, another config or weights) is removed and the drive starts over.
+- Resume: a drive whose done.json matches source, config and weights is skipped; a run killed half-way
+  continues from its checkpoint (`mosmap run --resume`) where that matches the drive and config; whatever
+  else is in OUT/<name> (another config or weights, a damaged checkpoint) is removed and the drive starts over.
 - Faults: a task that raises or whose worker dies is submitted again, up to `retries` more times, then
   the drive is recorded failed with its error while the others go on. Retries are counted here, not by
   Ray's max_retries, so that batch.json lists every attempt's error.
@@ -40,6 +41,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+from mapping.checkpoint import FILE as CHECKPOINT_FILE
 from mapping.pipeline import PipelineConfig, load_predictor, run_drive
 from mosmap_common import DataError, set_thread_count, write_text_atomic
 
@@ -182,7 +184,8 @@ def _cpu_seconds() -> float:
 
 
 def process_drive(job: DriveJob, attempt: int, out: Path, config: PipelineConfig, identity: dict, cpus: int, board):
-    """The Ray task: one drive into a cleared OUT/<name>/ with `run_drive`, then done.json; returns its record.
+    """The Ray task: one drive into OUT/<name>/ with `run_drive`, then done.json; returns its record. A drive
+    that an earlier attempt or batch left half-way resumes from its checkpoint where it can, else starts over.
 
     `board` (a ProgressBoard actor) hears where the task runs and its scans done, after every scan.
     """
@@ -190,15 +193,18 @@ def process_drive(job: DriveJob, attempt: int, out: Path, config: PipelineConfig
     node, pid = socket.gethostname(), os.getpid()
     board.report.remote(job.name, attempt, node, pid, 0, None)
     folder = out / job.name
-    if folder.is_dir():
-        (folder / DONE).unlink(missing_ok=True)  # first: no crash can leave it beside partial outputs
+    (folder / DONE).unlink(missing_ok=True)  # first: no crash can leave it beside partial outputs
+    resume = (folder / CHECKPOINT_FILE).is_file()
+    if folder.is_dir() and not resume:
         shutil.rmtree(folder)
     wall, cpu = time.perf_counter(), _cpu_seconds()
     metrics = run_drive(
         job.source,
         folder,
         config,
-        progress=lambda done, total, _hz: board.report.remote(job.name, attempt, node, pid, done, total),
+        overwrite=resume,
+        progress=lambda p: board.report.remote(job.name, attempt, node, pid, p.done, p.total),
+        resume=None if resume else False,
     )
     record = {
         "drive": job.name,

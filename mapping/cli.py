@@ -282,19 +282,18 @@ def _progress_bar():
     )
 
 
-def _run_with_bar(data: Path, out: Path, config, overwrite: bool = False) -> dict:
-    """`mapping.pipeline.run_drive` with a progress bar: the metrics, or DataError / FileExistsError."""
+def _run_with_bar(data: Path, out: Path, config, overwrite: bool = False, resume: bool = False) -> dict:
+    """`mapping.pipeline.run_drive` with a progress bar (scans, Hz, resident memory, tiles on disk): the metrics,
+    or DataError / FileExistsError."""
     from mapping.pipeline import run_drive
+
+    def show(p) -> None:
+        status = f"{p.hz:.2f} Hz  {p.memory_mb / 1024:.1f} GB  {p.tiles_on_disk} tiles on disk"
+        bar.update(task, completed=p.done, total=p.total, hz=status)
 
     with _progress_bar() as bar:
         task = bar.add_task(f"run {data.absolute().name}", total=None, hz="")
-        return run_drive(
-            data,
-            out,
-            config,
-            overwrite,
-            progress=lambda done, total, hz: bar.update(task, completed=done, total=total, hz=f"{hz:.2f} Hz"),
-        )
+        return run_drive(data, out, config, overwrite, progress=show, resume=resume)
 
 
 def _pipeline_config(config_file: Path | None, updates: dict[str, dict]):
@@ -342,6 +341,9 @@ def run(
         None, "--workers", min=1, help="Scans predicted at once (default 2, at most 16; labels do not depend on it)."
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier run's outputs in OUT."),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue the run interrupted in OUT from its last checkpoint (same DATA and options)."
+    ),
 ) -> None:
     """Clean a drive: KISS-ICP, Scan2Map MOS, volumetric belief, masked TSDF; meshes, labels and a report."""
     from pydantic import ValidationError
@@ -367,7 +369,7 @@ def run(
         "outputs": {"baselines": baselines, "mesh_format": mesh_format, "save_static_scans": save_static_scans},
     }
     try:
-        metrics = _run_with_bar(data, out, _pipeline_config(config_file, updates), overwrite)
+        metrics = _run_with_bar(data, out, _pipeline_config(config_file, updates), overwrite, resume)
     except FileExistsError as error:
         fail(error, status=2)
     except ValidationError as error:

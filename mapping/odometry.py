@@ -131,6 +131,29 @@ class Odometry:
             max_range=np.inf, min_range=-1.0, deskew=True, max_num_threads=self.config.max_num_threads
         )
         self._poses: list[np.ndarray] = []
+        self._deviations: list[np.ndarray] = []  # what the adaptive threshold was given, to rebuild it
+
+    def __getstate__(self) -> dict:
+        """What a run checkpoint keeps (mapping.checkpoint): KISS-ICP's map points (per voxel, in insertion order),
+        last pose and motion, and the threshold's inputs; `__setstate__` rebuilds the same registration state."""
+        kiss = self.kiss
+        return {
+            "config": self.config,
+            "poses": self._poses,
+            "deviations": self._deviations,
+            "last_pose": kiss.last_pose,
+            "last_delta": kiss.last_delta,
+            "map_points": kiss.local_map.point_cloud(),
+        }
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["config"])
+        self._poses, self._deviations = state["poses"], state["deviations"]
+        for deviation in self._deviations:
+            self.kiss.adaptive_threshold.update_model_deviation(deviation)
+        if len(state["map_points"]):
+            self.kiss.local_map.add_points(state["map_points"])
+        self.kiss.last_pose, self.kiss.last_delta = state["last_pose"], state["last_delta"]
 
     @property
     def poses(self) -> np.ndarray:
@@ -195,7 +218,9 @@ class Odometry:
             if np.linalg.det(u @ vt) < 0 or not np.allclose(u @ vt, new_pose[:3, :3], atol=1e-4):
                 raise ValueError("pose's upper-left 3x3 block is not a rotation")
             new_pose[:3, :3] = u @ vt
-        kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
+        deviation = np.linalg.inv(initial_guess) @ new_pose
+        kiss.adaptive_threshold.update_model_deviation(deviation)
+        self._deviations.append(deviation)
         kiss.local_map.update(frame_downsample, new_pose)
         kiss.last_delta = np.linalg.inv(kiss.last_pose) @ new_pose
         kiss.last_pose = new_pose

@@ -38,10 +38,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from belief import VolumetricBelief
 from belief.voxel_hash import VoxelHash
 from mapping.baseline import RecedingHorizonMOS
+from mapping.checkpoint import FILE as CHECKPOINT_FILE
+from mapping.checkpoint import check_resumable, read_checkpoint, read_header, settings_of, write_checkpoint
 from mapping.datasets import open_drive
 from mapping.evaluation import add_scan
 from mapping.io.mesh_io import save_mesh
-from mapping.io.ply import write_ply_points
+from mapping.io.ply import write_ply_chunks
 from mapping.io.poses import write_kitti_poses, write_tum_poses
 from mapping.io.semantic_kitti import STATIC, moving_targets, write_labels, write_scan
 from mapping.local_map import LocalMap
@@ -54,6 +56,7 @@ from mosmap_common import (
     DataError,
     numba_is_threadsafe,
     release_free_memory,
+    resident_mb,
     set_thread_count,
     within_range,
     write_text_atomic,
@@ -74,6 +77,7 @@ OUTPUT_FILES = (
     "figures",
     "config.yaml",
     ".tiles",
+    CHECKPOINT_FILE,
 )
 # Every this many scans the stores write out the tiles the sensor has left (mapping.spill).
 SPILL_EVERY = 20
@@ -152,6 +156,9 @@ class OutputsSection(BaseModel):
     )
     merge_meshes: bool = Field(
         True, description=f"also write meshes/NAME.* merged from the tiles while under {MERGE_MAX_FACES:,} triangles"
+    )
+    checkpoint_every: int | None = Field(
+        100, ge=1, description="scans between the checkpoints `mosmap run --resume` continues from (None: none)"
     )
 
 
@@ -277,6 +284,18 @@ def scan_labels(n_input: int, rows: np.ndarray, moving: np.ndarray) -> np.ndarra
     return labels
 
 
+@dataclass(frozen=True)
+class RunProgress:
+    """What a run reports after each scan: scans done of `total`, scans a second since it (re)started, resident
+    memory (MB) and tiles on disk."""
+
+    done: int
+    total: int
+    hz: float
+    memory_mb: float
+    tiles_on_disk: int
+
+
 @dataclass
 class RunState:
     """What a run accumulates besides the volumes: timings, scores, skipped scans."""
@@ -369,7 +388,14 @@ class StaticMapPipeline:
 
     `predictor` (default: `load_predictor(config.mos)`) needs `.config` (a MOSConfig) and
     `.predict(scan_points, map_points, map_timestamps, scan_index)` as `mos.ScanToMapMOS` has them.
+    `resume()` before `run()` continues from OUT's checkpoint instead of the drive's first scan.
     """
+
+    # What a checkpoint holds (mapping.checkpoint): every attribute that changes from scan to scan.
+    CHECKPOINTED = (
+        "odometry", "local_map", "belief", "volumes", "static_map", "removed", "truth",
+        "waiting", "state", "poses", "times", "spills",
+    )  # fmt: skip
 
     def __init__(self, drive, out_dir: str | os.PathLike, config: PipelineConfig | None = None, predictor=None):
         self.drive = drive
@@ -403,12 +429,16 @@ class StaticMapPipeline:
             name: 8 * c.tsdf.voxel_size if name.startswith("tsdf") else store.voxel_size
             for name, store in stores.items()
         }
+        keep = c.outputs.checkpoint_every is not None
         self.spills = {
             name: TileSpill(
-                store, self.out / ".tiles" / name, side, c.odometry.max_range + c.tsdf.sdf_trunc + cell[name]
+                store, self.out / ".tiles" / name, side, c.odometry.max_range + c.tsdf.sdf_trunc + cell[name], keep
             )
             for name, store in stores.items()
         }
+        self.checkpoint = self.out / CHECKPOINT_FILE
+        self.done = 0  # scans of scan_indices() taken so far: where a resumed run starts
+        self.earlier_seconds = 0.0  # wall time of the runs before a resume
 
     def _volume(self) -> TSDFVolume:
         t = self.config.tsdf
@@ -419,33 +449,52 @@ class StaticMapPipeline:
         stop = len(self.drive) if data.n_scans is None else min(len(self.drive), data.first + data.n_scans)
         return range(min(data.first, len(self.drive)), stop)
 
-    def run(self, progress: Callable[[int, int, float], None] | None = None) -> dict:
-        """Process the drive, write every output; `progress(done, total, hz)` after each scan."""
-        indices = self.scan_indices()
+    def run(self, progress: Callable[[RunProgress], None] | None = None) -> dict:
+        """Process the drive, write every output; `progress(RunProgress)` after each scan. Once every output is
+        written the checkpoint and the tiles on disk go; a run that fails keeps them for `resume()`."""
+        try:
+            metrics = self._run(progress)
+        except BaseException:
+            if not self.checkpoint.exists():
+                shutil.rmtree(self.out / ".tiles", ignore_errors=True)  # nothing could resume from them
+            raise
+        shutil.rmtree(self.out / ".tiles", ignore_errors=True)
+        self.checkpoint.unlink(missing_ok=True)
+        return metrics
+
+    def _run(self, progress: Callable[[RunProgress], None] | None) -> dict:
+        indices, c = self.scan_indices(), self.config
         if len(indices) == 0:
             raise DataError(
                 f"{self.drive.name}: no scans to process (the drive has {len(self.drive)}; check -n/--jump)"
             )
-        gt = self._ground_truth_poses() if self.config.data.gt_poses else None
-        started = time.perf_counter()
+        gt = self._ground_truth_poses() if c.data.gt_poses else None
+        started, processed_before = time.perf_counter(), self.state.processed
         in_flight: deque[RegisteredScan] = deque()
-        overlap = self.config.mos.workers > 1 or self.baseline is not None
+        overlap = c.mos.workers > 1 or self.baseline is not None
         in_threads = not overlap or numba_is_threadsafe()
 
         def pool(workers: int) -> Executor:
             if not in_threads:
                 return InlineExecutor()
-            return ThreadPoolExecutor(workers, initializer=set_thread_count, initargs=(self.config.mos.threads,))
+            return ThreadPoolExecutor(workers, initializer=set_thread_count, initargs=(c.mos.threads,))
 
-        with pool(self.config.mos.workers) as mos, pool(1) as baseline:
-            for done, index in enumerate(indices, 1):
+        with pool(c.mos.workers) as mos, pool(1) as baseline:
+            for index in indices[self.done :]:
                 registered = self.register(index, None if gt is None else gt[index], mos, baseline)
+                self.done += 1
                 if registered is not None:
                     in_flight.append(registered)
-                while len(in_flight) >= self.config.mos.workers or (done == len(indices) and in_flight):
+                every = c.outputs.checkpoint_every
+                checkpoint = every is not None and self.done % every == 0 and self.done < len(indices)
+                while in_flight and (len(in_flight) >= c.mos.workers or self.done == len(indices) or checkpoint):
                     self.fuse(in_flight.popleft())
+                if checkpoint:
+                    self._write_checkpoint(len(indices), self.earlier_seconds + time.perf_counter() - started)
                 if progress is not None:
-                    progress(done, len(indices), self.state.processed / (time.perf_counter() - started))
+                    hz = (self.state.processed - processed_before) / (time.perf_counter() - started)
+                    on_disk = sum(len(spill.on_disk) for spill in self.spills.values())
+                    progress(RunProgress(self.done, len(indices), hz, resident_mb(), on_disk))
         if self.state.processed == 0:
             first = self.state.skipped[0]["error"] if self.state.skipped else ""
             raise DataError(f"no readable scan in the {len(indices)} scans of {self.drive.name} (first: {first})")
@@ -454,8 +503,42 @@ class StaticMapPipeline:
         if self.baseline is not None:
             for finished in self.baseline.flush():
                 self._finish_baseline(*finished)
-        self.state.seconds["total"] = time.perf_counter() - started
+        self.state.seconds["total"] = self.earlier_seconds + time.perf_counter() - started
         return self._write_outputs()
+
+    def _write_checkpoint(self, total: int, elapsed_s: float) -> None:
+        """Every changing attribute (CHECKPOINTED, and the 4DMOS-style buffer) to OUT/.checkpoint.pkl; then the
+        tiles the previous checkpoint needed and this one does not are deleted. Booked under "write"."""
+        t = time.perf_counter()
+        state = {name: getattr(self, name) for name in self.CHECKPOINTED}
+        state["baseline"] = None if self.baseline is None else self.baseline.buffer
+        header = {"done": self.done, "scans": total, "elapsed_s": elapsed_s, **self._identity()}
+        write_checkpoint(self.checkpoint, header, state)
+        for spill in self.spills.values():
+            spill.commit()
+        self.state.timed("checkpoint", t)
+
+    def _identity(self) -> dict:
+        """The drive and the settings a checkpoint must match to be resumed."""
+        drive = {"name": self.drive.name, "scans": len(self.drive)}
+        return {"drive": drive, "settings": settings_of(self.config)}
+
+    def resume(self) -> dict:
+        """Take the state of OUT's checkpoint; DataError naming it when it is missing, damaged, of another drive
+        or other settings, or a tile file it lists is gone (nothing in OUT is changed then). Returns its header."""
+        header, state = read_checkpoint(self.checkpoint)
+        identity = self._identity()
+        check_resumable(self.checkpoint, header, identity["drive"], identity["settings"])
+        spills = state["spills"]
+        for name, spill in spills.items():
+            spill.folder = self.out / ".tiles" / name
+            spill.check_files(self.checkpoint)
+        for name in self.CHECKPOINTED:
+            setattr(self, name, state[name])
+        if self.baseline is not None:
+            self.baseline.buffer = state["baseline"]
+        self.done, self.earlier_seconds = header["done"], header["elapsed_s"]
+        return header
 
     def _ground_truth_poses(self) -> np.ndarray:
         poses = self.drive.poses
@@ -596,25 +679,24 @@ class StaticMapPipeline:
         write_labels(self.out / "labels" / folder / f"{name}.label", labels)
 
     def _write_outputs(self) -> dict:
-        """Everything but the labels (written scan by scan): first what needs no meshing (static map, poses,
-        config, metrics), so that a failure while meshing loses none of it; then each volume's mesh tile by
-        tile (meshes/tiles/NAME/IX_IY.ply, meshes/tiles/index.json), merged into meshes/NAME.* while it fits,
-        and the metrics again with the mesh scores, and the report."""
+        """Everything but the labels (written scan by scan): first what needs no meshing (static map tile by
+        tile, poses, config, metrics), so that a failure while meshing loses none of it; then each volume's mesh
+        tile by tile (meshes/tiles/NAME/IX_IY.ply, meshes/tiles/index.json), merged into meshes/NAME.* while it
+        fits, and the metrics again with the mesh scores, and the report."""
         from mapping.report import metrics_document, write_report
 
         out, c, t = self.out, self.config, time.perf_counter()
-        for name in ("static_map", "removed", "truth_moving", "truth_static"):
-            self.spills[name].recall_all()
-        write_ply_points(out / "static_map.ply", self.static_map.points())
+        tiles, read = self.spills["static_map"].everything()
+        write_ply_chunks(out / "static_map.ply", (VoxelPoints.points_of(read(tile)) for tile in tiles))
         poses = np.array(self.poses)
         write_kitti_poses(out / "poses_kitti.txt", poses)
         write_tum_poses(out / "poses_tum.txt", poses, np.array(self.times))
         write_text_atomic(out / "config.yaml", c.to_yaml())
         self._write_metrics(metrics_document(self, {}, self._peak_mb()))
-        try:
-            meshes = self._write_meshes()
-        finally:
-            shutil.rmtree(out / ".tiles", ignore_errors=True)
+        meshes = self._write_meshes()
+        if meshes:  # the mesh scores and the report's figure take whole point sets, as small as a merged mesh
+            for name in ("removed", "truth_moving", "truth_static"):
+                self.spills[name].recall_all()
         self.state.timed("write", t)
         metrics = metrics_document(self, meshes, self._peak_mb())
         self._write_metrics(metrics)
@@ -668,6 +750,12 @@ def prepare_output(out: str | os.PathLike, config: PipelineConfig, overwrite: bo
     if (out / "velodyne").is_dir() or (out / "sequences").is_dir():
         raise DataError(f"{out}: holds scans (velodyne/ or sequences/); write the run's outputs to another folder")
     earlier = [name for name in OUTPUT_FILES if (out / name).exists()]
+    if CHECKPOINT_FILE in earlier and not overwrite:
+        header = read_header(out / CHECKPOINT_FILE)
+        raise FileExistsError(
+            f"{out}: holds a run interrupted after {header['done']} of {header['scans']} scans; pass --resume to "
+            "continue it, or --overwrite to start again"
+        )
     if earlier and not overwrite:
         raise FileExistsError(f"{out}: holds an earlier run ({', '.join(earlier)}); pass --overwrite to replace it")
     for name in earlier:
@@ -682,12 +770,24 @@ def run_drive(
     out: str | os.PathLike,
     config: PipelineConfig,
     overwrite: bool = False,
-    progress: Callable[[int, int, float], None] | None = None,
+    progress: Callable[[RunProgress], None] | None = None,
+    resume: bool | None = False,
 ) -> dict:
     """`mosmap run`'s work for one drive, also what each `mosmap batch` task runs: open the drive at `data`,
-    write every output to `out`, return the metrics. `progress(done, total, hz)` after each scan (None: no
-    display). Bad input raises DataError, an earlier run in `out` FileExistsError (unless `overwrite`)."""
+    write every output to `out`, return the metrics. `progress(RunProgress)` after each scan (None: no display).
+    `resume` continues from OUT's checkpoint; None: where it can, else start again as `overwrite` allows. Bad
+    input raises DataError, an earlier run in `out` FileExistsError (unless `overwrite`)."""
+    if resume and overwrite:
+        raise ValueError("--resume continues the run in OUT and --overwrite replaces it: pass one")
     drive = open_drive(data, config.data.dataloader, config.data.sequence)
     pipeline = StaticMapPipeline(drive, out, config)
-    prepare_output(out, config, overwrite)
+    try:
+        if resume is not False:
+            pipeline.resume()
+        else:
+            prepare_output(out, config, overwrite)
+    except DataError:
+        if resume is not None:
+            raise
+        prepare_output(out, config, overwrite)
     return pipeline.run(progress)

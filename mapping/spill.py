@@ -3,8 +3,10 @@
 A store (a TSDF volume's voxel blocks, a set of voxel points) is cut into squares of `side` metres in x and y.
 `TileSpill` keeps in memory the tiles within `reach` metres of where the store is updated, and writes the
 others, once the sensor is more than reach + side away (so a tile does not go back and forth on a boundary),
-to compressed files in `folder` (one `IX_IY.npz` a tile, atomically). Before every update near a tile on disk
+to compressed files in `folder` (one `IX_IY-N.npz` a tile, atomically). Before every update near a tile on disk
 the tile is read back whole, so a drive that loops back fuses into exactly the volume that never left memory.
+A file is never rewritten: each write takes a new N, and with `keep_recalled` the files of tiles read back stay
+until `commit()`, so a checkpoint that lists the tiles on disk (mapping.checkpoint) stays whole until the next.
 """
 
 from __future__ import annotations
@@ -77,16 +79,37 @@ class TileSpill:
     """The tiles of one store on disk under `folder`; `visit(position)` before updating the store from there,
     `leave(position)` to write out what is far; `tiles()` every tile's data at the end, memory or disk."""
 
-    def __init__(self, store: SpillableStore, folder: Path, side: float, reach: float):
+    def __init__(self, store: SpillableStore, folder: Path, side: float, reach: float, keep_recalled: bool = False):
         if not side > 0 or not reach > 0:
             raise ValueError(f"tile side and reach must be positive, got {side} and {reach}")
         self.store, self.folder, self.side, self.reach = store, Path(folder), float(side), float(reach)
-        self.on_disk: set[Tile] = set()
+        self.keep_recalled = keep_recalled
+        self.on_disk: dict[Tile, str] = {}  # tile -> its file's name in `folder`
+        self.stale: list[str] = []  # files of tiles read back, kept until `commit`
         self.written = self.recalled = 0  # tiles written out and read back so far
         self._looked: np.ndarray | None = None  # (x, y) where `leave` last looked
 
     def path(self, tile: Tile) -> Path:
-        return self.folder / f"{tile[0]}_{tile[1]}.npz"
+        return self.folder / self.on_disk[tile]
+
+    def commit(self) -> None:
+        """Delete the files of the tiles read back since the last commit (a newer checkpoint lists none)."""
+        for name in self.stale:
+            (self.folder / name).unlink(missing_ok=True)
+        self.stale.clear()
+
+    def check_files(self, checkpoint: Path) -> None:
+        """After a resume: every tile file the checkpoint lists must exist (DataError naming it); the others (read
+        back before it, or written after it) are deleted."""
+        listed = set(self.on_disk.values())
+        self.stale.clear()
+        for name in listed:
+            if not (self.folder / name).is_file():
+                raise DataError(f"{self.folder / name}: missing, and {checkpoint} needs it; rerun with --overwrite")
+        if self.folder.is_dir():
+            for path in self.folder.iterdir():
+                if path.name not in listed:
+                    path.unlink()
 
     def visit(self, position: np.ndarray) -> None:
         """Read back every tile on disk within reach of `position` (3,) metres."""
@@ -103,8 +126,11 @@ class TileSpill:
 
     def _recall(self, tile: Tile) -> None:
         self.store.put(self.read(tile))
-        self.path(tile).unlink()
-        self.on_disk.discard(tile)
+        name = self.on_disk.pop(tile)
+        if self.keep_recalled:
+            self.stale.append(name)
+        else:
+            (self.folder / name).unlink()
         self.recalled += 1
 
     def leave(self, position: np.ndarray) -> int:
@@ -121,12 +147,13 @@ class TileSpill:
         if len(far) == 0:
             return 0
         self.folder.mkdir(parents=True, exist_ok=True)
-        for tile in {tuple(t) for t in far.tolist()} & self.on_disk:
+        for tile in {tuple(t) for t in far.tolist()} & self.on_disk.keys():
             self._recall(tile)  # its file and the new cells leave together
         for tile, arrays in self.store.pop_tiles(self.side, {tuple(t) for t in far.tolist()}).items():
-            with atomic_path(self.path(tile)) as tmp, open(tmp, "wb") as file:
+            name = f"{tile[0]}_{tile[1]}-{self.written}.npz"
+            with atomic_path(self.folder / name) as tmp, open(tmp, "wb") as file:
                 np.savez_compressed(file, **arrays)
-            self.on_disk.add(tile)
+            self.on_disk[tile] = name
             self.written += 1
         return len(far)
 
@@ -144,7 +171,7 @@ class TileSpill:
         any). The store's tiles move out of it; disk tiles are read on demand, the last few kept, so that
         neighbouring tiles can be read together while memory holds few of them."""
         in_memory = {tuple(t) for t in self.store.resident_tiles(self.side).tolist()}
-        for tile in in_memory & self.on_disk:
+        for tile in in_memory & self.on_disk.keys():
             self._recall(tile)  # a tile both places (cells reached past `reach`): one whole, or an error
         resident = self.store.pop_tiles(self.side, in_memory)
         recent: OrderedDict[Tile, dict[str, np.ndarray]] = OrderedDict()
@@ -161,4 +188,4 @@ class TileSpill:
             recent.move_to_end(tile)
             return recent[tile]
 
-        return sorted(set(resident) | self.on_disk), read
+        return sorted(resident.keys() | self.on_disk.keys()), read

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mapping.io.ply import read_ply_points, write_ply_points
+from mapping.io.ply import read_ply_points, write_ply_chunks, write_ply_points
 from mapping.io.poses import read_kitti_poses, read_tum_poses, write_kitti_poses, write_tum_poses
 from mosmap_common import DataError
 
@@ -78,6 +78,15 @@ def test_ply_round_trip_with_colors(tmp_path):
 
     back_colors = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "c.ply")).colors)
     np.testing.assert_allclose(back_colors * 255, colors, atol=0.51)
+
+
+def test_a_ply_written_chunk_by_chunk_reads_back_whole_and_empty_works(tmp_path):
+    chunks = [np.random.default_rng(k).normal(size=(n, 3)) * 50 for k, n in enumerate((300, 0, 1, 4000))]
+    assert write_ply_chunks(tmp_path / "chunks.ply", iter(chunks)) == 4301
+    np.testing.assert_array_equal(read_ply_points(tmp_path / "chunks.ply"), np.concatenate(chunks))
+    assert write_ply_chunks(tmp_path / "empty.ply", []) == 0
+    assert len(read_ply_points(tmp_path / "empty.ply")) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["chunks.ply", "empty.ply"]  # no temporary left
 
 
 def test_ply_reads_mesh_vertices(tmp_path):

@@ -1,6 +1,11 @@
-"""PLY point clouds (vertices of any PLY, mesh or cloud), read and written with Open3D."""
+"""PLY point clouds (vertices of any PLY, mesh or cloud), read and written with Open3D; clouds too large for
+memory written chunk by chunk."""
 
 import os
+import shutil
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 
@@ -39,3 +44,25 @@ def write_ply_points(path: str | os.PathLike, points: np.ndarray, colors: np.nda
     with atomic_path(path) as tmp:
         if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
             raise OSError(f"{path}: Open3D could not write the PLY file")
+
+
+def write_ply_chunks(path: str | os.PathLike, chunks: Iterable[np.ndarray]) -> int:
+    """Write the (N_i,3) point chunks as one binary PLY of float64 x, y, z, atomically, holding one chunk in
+    memory at a time (the body goes to a temporary file until the count is known); returns the point count."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    count = 0
+    with tempfile.TemporaryFile(dir=target.parent) as body:
+        for chunk in chunks:
+            chunk = np.asarray(chunk, dtype="<f8")
+            if chunk.ndim != 2 or chunk.shape[1] != 3:
+                raise ValueError(f"points must have shape (N,3), got {chunk.shape}")
+            body.write(np.ascontiguousarray(chunk).tobytes())
+            count += len(chunk)
+        header = "ply\nformat binary_little_endian 1.0\nelement vertex {}\n{}end_header\n"
+        properties = "".join(f"property double {axis}\n" for axis in "xyz")
+        body.seek(0)
+        with atomic_path(target) as tmp, open(tmp, "wb") as file:
+            file.write(header.format(count, properties).encode())
+            shutil.copyfileobj(body, file, 1 << 24)
+    return count

@@ -149,6 +149,15 @@ class TSDFVolume:
         """Take back blocks `pop_tiles` gave (none of them may be in the volume)."""
         self._impl.insert(arrays["coords"], arrays["tsdf"], arrays["weights"])
 
+    def __getstate__(self) -> dict:
+        """A run checkpoint's copy (mapping.checkpoint): the settings and the blocks, not the tables' spare room."""
+        state = {k: getattr(self, k) for k in ("voxel_size", "sdf_trunc", "space_carving")}
+        return {**state, "threads": len(self._impl._keys), "blocks": self._impl.blocks()}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["voxel_size"], state["sdf_trunc"], state["space_carving"], state["threads"])
+        self._impl.insert(*state["blocks"])
+
     def __repr__(self) -> str:
         return (
             f"TSDFVolume(voxel_size={self.voxel_size:g}, sdf_trunc={self.sdf_trunc:g}, "
