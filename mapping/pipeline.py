@@ -305,6 +305,7 @@ class RunState:
     map_counts: dict[str, dict[str, int]] = field(default_factory=dict)
     skipped: list[dict] = field(default_factory=list)
     processed: int = 0
+    moving_share: list[tuple[int, float]] = field(default_factory=list)  # (scan index, share of its points masked)
 
     def timed(self, stage: str, start: float) -> float:
         now = time.perf_counter()
@@ -646,6 +647,7 @@ class StaticMapPipeline:
         self.state.score("scan", predicted["scan"], scan.labels)
         self.state.score("belief with delay", predicted["belief"], scan.labels)
         self.state.count_map("belief", static, scan.targets)
+        self.state.moving_share.append((scan.index, float(1.0 - static.mean()) if len(static) else 0.0))
         t = self.state.timed("belief", t)
         self._visit(scan.pose[:3, 3], "tsdf_belief", "static_map", "removed")
         self.volumes["belief"].integrate(scan.world[static], scan.pose[:3, 3])
