@@ -40,7 +40,7 @@ from tools.parity import DATA, ROOT, checkout_python
 
 DUFOMAP_PYTHON = Path(os.environ.get("MOSMAP_DUFOMAP_VENV", ROOT.parent / "dufomap-venv")) / "bin" / "python"
 
-STAGES = ("read", "odometry", "mos", "belief", "tsdf", "baseline", "write", "checkpoint", "total")
+STAGES = ("read", "odometry", "local map", "mos", "belief", "tsdf", "baseline", "write", "checkpoint", "total")
 
 
 def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, memory_every: int = 0) -> dict:
@@ -71,7 +71,7 @@ def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, m
 
 def long_simulated_drive(folder: Path, scans: int) -> Path:
     """The long hdl64 drive (seed 4) in `folder`, simulated in a child process when it holds no such drive."""
-    if len(list((folder / "velodyne").glob("*.bin"))) != scans:
+    if len(list(folder.glob("sequences/00/velodyne/*.bin"))) != scans:
         code = f"from mapping.simulation import simulate; simulate({str(folder)!r}, 'hdl64', {scans}, seed=4)"
         subprocess.run([sys.executable, "-c", code], check=True)
     return folder

@@ -45,13 +45,13 @@ from mapping.evaluation import add_scan
 from mapping.io.mesh_io import save_mesh
 from mapping.io.ply import write_ply_chunks
 from mapping.io.poses import write_kitti_poses, write_tum_poses
-from mapping.io.semantic_kitti import STATIC, moving_targets, write_labels, write_scan
+from mapping.io.semantic_kitti import MOVING_LABEL, STATIC_LABEL, moving_targets, write_labels, write_scan
 from mapping.local_map import LocalMap
-from mapping.odometry import Odometry, OdometryConfig, OdometryResult, transform
+from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.spill import TileSpill, group_by_tile, unique_tiles
 from mapping.tsdf import TSDFVolume
 from mapping.tsdf.tiles import merge_tiles, mesh_tiles
-from mos.metrics import MOVING, IoUCounts
+from mos.metrics import MOVING, STATIC, IoUCounts
 from mosmap_common import (
     DataError,
     numba_is_threadsafe,
@@ -62,7 +62,6 @@ from mosmap_common import (
     write_text_atomic,
 )
 
-MOVING_LABEL = 251
 # A merged mesh of more triangles is left as tiles alone: ~1 GB of PLY and as much memory to build it.
 MERGE_MAX_FACES = 20_000_000
 OUTPUT_FILES = (
@@ -220,42 +219,39 @@ def load_predictor(section: MOSSection):
 
 
 @dataclass
-class PendingScan:
-    """A registered scan waiting in the delay buffer: rows are the points the odometry kept.
+class ScanRecord:
+    """One scan on its way through the pipeline: `register` fills it, `fuse` takes the network's results and
+    drops what only the network needed (`release_inputs`), the delay buffer holds it until `_finish`.
 
-    rows (K,) index into the input scan; world (K,3) metres; scan_logits (K,); targets (K,) or None;
-    labels (n_input,) the ground-truth labels of every input point, or None.
+    rows (K,) index the input points the odometry kept; points (K,3) sensor frame and world (K,3) world frame,
+    metres; pose (4,4) world <- sensor; targets (K,) or None; labels (n_input,) ground truth of every input
+    point, or None; map_world / map_sensor (M,3): the local map before this scan; prediction and baseline_step:
+    futures of (result, seconds); scan_logits (K,) once fused.
     """
 
     index: int
     name: str
     n_input: int
     rows: np.ndarray
-    world: np.ndarray
     pose: np.ndarray
-    scan_logits: np.ndarray
+    points: np.ndarray | None
+    world: np.ndarray
     targets: np.ndarray | None
     labels: np.ndarray | None
+    map_world: np.ndarray | None
+    map_sensor: np.ndarray | None
+    prediction: Future | None = None
+    baseline_step: Future | None = None
+    scan_logits: np.ndarray | None = None
 
+    @property
+    def position(self) -> np.ndarray:
+        """(3,) sensor position in the world frame, metres."""
+        return self.pose[:3, 3]
 
-@dataclass
-class RegisteredScan:
-    """A registered scan whose network prediction (and 4DMOS-style step) may still be running.
-
-    map_world / map_sensor (M,3): the local map before this scan, world and sensor frame; prediction
-    and baseline_step: futures of (result, seconds)."""
-
-    index: int
-    name: str
-    n_input: int
-    rows: np.ndarray
-    result: OdometryResult
-    targets: np.ndarray | None
-    labels: np.ndarray | None
-    map_world: np.ndarray
-    map_sensor: np.ndarray
-    prediction: Future
-    baseline_step: Future | None
+    def release_inputs(self) -> None:
+        """Drop the network's inputs and the futures: a buffered record holds arrays only (and pickles)."""
+        self.points = self.map_world = self.map_sensor = self.prediction = self.baseline_step = None
 
 
 class InlineExecutor(Executor):
@@ -278,8 +274,8 @@ def _timed(function: Callable, *args):
 
 
 def scan_labels(n_input: int, rows: np.ndarray, moving: np.ndarray) -> np.ndarray:
-    """(n_input,) uint32 labels of an input scan: MOVING_LABEL where the kept `rows` are `moving`, else STATIC."""
-    labels = np.full(n_input, STATIC, np.uint32)
+    """(n_input,) uint32 labels of an input scan: MOVING_LABEL where the kept `rows` are `moving`, else STATIC_LABEL."""
+    labels = np.full(n_input, STATIC_LABEL, np.uint32)
     labels[rows[moving]] = MOVING_LABEL
     return labels
 
@@ -325,7 +321,7 @@ class RunState:
         if targets is None:
             return
         counts = self.map_counts.setdefault(name, {"static": 0, "static_kept": 0, "moving": 0, "moving_removed": 0})
-        static, moving = targets == 0, targets == MOVING
+        static, moving = targets == STATIC, targets == MOVING
         counts["static"] += int(static.sum())
         counts["static_kept"] += int((static & kept).sum())
         counts["moving"] += int(moving.sum())
@@ -412,7 +408,7 @@ class StaticMapPipeline:
         }
         self.baseline = RecedingHorizonMOS(self.predictor) if c.outputs.baselines else None
         self.static_map = VoxelPoints(c.outputs.static_map_voxel)
-        self.waiting: deque[PendingScan] = deque()
+        self.waiting: deque[ScanRecord] = deque()
         self.state = RunState()
         self.poses: list[np.ndarray] = []
         self.times: list[float] = []
@@ -471,7 +467,7 @@ class StaticMapPipeline:
             )
         gt = self._ground_truth_poses() if c.data.gt_poses else None
         started, processed_before = time.perf_counter(), self.state.processed
-        in_flight: deque[RegisteredScan] = deque()
+        in_flight: deque[ScanRecord] = deque()
         overlap = c.mos.workers > 1 or self.baseline is not None
         in_threads = not overlap or numba_is_threadsafe()
 
@@ -550,7 +546,7 @@ class StaticMapPipeline:
     def register(self, index: int, gt_pose: np.ndarray | None, mos: Executor, baseline: Executor):
         """Steps 1, 2 and 4 of the module docstring for scan `index`: read, register, hand the network the
         scan and the local map as it was before it (`mos`, and the 4DMOS-style step to `baseline`), add the
-        scan to the local map. Returns the RegisteredScan for `fuse`, or None for a bad scan (recorded)."""
+        scan to the local map. Returns the ScanRecord for `fuse`, or None for a bad scan (recorded)."""
         state, t = self.state, time.perf_counter()
         name = self.drive.scan_name(index)
         try:
@@ -571,43 +567,43 @@ class StaticMapPipeline:
         targets = None if labels is None else moving_targets(labels)[rows]
         map_world, map_stamps = self.local_map.points_and_timestamps()
         map_sensor = transform(map_world, np.linalg.inv(result.pose))
-        prediction = mos.submit(_timed, self.predictor.predict, result.points, map_sensor, map_stamps, index)
-        baseline_step = None
+        scan = ScanRecord(
+            index, name, len(points), rows, result.pose, result.points, result.world_points(), targets, labels,
+            map_world, map_sensor,
+        )  # fmt: skip
+        scan.prediction = mos.submit(_timed, self.predictor.predict, result.points, map_sensor, map_stamps, index)
         if self.baseline is not None:
-            info = (name, len(points), rows, targets, labels)
-            args = (index, result.points, result.map_points, result.pose, info)
-            baseline_step = baseline.submit(_timed, self.baseline.step, *args)
+            args = (index, result.points, result.map_points, result.pose, scan)
+            scan.baseline_step = baseline.submit(_timed, self.baseline.step, *args)
         self.local_map.add(result.map_points, index)
         self.local_map.prune(result.position)
-        state.timed("belief", t)
-        return RegisteredScan(
-            index, name, len(points), rows, result, targets, labels, map_world, map_sensor, prediction, baseline_step
-        )
+        state.timed("local map", t)
+        return scan
 
-    def fuse(self, scan: RegisteredScan) -> None:
+    def fuse(self, scan: ScanRecord) -> None:
         """Steps 3 and 5 for a registered scan, in scan order: its logits into the belief, its points into the
         raw TSDF, the 4DMOS-style scans that leave their buffer, the delay buffer."""
-        state, result, world = self.state, scan.result, scan.result.world_points()
-        (scan_logits, map_logits), seconds = scan.prediction.result()
+        state, world = self.state, scan.world
+        (scan.scan_logits, map_logits), seconds = scan.prediction.result()
         state.add_seconds("mos", seconds)
         t = time.perf_counter()
-        self._visit(result.position, "truth_moving", "truth_static", "tsdf_raw")
+        self._visit(scan.position, "truth_moving", "truth_static", "tsdf_raw")
         if scan.targets is not None:
             self.truth["moving"].add(world[scan.targets == MOVING])
-            self.truth["static"].add(world[scan.targets == 0])
+            self.truth["static"].add(world[scan.targets == STATIC])
         mos = self.predictor.config
-        seen = within_range(result.points, mos.min_range, mos.max_range)
+        seen = within_range(scan.points, mos.min_range, mos.max_range)
         fused_map = (map_logits > 0) & within_range(scan.map_sensor, 0.0, self.config.belief.max_range)
         self.belief.update(
             np.concatenate([world[seen], scan.map_world[fused_map]]),
-            np.concatenate([scan_logits[seen], map_logits[fused_map]]),
+            np.concatenate([scan.scan_logits[seen], map_logits[fused_map]]),
         )
         moving_now = self.belief.query(world) > 0
         state.score("belief without delay", scan_labels(scan.n_input, scan.rows, moving_now), scan.labels)
-        self.belief.prune(result.position)
+        self.belief.prune(scan.position)
         t = state.timed("belief", t)
 
-        self.volumes["raw"].integrate(world, result.position)
+        self.volumes["raw"].integrate(world, scan.position)
         state.count_map("raw", np.ones(len(world), bool), scan.targets)
         state.timed("tsdf", t)
         if scan.baseline_step is not None:
@@ -616,25 +612,23 @@ class StaticMapPipeline:
             for leaving in finished:
                 self._finish_baseline(*leaving)
 
-        self.poses.append(result.pose)
+        self.poses.append(scan.pose)
         stamp = self.drive.scan_time(scan.index)
         self.times.append(scan.index * self.config.data.scan_period if stamp is None else stamp)
         state.processed += 1
         if state.processed % SPILL_EVERY == 0:
             t = time.perf_counter()
-            delayed = self.waiting[0].pose[:3, 3] if self.waiting else result.position
+            delayed = self.waiting[0].position if self.waiting else scan.position
             for name, spill in self.spills.items():  # the stores fed from the delay buffer, from where it is
-                spill.leave(delayed if name in DELAYED_STORES else result.position)
+                spill.leave(delayed if name in DELAYED_STORES else scan.position)
             release_free_memory()
             state.timed("write", t)
-        pending = PendingScan(
-            scan.index, scan.name, scan.n_input, scan.rows, world, result.pose, scan_logits, scan.targets, scan.labels
-        )
-        self.waiting.append(pending)
+        scan.release_inputs()
+        self.waiting.append(scan)
         if len(self.waiting) == self.config.mos.delay:
             self._finish(self.waiting.popleft())
 
-    def _finish(self, scan: PendingScan) -> None:
+    def _finish(self, scan: ScanRecord) -> None:
         """Query the belief for a scan leaving the delay buffer, write its labels, integrate its static points."""
         t = time.perf_counter()
         belief_moving = self.belief.query(scan.world) > 0
@@ -649,8 +643,8 @@ class StaticMapPipeline:
         self.state.count_map("belief", static, scan.targets)
         self.state.moving_share.append((scan.index, float(1.0 - static.mean()) if len(static) else 0.0))
         t = self.state.timed("belief", t)
-        self._visit(scan.pose[:3, 3], "tsdf_belief", "static_map", "removed")
-        self.volumes["belief"].integrate(scan.world[static], scan.pose[:3, 3])
+        self._visit(scan.position, "tsdf_belief", "static_map", "removed")
+        self.volumes["belief"].integrate(scan.world[static], scan.position)
         self.static_map.add(scan.world[static])
         self.removed.add(scan.world[~static])
         t = self.state.timed("tsdf", t)
@@ -662,14 +656,14 @@ class StaticMapPipeline:
             write_scan(self.out / "static_scans" / f"{scan.name}.bin", np.column_stack([sensor, np.zeros(len(kept))]))
         self.state.timed("write", t)
 
-    def _finish_baseline(self, world: np.ndarray, pose: np.ndarray, moving: np.ndarray, info: tuple) -> None:
-        name, n_input, rows, targets, truth = info
-        predicted = scan_labels(n_input, rows, moving)
-        self.state.score("4DMOS-style", predicted, truth)
-        self.state.count_map("4dmos", ~moving, targets)
-        self._visit(pose[:3, 3], "tsdf_4dmos")
-        self.volumes["4dmos"].integrate(world[~moving], pose[:3, 3])
-        self._write_labels("4dmos", name, predicted)
+    def _finish_baseline(self, world: np.ndarray, pose: np.ndarray, moving: np.ndarray, scan: ScanRecord) -> None:
+        """A scan leaving the 4DMOS-style buffer: its labels and its static points into that TSDF."""
+        predicted = scan_labels(scan.n_input, scan.rows, moving)
+        self.state.score("4DMOS-style", predicted, scan.labels)
+        self.state.count_map("4dmos", ~moving, scan.targets)
+        self._visit(scan.position, "tsdf_4dmos")
+        self.volumes["4dmos"].integrate(world[~moving], scan.position)
+        self._write_labels("4dmos", scan.name, predicted)
 
     def _visit(self, position: np.ndarray, *stores: str) -> None:
         """Read back the tiles of these stores near `position` (3,) before they are updated from there."""

@@ -1,4 +1,6 @@
-"""A pipeline run's scores and report: metrics.json, report.md and its top-down figure.
+"""A pipeline run's scores and report: metrics.json (strict JSON: no NaN or infinity, null instead), report.md
+with its figures (mapping.report_figures: what the cleaning removed, the share marked moving, the meshes from
+above) and report.html (mapping.report_html: interactive 3D view of the cleaned mesh and the removed points).
 
 Moving-object rows follow the paper's Table III (scan only, belief without and with delay, 4DMOS-style)
 as moving IoU / precision / recall over every labelled point of every scan, the points `mosmap eval`
@@ -20,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from mapping.io.mesh_io import load_mesh
 from mapping.mesh_metrics import accuracy, completeness, ghost_area
-from mosmap_common import atomic_path, write_text_atomic
+from mosmap_common import write_text_atomic
 
 MOS_ROWS = ("scan", "belief without delay", "belief with delay", "4DMOS-style")  # the paper's Table III
 MESH_NAMES = {"raw": "raw (all points)", "4dmos": "4DMOS-style", "belief": "belief (MapMOS)"}
@@ -61,10 +63,25 @@ def mesh_scores(meshes: dict, reference_path: Path, moving: np.ndarray, static: 
     return scores
 
 
+def strict_json(value):
+    """`value` with every NaN or infinite float replaced by None and numpy scalars and arrays made Python ones, so
+    that json.dumps(..., allow_nan=False) takes it (strict JSON)."""
+    if isinstance(value, dict):
+        return {key: strict_json(v) for key, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [strict_json(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def metrics_document(pipeline, meshes: dict, peak_mb: float) -> dict:
-    """Everything metrics.json holds for a finished `StaticMapPipeline`."""
+    """Everything metrics.json holds for a finished `StaticMapPipeline`, strict JSON (a score without counts and
+    the rate of a stage of no time are null)."""
     state, processed = pipeline.state, pipeline.state.processed
-    stages = {name: {"seconds": s, "hz": processed / s if s > 0 else math.inf} for name, s in state.seconds.items()}
+    stages = {name: {"seconds": s, "hz": processed / s if s > 0 else None} for name, s in state.seconds.items()}
     document = {
         "drive": pipeline.drive.name,
         "scans": processed,
@@ -73,12 +90,13 @@ def metrics_document(pipeline, meshes: dict, peak_mb: float) -> dict:
         "peak_memory_mb": peak_mb,
         "moving_object_segmentation": {row: state.scores[row].as_dict() for row in MOS_ROWS if row in state.scores},
         "static_map": {name: static_map_scores(counts) for name, counts in state.map_counts.items()},
+        "moving_share": [{"scan": int(scan), "share": float(share)} for scan, share in state.moving_share],
     }
     reference = pipeline.drive.static_mesh
     if reference is not None and state.scores and meshes:
         truth = pipeline.truth
         document["meshes"] = mesh_scores(meshes, reference, truth["moving"].points(), truth["static"].points())
-    return document
+    return strict_json(document)
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
@@ -90,9 +108,29 @@ def _f(value: float, digits: int = 1) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
-def report_markdown(metrics: dict, figure: str | None) -> str:
-    """report.md's text."""
+def _cleaning_markdown(cleaning: dict, figure: str | None) -> list[str]:
+    """report.md's section on what the cleaning removed from the raw mesh."""
+    parts = ["", "## What the cleaning removed", ""]
+    radius = f"{cleaning['radius_m']:.2f} m"
+    if not cleaning["triangles"]:
+        return parts + [f"No triangle of the raw mesh lies farther than {radius} from the cleaned (belief) mesh."]
+    parts.append(
+        f"{cleaning['triangles']} triangles of the raw mesh ({cleaning['area_m2']:.1f} m²) lie farther than {radius}"
+        f" from the cleaned (belief) mesh. The {len(cleaning['crops'])} squares of the drive with the most removed"
+        " area, lettered on the overview: the raw mesh with those triangles in red, beside the cleaned mesh."
+    )
+    rows = [
+        [c["label"], f"{c['centre_m'][0]:.0f}, {c['centre_m'][1]:.0f}", _f(c["removed_area_m2"])]
+        for c in cleaning["crops"]
+    ]
+    parts += ["", _table(["crop", "centre x, y (m)", "removed (m²)"], rows)]
+    return parts + (["", f"![removed triangles]({figure})"] if figure else [])
+
+
+def report_markdown(metrics: dict, figures: dict[str, str], cleaning: dict | None = None) -> str:
+    """report.md's text; `figures`: relative paths of the figures drawn ("overview", "cleaned", "moving_share")."""
     parts = [f"# mosmap run: {metrics['drive']}", "", f"{metrics['scans']} scans, {len(metrics['skipped'])} skipped."]
+    parts += ["", "Interactive 3D view of the cleaned mesh and the removed points: [report.html](report.html)."]
     if metrics["skipped"]:
         parts += ["", _table(["scan", "error"], [[s["scan"], s["error"]] for s in metrics["skipped"]])]
     mos = metrics["moving_object_segmentation"]
@@ -129,6 +167,10 @@ def report_markdown(metrics: dict, figure: str | None) -> str:
         ]
         header = ["mesh", "triangles", "accuracy (m)", "completeness (%)", "ghost area (m²)"]
         parts += ["", "## Meshes against the ground-truth static mesh", "", _table(header, rows)]
+    if cleaning is not None:
+        parts += _cleaning_markdown(cleaning, figures.get("cleaned"))
+    if "moving_share" in figures:
+        parts += ["", "## Share of each scan's points marked moving", "", f"![moving share]({figures['moving_share']})"]
     rows = [[name, _f(v["seconds"], 2), _f(v["hz"], 2)] for name, v in metrics["timings"].items()]
     parts += [
         "",
@@ -138,44 +180,56 @@ def report_markdown(metrics: dict, figure: str | None) -> str:
         "",
         f"Peak memory: {metrics['peak_memory_mb']:.0f} MB.",
     ]
-    if figure:
+    if "overview" in figures:
         parts += [
             "",
-            "## Meshes from above (on the belief mesh, the points kept out in red)",
+            "## Meshes from above (on the belief mesh, the points kept out in red; the crops in blue)",
             "",
-            f"![meshes]({figure})",
+            f"![meshes]({figures['overview']})",
         ]
     return "\n".join(parts) + "\n"
 
 
-def render_meshes(path: Path, meshes: dict, removed: np.ndarray) -> None:
-    """Top-down view of each mesh side by side (grey by height); on the belief's, the points its mask kept out, red."""
-    import matplotlib
+FIGURES = {
+    "overview": "figures/meshes_top.png",
+    "cleaned": "figures/cleaned_regions.png",
+    "moving_share": "figures/moving_share.png",
+}
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    names = [n for n in ("raw", "4dmos", "belief") if n in meshes]
-    figure, axes = plt.subplots(1, len(names), figsize=(6 * len(names), 6), squeeze=False)
-    bounds = np.concatenate([meshes[n].vertices for n in names if len(meshes[n].vertices)] or [np.zeros((1, 3))])
-    low, high = np.percentile(bounds[:, :2], 1, axis=0) - 5, np.percentile(bounds[:, :2], 99, axis=0) + 5
-    for ax, name in zip(axes[0], names, strict=True):
-        centres = meshes[name].triangles_center if len(meshes[name].faces) else np.zeros((0, 3))
-        ax.scatter(centres[:, 0], centres[:, 1], c=centres[:, 2], cmap="gray", s=0.05, linewidths=0, rasterized=True)
-        if name == "belief" and len(removed):
-            ax.scatter(removed[:, 0], removed[:, 1], c="red", s=0.3, linewidths=0, rasterized=True)
-        ax.set(title=MESH_NAMES[name], xlim=(low[0], high[0]), ylim=(low[1], high[1]), aspect="equal")
-        ax.set_xlabel("x (m)")
-    axes[0][0].set_ylabel("y (m)")
-    figure.tight_layout()
-    with atomic_path(path) as tmp:
-        figure.savefig(tmp, dpi=110)
-    plt.close(figure)
+def write_figures(out: Path, metrics: dict, meshes: dict, removed: np.ndarray) -> tuple[dict, dict | None]:
+    """OUT/figures/*.png (drawn where there is something to draw; earlier ones not drawn now are removed);
+    returns the figures' relative paths by name and the cleaning summary (None without raw and belief meshes)."""
+    from mapping import report_figures as rf
+
+    drawn, cleaning = {}, None
+    raw, belief = meshes.get("raw"), meshes.get("belief")
+    if raw is not None and belief is not None:
+        cleaning = rf.cleaning_summary(raw, belief)
+        if len(cleaning["boxes"]):
+            rf.render_cleaned_crops(out / FIGURES["cleaned"], raw, belief, cleaning)
+            drawn["cleaned"] = FIGURES["cleaned"]
+    if meshes:  # no merged mesh (outputs.merge_meshes): no mesh figure
+        boxes = cleaning["boxes"] if cleaning else np.zeros((0, 2, 2))
+        rf.render_overview(out / FIGURES["overview"], meshes, removed, boxes)
+        drawn["overview"] = FIGURES["overview"]
+    if metrics.get("moving_share"):
+        share = metrics["moving_share"]
+        rf.render_moving_share(out / FIGURES["moving_share"], [s["scan"] for s in share], [s["share"] for s in share])
+        drawn["moving_share"] = FIGURES["moving_share"]
+    for name, relative in FIGURES.items():
+        if name not in drawn:
+            (out / relative).unlink(missing_ok=True)
+    return drawn, cleaning
 
 
 def write_report(out: Path, metrics: dict, meshes: dict, removed: np.ndarray) -> None:
-    """OUT/report.md and OUT/figures/meshes_top.png."""
-    figure = "figures/meshes_top.png" if meshes else None  # no merged mesh (outputs.merge_meshes): no figure
-    if figure:
-        render_meshes(out / figure, meshes, removed)
-    write_text_atomic(out / "report.md", report_markdown(metrics, figure))
+    """OUT/report.md, its figures (OUT/figures/*.png) and OUT/report.html; `meshes`: the merged meshes by name
+    ("raw", "belief", "4dmos"), `removed`: (N,3) world points the mask kept out."""
+    from mapping.report_html import write_report_html
+
+    removed = np.asarray(removed, np.float64).reshape(-1, 3)
+    figures, cleaning = write_figures(out, metrics, meshes, removed)
+    public = None if cleaning is None else {k: v for k, v in cleaning.items() if k not in ("mask", "boxes")}
+    write_report_html(out / "report.html", metrics, meshes.get("belief"), removed, public)
+    write_text_atomic(out / "report.md", report_markdown(metrics, figures, public))

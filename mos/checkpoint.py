@@ -1,16 +1,25 @@
 """mosmap's MOS checkpoint format and the conversion of MapMOS (PyTorch Lightning) checkpoints.
 
 A checkpoint is `torch.save({"format": "mosmap-mos/1", "state_dict": ..., "config": ..., "provenance": ...})`:
-the MinkUNet14 state dict, the stored MOSConfig fields and a free-form provenance dict (where the
-weights came from). MapMOS checkpoints hold `state_dict` with keys `mos.MinkUNet.<module>...` in
+the MinkUNet14 state dict, the stored MOSConfig fields and a provenance dict (where the weights came from).
+MapMOS checkpoints hold `state_dict` with keys `mos.MinkUNet.<module>...` in
 MinkowskiEngine's layout; mosmap's network uses the same module names and kernel-slot order, so
 conversion renames keys and reshapes the 1x1 conv bias.
+
+Provenance names no path of the machine that wrote it: a checkpoint is named by its file name and SHA-256
+(`checkpoint_ref`), a drive by what regenerates it (`drive_record`). The lineage is one flat list, `runs`:
+every checkpoint behind these weights, parents before children, each with what its own provenance said of
+its run (`run_record`); `started_from` / `averaged_from` name the parents in it. `train` holds the training
+drives of the whole lineage, `train_drives` those of this run alone. tools/provenance.py turns this into
+mos/weights/default.json and converts the nested, path-naming records of older checkpoints.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
+import os
 import pickle
 import re
 import types
@@ -81,18 +90,81 @@ def network_from_state_dict(state_dict: dict, source: str) -> MinkUNet14:
     return network
 
 
-LINEAGE_KEYS = ("source", "step", "samples_seen", "wall_s", "averaged_from", "started_from")
+# What a run record keeps of a checkpoint's provenance: its own run, not the lineage's union of drives.
+RUN_KEYS = (
+    "source",
+    "started_from",
+    "averaged_from",
+    "step",
+    "epoch",
+    "samples_seen",
+    "wall_s",
+    "train_drives",
+    "val_drives",
+    "train_config",
+)
+# Real scans (not simulated) are named relative to this folder, as tools/parity.py finds them.
+DATA = Path(os.environ.get("MOSMAP_DATA", Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 
 
-def lineage_entry(path: str | Path, provenance: dict, **extra) -> dict:
-    """What a checkpoint derived from the one at `path` records of it: the file, `extra` (e.g. its share), its
-    source, counters and its own lineage (parts averaged, weights a run started from)."""
-    return {"file": str(path), **extra, **{k: provenance[k] for k in LINEAGE_KEYS if k in provenance}}
+def checkpoint_ref(path: str | Path, **extra) -> dict:
+    """How provenance names the checkpoint at `path`: its file name and SHA-256 (never its folder), and `extra`."""
+    path = Path(path)
+    return {"file": path.name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), **extra}
 
 
-def merged_drives(*lists: Sequence[str]) -> list[str]:
+def run_record(path: str | Path, provenance: dict) -> dict:
+    """The checkpoint at `path` as one run of a lineage: its name and hash, and what `provenance` (its own)
+    says of its run (source, parents, counters, its own drives and recipe)."""
+    return {**checkpoint_ref(path), **{k: provenance[k] for k in RUN_KEYS if k in provenance}}
+
+
+def runs_behind(path: str | Path, provenance: dict) -> list[dict]:
+    """Every run behind the checkpoint at `path` (whose provenance is `provenance`), parents first, itself last."""
+    return merged_runs(provenance.get("runs", []), [run_record(path, provenance)])
+
+
+def merged_runs(*lists: Sequence[dict]) -> list[dict]:
+    """The runs of several lineages: each checkpoint (file name and hash) once, first seen first."""
+    merged = {}
+    for run in (run for runs in lists for run in runs):
+        merged.setdefault((run["file"], run.get("sha256")), run)
+    return list(merged.values())
+
+
+def drive_record(folder: str | Path) -> dict:
+    """How provenance names the drive in sequence folder `folder`, without the machine's paths.
+
+    A simulated drive (its agents.json): the sensor, seed, scans and layout that `mosmap simulate` regenerates it
+    from, and `simulator`, the name of the data folder `tools/make_training_drives.py DATA` wrote it into
+    (DATA/{train,val}/<sensor>-s<seed>-n<scans>/sequences/00; null for a drive simulated elsewhere), which names
+    the simulator's version. Any other drive: {"name": its folder relative to the real-scan folder (MOSMAP_DATA),
+    or its last folders outside it}.
+    """
+    folder = Path(folder).resolve()
+    if (folder / "agents.json").is_file():
+        document = json.loads((folder / "agents.json").read_text())
+        sensor, seed, scans = document["sensor"]["name"], document["seed"], document["scans"]
+        up = [parent.name for parent in folder.parents]  # root's sequences/, root, its set, DATA, ...
+        made = len(up) > 3 and up[1] == f"{sensor}-s{seed}-n{scans}" and up[2] in ("train", "val")
+        return {
+            "sensor": sensor,
+            "seed": seed,
+            "scans": scans,
+            "layout": document.get("layout"),
+            "simulator": up[3] if made else None,
+        }
+    if folder.is_relative_to(DATA.resolve()):
+        return {"name": folder.relative_to(DATA.resolve()).as_posix()}
+    return {"name": "/".join(folder.parts[-3 if folder.parent.name == "sequences" else -1 :])}
+
+
+def merged_drives(*lists: Sequence[dict | str]) -> list[dict | str]:
     """The training drives behind weights derived from several lineages: each drive once, first seen first."""
-    return list(dict.fromkeys(drive for drives in lists for drive in drives or ()))
+    merged = {}
+    for drive in (drive for drives in lists for drive in drives or ()):
+        merged.setdefault(json.dumps(drive, sort_keys=True), drive)
+    return list(merged.values())
 
 
 def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str | Path) -> Path:
@@ -101,7 +173,8 @@ def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str |
     Every float tensor is averaged, weights and BatchNorm running statistics alike (the batch counters take
     the largest). For checkpoints of one lineage, e.g. snapshots of one training run (stochastic weight
     averaging) or a fine-tune and the weights it started from (weight-space ensembling): both smooth the
-    noise of small-batch training. All parts must share one MOSConfig; the provenance lists the parts.
+    noise of small-batch training. All parts must share one MOSConfig; the provenance lists the parts (name,
+    hash, share) and the runs behind them.
     """
     if not parts:
         raise ValueError("nothing to average")
@@ -113,7 +186,7 @@ def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str |
     if Path(target).is_dir():
         raise ValueError(f"{target}: is a folder, not a checkpoint file to write")
     total = sum(share for _, share in parts)
-    average, config, sources, train = {}, None, [], []
+    average, config, sources, train, runs = {}, None, [], [], []
     for path, share in parts:
         state_dict, part_config, provenance = load_checkpoint(path)
         network_from_state_dict(state_dict, str(path))  # shapes and keys checked before averaging
@@ -125,12 +198,14 @@ def average_checkpoints(parts: Sequence[tuple[str | Path, float]], target: str |
                 average[key] = average.get(key, 0) + value.double() * (share / total)
             else:
                 average[key] = torch.maximum(average[key], value) if key in average else value.clone()
-        sources.append(lineage_entry(path, provenance, share=share / total))
+        part_runs = runs_behind(path, provenance)
+        sources.append({"file": part_runs[-1]["file"], "sha256": part_runs[-1]["sha256"], "share": share / total})
+        runs = merged_runs(runs, part_runs)
         train = merged_drives(train, provenance.get("train", []))
     network = network_from_state_dict(
         {k: v.to(torch.float32) if v.is_floating_point() else v for k, v in average.items()}, "average"
     )
-    provenance = {"source": "average of mosmap checkpoints", "averaged_from": sources, "train": train}
+    provenance = {"source": "average of mosmap checkpoints", "averaged_from": sources, "runs": runs, "train": train}
     return save_checkpoint(target, network, config, provenance)
 
 

@@ -3,7 +3,7 @@ foliage, range noise, mixed pixels and intensity."""
 
 import numpy as np
 
-from mapping.io.semantic_kitti import STATIC
+from mapping.io.semantic_kitti import STATIC_LABEL
 from mapping.simulation import SENSORS, optics
 from mapping.simulation.meshes import MATERIAL_ID
 from mapping.simulation.raycast import _cast, _scene
@@ -60,7 +60,7 @@ def test_ego_body_points_are_static_near_the_sensor_and_few(tmp_path):
         points, labels = sequence.scan(k), sequence.labels(k)
         distance = np.linalg.norm(points[:, :3], axis=1)
         world = labels >> 16 == 0  # not on an agent (a cyclist being overtaken passes close)
-        assert np.all(labels[world & (distance < 2.5)] & 0xFFFF == STATIC)
+        assert np.all(labels[world & (distance < 2.5)] & 0xFFFF == STATIC_LABEL)
         near += (world & (distance < 2.0)).sum()
         total += len(points)
     assert 0 < near < 0.001 * total, "a few returns from the carrier car, as on KITTI (0.02-0.04 % within 2 m)"

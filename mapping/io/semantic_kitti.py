@@ -38,7 +38,8 @@ __all__ = [
     "write_times",
 ]
 
-STATIC = 9
+STATIC_LABEL = 9  # SemanticKITTI's label code of "static" points (road); not the training target mos.metrics.STATIC
+MOVING_LABEL = 251  # "moving car": the code the pipeline writes for every moving point
 MOVING_CLASSES = range(251, 260)
 # car, bicycle, bus, motorcycle, on-rails, truck, other-vehicle, person, bicyclist, motorcyclist (at rest)
 MOVABLE_CLASSES = (10, 11, 13, 15, 16, 18, 20, 30, 31, 32)

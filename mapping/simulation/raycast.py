@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.io.semantic_kitti import STATIC
+from mapping.io.semantic_kitti import STATIC_LABEL
 from mapping.simulation import optics
 from mapping.simulation.agents import MOVING_SPEED, Agent
 from mapping.simulation.geometry import rotation_matrices
@@ -147,7 +147,7 @@ class SweepCaster:
             road = np.isfinite(t_hit) & (material == MATERIAL_ID["asphalt"])
             where = ray_origins[road] + flat_dirs[road] * t_hit[road, None]
             material[np.nonzero(road)[0][self.network.on_marking(where[:, 0], where[:, 1])]] = MATERIAL_ID["marking"]
-        labels = np.full(len(t_hit), STATIC, dtype=np.uint32)
+        labels = np.full(len(t_hit), STATIC_LABEL, dtype=np.uint32)
         centre = local_dirs.mean(axis=1)
         centre /= np.linalg.norm(centre, axis=1, keepdims=True)
         spread = np.arccos(np.clip(np.einsum("gbi,gi->gb", local_dirs, centre).min(axis=1), -1, 1))
@@ -160,7 +160,7 @@ class SweepCaster:
 
         cos_incidence = np.abs(np.einsum("ij,ij->i", normal, flat_dirs))
         t_hit, passes = optics.penetrate(t_hit, material, rng, optics.ring_uniform((groups, beams), rng).reshape(-1))
-        mixable = ((labels == STATIC) & ~near_agent).reshape(groups, beams)
+        mixable = ((labels == STATIC_LABEL) & ~near_agent).reshape(groups, beams)
         t_hit = optics.mix_edges(t_hit.reshape(groups, beams), mixable[:-1] & mixable[1:], rng).reshape(-1)
         hit = np.isfinite(t_hit) & (t_hit >= sensor.min_range) & (t_hit <= sensor.max_range) & ~passes
         chance = optics.ring_uniform((groups, beams), rng).reshape(-1)
@@ -201,7 +201,7 @@ class SweepCaster:
         beams = len(t_hit) // len(rotation)
         normal[rays] = np.einsum("kij,kj->ki", rotation[rays // beams], ego_normal[first])
         material[rays] = self.ego_materials[primitive[first]]
-        labels[rays] = STATIC
+        labels[rays] = STATIC_LABEL
 
     def _cast_agents(
         self,
