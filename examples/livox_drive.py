@@ -4,18 +4,16 @@
 
 Livox sensors have a small field of view and no sweep: KISS-ICP tracks them better with a finer map
 (0.25 m voxels) and a shorter range (50 m), and there is nothing to deskew. The local map follows the
-odometry voxel, so it is finer too.
+odometry voxel, so it is finer too. Those settings are the `livox` preset (mapping/presets/livox.yaml), the
+same as `mosmap run DRIVE --out OUT --config livox`.
 """
 
 import argparse
 from pathlib import Path
 
 from mapping.datasets import open_drive
-from mapping.odometry import OdometryConfig
 from mapping.pipeline import PipelineConfig, StaticMapPipeline, prepare_output
 from mosmap_common import DataError
-
-LIVOX_ODOMETRY = OdometryConfig(voxel_size=0.25, max_range=50.0, min_range=1.0, deskew=False)
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("drive", type=Path)
@@ -24,7 +22,7 @@ parser.add_argument("--overwrite", action="store_true", help="replace an earlier
 parser.add_argument("-n", type=int, default=None, help="process at most N scans")
 args = parser.parse_args()
 
-config = PipelineConfig.model_validate({"odometry": LIVOX_ODOMETRY.model_dump(), "data": {"n_scans": args.n}})
+config = PipelineConfig.load("livox").with_overrides({"data.n_scans": args.n})  # None: every scan
 try:
     drive = open_drive(args.drive)
     prepare_output(args.out, config, overwrite=args.overwrite)

@@ -43,7 +43,7 @@ from pathlib import Path
 
 from mapping.checkpoint import FILE as CHECKPOINT_FILE
 from mapping.pipeline import PipelineConfig, load_predictor, run_drive
-from mosmap_common import DataError, set_thread_count, write_text_atomic
+from mosmap_common import DataError, set_thread_count, write_json_atomic
 
 DONE = "done.json"
 SUMMARY = "batch.json"
@@ -220,7 +220,7 @@ def process_drive(job: DriveJob, attempt: int, out: Path, config: PipelineConfig
         "node": node,
         "finished": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    write_text_atomic(folder / DONE, json.dumps(record, indent=1))
+    write_json_atomic(folder / DONE, record)
     return record
 
 
@@ -433,5 +433,5 @@ def run_batch(
         "drives": list(rows.values()),
     }
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / SUMMARY, json.dumps(document, indent=1))
+    write_json_atomic(out / SUMMARY, document)
     return document["drives"]

@@ -173,6 +173,7 @@ def train(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mapping.training_data import load_replayed
+    from mos.checkpoint import drive_record
     from mos.train import STATE, TrainConfig
     from mos.train import train as run_training
     from mosmap_common import DataError, set_thread_count, write_text_atomic
@@ -256,7 +257,11 @@ def train(
                 bar.update(task, completed=update["step"])
             bar.update(task, info=shown["step"] + shown["val"])
 
-        provenance = {"source": "mosmap train", "train": document["train"], "val": document["val"]}
+        provenance = {
+            "source": "mosmap train",
+            "train_drives": [drive_record(s.folder) for s in train_sequences],
+            "val_drives": [drive_record(s.folder) for s in val_sequences_found],
+        }
         record = run_training(
             replayed["train"],
             replayed["val"],
@@ -296,16 +301,21 @@ def _run_with_bar(data: Path, out: Path, config, overwrite: bool = False, resume
         return run_drive(data, out, config, overwrite, progress=show, resume=resume)
 
 
-def _pipeline_config(config_file: Path | None, updates: dict[str, dict]):
-    """PipelineConfig from `config_file` (or defaults) with the command line's options laid over it."""
+def _pipeline_config(config: str | None, overrides: dict[str, object], settings: list[str] | None = None):
+    """PipelineConfig from `config` (a YAML file or a preset name; None: the defaults) with the command line's
+    options (dotted field -> value, None: not given) and `--set KEY=VALUE` settings (YAML values) laid over it."""
+    import yaml
+
     from mapping.pipeline import PipelineConfig
 
-    config = PipelineConfig.from_yaml(config_file) if config_file else PipelineConfig()
-    sections = {}
-    for section, values in updates.items():
-        given = {k: v for k, v in values.items() if v is not None}
-        sections[section] = getattr(config, section).model_copy(update=given)
-    return config.model_validate({**config.model_dump(), **{k: v.model_dump() for k, v in sections.items()}})
+    base = PipelineConfig.load(config) if config else PipelineConfig()
+    overrides = {key: value for key, value in overrides.items() if value is not None}
+    for setting in settings or []:
+        key, equals, value = setting.partition("=")
+        if not equals:
+            raise ValueError(f"--set {setting}: expected SECTION.FIELD=VALUE, e.g. --set tsdf.voxel_size=0.2")
+        overrides = {**overrides, key.strip(): yaml.safe_load(value)}
+    return base.with_overrides(overrides)
 
 
 @app.command(cls=Command)
@@ -316,29 +326,50 @@ def run(
     out: Path = typer.Option(
         ..., "--out", "-o", help="Output folder (meshes/, labels/, static_map.ply, report.md, ...)."
     ),
-    config_file: Path | None = typer.Option(
-        None, "--config", help="PipelineConfig YAML; the options below override it."
+    config_file: str | None = typer.Option(
+        None,
+        "--config",
+        metavar="FILE|PRESET",
+        help="PipelineConfig YAML, or a preset: kitti-hdl64, ouster, livox. The options below override it.",
+    ),
+    settings: list[str] = typer.Option(
+        [], "--set", metavar="KEY=VALUE", help="Any PipelineConfig field, e.g. --set tsdf.voxel_size=0.2 (repeat)."
     ),
     weights: Path | None = typer.Option(
-        None, "--weights", help="mosmap MOS checkpoint (default: the shipped weights)."
+        None, "--weights", help="mosmap MOS checkpoint (default: the shipped weights) [mos.weights]"
     ),
-    baselines: bool = typer.Option(None, "--baselines", help="Also build the 4DMOS-style mesh and labels."),
-    n_scans: int | None = typer.Option(None, "-n", "--n-scans", min=1, help="Process at most N scans."),
-    jump: int | None = typer.Option(None, "--jump", min=0, help="Start at scan K."),
+    baselines: bool = typer.Option(
+        None, "--baselines", help="Also build the 4DMOS-style mesh and labels [outputs.baselines]"
+    ),
+    n_scans: int | None = typer.Option(None, "-n", "--n-scans", min=1, help="Process at most N scans [data.n_scans]"),
+    jump: int | None = typer.Option(None, "--jump", min=0, help="Start at scan K [data.first]"),
     dataloader: str | None = typer.Option(
-        None, "--dataloader", help="kiss-icp dataloader (generic, kitti, rosbag, mcap, ouster, ...)."
+        None, "--dataloader", help="kiss-icp dataloader (generic, kitti, rosbag, mcap, ouster, ...) [data.dataloader]"
     ),
-    sequence: str | None = typer.Option(None, "--sequence", help="Sequence of a SemanticKITTI root or dataloader."),
-    gt_poses: bool = typer.Option(None, "--gt-poses", help="Use the drive's ground-truth poses instead of KISS-ICP."),
-    mesh_format: str | None = typer.Option(None, "--mesh-format", help="ply, obj or glb."),
-    save_static_scans: bool = typer.Option(None, "--save-static-scans", help="Write each scan's static points."),
-    allow_untrained: bool = typer.Option(None, "--allow-untrained", help="Run without trained weights (testing only)."),
-    device: str | None = typer.Option(None, "--device", help="torch device of the network (cpu, cuda, ...)."),
+    sequence: str | None = typer.Option(
+        None, "--sequence", help="Sequence of a SemanticKITTI root or dataloader [data.sequence]"
+    ),
+    gt_poses: bool = typer.Option(
+        None, "--gt-poses", help="Use the drive's ground-truth poses instead of KISS-ICP [data.gt_poses]"
+    ),
+    mesh_format: str | None = typer.Option(None, "--mesh-format", help="ply, obj or glb [outputs.mesh_format]"),
+    save_static_scans: bool = typer.Option(
+        None, "--save-static-scans", help="Write each scan's static points [outputs.save_static_scans]"
+    ),
+    allow_untrained: bool = typer.Option(
+        None, "--allow-untrained", help="Run without trained weights (testing only) [mos.allow_untrained]"
+    ),
+    device: str | None = typer.Option(
+        None, "--device", help="torch device of the network (cpu, cuda, ...) [mos.device]"
+    ),
     threads: int | None = typer.Option(
-        None, "--threads", min=1, help="torch and numba threads of each prediction (default 1, see README)."
+        None, "--threads", min=1, help="torch and numba threads of each prediction (default 1) [mos.threads]"
     ),
     workers: int | None = typer.Option(
-        None, "--workers", min=1, help="Scans predicted at once (default 2, at most 16; labels do not depend on it)."
+        None,
+        "--workers",
+        min=1,
+        help="Scans predicted at once (default 2, at most 16; labels do not depend on it) [mos.workers]",
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier run's outputs in OUT."),
     resume: bool = typer.Option(
@@ -351,25 +382,24 @@ def run(
     from mapping.pipeline import validation_message
     from mosmap_common import DataError
 
-    updates = {
-        "data": {
-            "dataloader": dataloader,
-            "sequence": sequence,
-            "first": jump,
-            "n_scans": n_scans,
-            "gt_poses": gt_poses,
-        },
-        "mos": {
-            "weights": weights,
-            "allow_untrained": allow_untrained,
-            "device": device,
-            "threads": threads,
-            "workers": workers,
-        },
-        "outputs": {"baselines": baselines, "mesh_format": mesh_format, "save_static_scans": save_static_scans},
+    overrides = {
+        "data.dataloader": dataloader,
+        "data.sequence": sequence,
+        "data.first": jump,
+        "data.n_scans": n_scans,
+        "data.gt_poses": gt_poses,
+        "mos.weights": weights,
+        "mos.allow_untrained": allow_untrained,
+        "mos.device": device,
+        "mos.threads": threads,
+        "mos.workers": workers,
+        "outputs.baselines": baselines,
+        "outputs.mesh_format": mesh_format,
+        "outputs.save_static_scans": save_static_scans,
     }
     try:
-        metrics = _run_with_bar(data, out, _pipeline_config(config_file, updates), overwrite, resume)
+        config = _pipeline_config(config_file, overrides, settings)
+        metrics = _run_with_bar(data, out, config, overwrite, resume)
     except FileExistsError as error:
         fail(error, status=2)
     except ValidationError as error:
@@ -387,7 +417,9 @@ def batch(
     out: Path = typer.Option(
         ..., "--out", "-o", help="Output folder: OUT/<drive name>/ as `mosmap run` writes it, and OUT/batch.json."
     ),
-    config_file: Path | None = typer.Option(None, "--config", help="PipelineConfig YAML for every drive."),
+    config_file: str | None = typer.Option(
+        None, "--config", metavar="FILE|PRESET", help="PipelineConfig YAML or preset for every drive."
+    ),
     weights: Path | None = typer.Option(
         None, "--weights", help="mosmap MOS checkpoint (default: the shipped weights)."
     ),
@@ -417,7 +449,7 @@ def batch(
     if address is not None and local_cpus is not None:
         fail("--local-cpus is for a local Ray; with --address the cluster's nodes give their own cores", status=2)
     try:
-        config = _pipeline_config(config_file, {"mos": {"weights": weights, "allow_untrained": allow_untrained}})
+        config = _pipeline_config(config_file, {"mos.weights": weights, "mos.allow_untrained": allow_untrained})
         jobs = name_drives(list_drives(drives))
         with _batch_display(len(jobs)) as show:
             rows = run_batch(jobs, out, config, address, local_cpus, cpus_per_drive, retries, on_update=show)
@@ -550,10 +582,9 @@ def evaluate(
     json_out: Path | None = typer.Option(None, "--json", help="Also write the scores as JSON."),
 ) -> None:
     """Moving IoU / precision / recall of predicted labels against SemanticKITTI labels (ignoring classes 0-1)."""
-    import json
 
     from mapping.evaluation import score_label_folders
-    from mosmap_common import DataError, write_text_atomic
+    from mosmap_common import DataError, write_json_atomic
 
     try:
         scores = score_label_folders(predictions, ground_truth)
@@ -570,7 +601,7 @@ def evaluate(
             err=True,
         )
     if json_out is not None:
-        write_text_atomic(json_out, json.dumps(scores, indent=1))
+        write_json_atomic(json_out, scores)
 
 
 @app.command("convert-mapmos", cls=Command)

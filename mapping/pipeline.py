@@ -59,11 +59,13 @@ from mosmap_common import (
     resident_mb,
     set_thread_count,
     within_range,
+    write_json_atomic,
     write_text_atomic,
 )
 
 # A merged mesh of more triangles is left as tiles alone: ~1 GB of PLY and as much memory to build it.
 MERGE_MAX_FACES = 20_000_000
+PRESETS = Path(__file__).parent / "presets"  # NAME.yaml: settings for a kind of sensor, `--config NAME`
 OUTPUT_FILES = (
     "meshes",
     "labels",
@@ -184,8 +186,34 @@ class PipelineConfig(BaseModel):
             problem = str(error).splitlines()[0]
             raise DataError(f"{path}: not a valid pipeline config ({problem})") from None
 
+    @classmethod
+    def load(cls, name: str | os.PathLike) -> PipelineConfig:
+        """A config YAML file, or a preset by name (`presets()`); DataError when it is neither."""
+        if Path(name).is_file():
+            return cls.from_yaml(name)
+        preset = PRESETS / f"{name}.yaml"
+        if preset.is_file():
+            return cls.from_yaml(preset)
+        raise DataError(f"{name}: neither a config file nor a preset ({', '.join(presets())})")
+
+    def with_overrides(self, overrides: dict[str, object]) -> PipelineConfig:
+        """A validated copy with the dotted fields (`{"data.n_scans": 10}`) replaced. ValueError for a name that
+        is no setting, ValidationError for a bad value."""
+        data = self.model_dump()
+        for key, value in overrides.items():
+            section, _, name = key.partition(".")
+            if name not in data.get(section, {}):
+                raise ValueError(f"{key}: no such setting (sections: {', '.join(data)})")
+            data[section][name] = value
+        return type(self).model_validate(data)
+
     def to_yaml(self) -> str:
         return yaml.safe_dump(json.loads(self.model_dump_json()), sort_keys=False)
+
+
+def presets() -> list[str]:
+    """Names of the shipped presets (mapping/presets/NAME.yaml)."""
+    return sorted(path.stem for path in PRESETS.glob("*.yaml"))
 
 
 def validation_message(error: ValidationError) -> str:
@@ -436,6 +464,7 @@ class StaticMapPipeline:
         self.checkpoint = self.out / CHECKPOINT_FILE
         self.done = 0  # scans of scan_indices() taken so far: where a resumed run starts
         self.earlier_seconds = 0.0  # wall time of the runs before a resume
+        self.resumed_from: int | None = None  # scans done at the checkpoint this run resumed from
 
     def _volume(self) -> TSDFVolume:
         t = self.config.tsdf
@@ -535,6 +564,7 @@ class StaticMapPipeline:
         if self.baseline is not None:
             self.baseline.buffer = state["baseline"]
         self.done, self.earlier_seconds = header["done"], header["elapsed_s"]
+        self.resumed_from = self.done
         return header
 
     def _ground_truth_poses(self) -> np.ndarray:
@@ -727,11 +757,11 @@ class StaticMapPipeline:
             if merged:
                 meshes[name] = merge_tiles(tiles)
                 save_mesh(meshes[name], out / "meshes" / f"{name}.{c.outputs.mesh_format}")
-        write_text_atomic(out / "meshes" / "tiles" / "index.json", json.dumps(index, indent=1))
+        write_json_atomic(out / "meshes" / "tiles" / "index.json", index)
         return meshes
 
     def _write_metrics(self, metrics: dict) -> None:
-        write_text_atomic(self.out / "metrics.json", json.dumps(metrics, indent=1))
+        write_json_atomic(self.out / "metrics.json", metrics)
 
     @staticmethod
     def _peak_mb() -> float:

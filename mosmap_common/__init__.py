@@ -79,6 +79,24 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
 
 
+def strict_json(value):
+    """`value` with every NaN or infinite float (numpy's too) replaced by None: strict JSON has neither."""
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [strict_json(v) for v in value]
+    return value
+
+
+def write_json_atomic(path: str | os.PathLike, document) -> None:
+    """Write `document` as strict JSON (NaN and infinity as null), indented, atomically."""
+    import json
+
+    write_text_atomic(path, json.dumps(strict_json(document), indent=1, allow_nan=False) + "\n")
+
+
 def within_range(points: np.ndarray, min_range: float, max_range: float | None) -> np.ndarray:
     """(N,) bool: min_range < |p| < max_range for (N,3) points in metres from the sensor (None: no upper limit).
 

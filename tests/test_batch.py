@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from mapping.batch import DONE, SUMMARY, list_drives, name_drives, run_batch, run_identity, task_config
 from mapping.cli import app
-from mapping.pipeline import PipelineConfig
+from mapping.pipeline import PipelineConfig, run_drive
 from mapping.simulation import simulate
 from mos.checkpoint import save_checkpoint
 from mos.config import MOSConfig
@@ -123,6 +123,37 @@ def test_a_killed_worker_is_retried_and_a_half_done_drive_starts_over(campaign, 
     assert row["errors"][0].startswith("WorkerCrashedError")
     assert not stale.exists()
     assert len(list((out / "street" / "labels" / "belief").glob("*.label"))) == SCANS
+
+
+def test_a_worker_killed_after_a_checkpoint_is_retried_from_it_to_the_same_labels(campaign, tmp_path):
+    root, drives, weights = campaign
+    out = tmp_path / "out"
+    settings = {**yaml.safe_load(CONFIG), "mos": {"weights": weights, "threads": 1}}
+    settings["outputs"] = {**settings["outputs"], "checkpoint_every": 2}
+    config = PipelineConfig.model_validate(settings)
+    killed = []
+
+    def kill_after_the_first_checkpoint(progress):
+        running = progress.running.get("street")
+        if not killed and running and running["attempt"] == 1 and 3 <= running["done"] < running["total"]:
+            os.kill(running["pid"], signal.SIGKILL)
+            killed.append(running["done"])
+
+    (row,) = run_batch(
+        name_drives([drives["street"]]), out, config, local_cpus=1, on_update=kill_after_the_first_checkpoint
+    )
+    assert killed and row["status"] == "done" and row["attempts"] == 2, row
+    metrics = json.loads((out / "street" / "metrics.json").read_text())
+    assert 2 <= metrics["resumed_from_scan"] <= killed[0]
+    reference = tmp_path / "reference"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        run_drive(drives["street"], reference, config)
+    finally:
+        torch.set_num_threads(threads)
+    assert _label_files(out / "street") == _label_files(reference)
+    assert json.loads((reference / "metrics.json").read_text())["resumed_from_scan"] is None
 
 
 def test_neither_another_drives_outputs_nor_the_drive_itself_are_cleared(campaign, tmp_path):

@@ -15,7 +15,6 @@ Prints a table and writes OUT/real_scans.json and the PNGs.
 """
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
@@ -27,7 +26,7 @@ from mapping.io.poses import read_kitti_poses
 from mapping.io.semantic_kitti import moving_targets, read_labels, read_scan
 from mapping.pipeline import MOVING_LABEL, PipelineConfig, StaticMapPipeline, prepare_output
 from mos.metrics import IoUCounts
-from mosmap_common import atomic_path, write_text_atomic
+from mosmap_common import atomic_path, write_json_atomic
 from tools.parity import DATA
 
 LABELLED = "kitti_odometry_00_first6"
@@ -191,7 +190,7 @@ def main() -> None:
             stems = [p.stem for p in sorted((DATA / name / "velodyne").glob("*.bin"))]
             picks = [stems[int(i)] for i in np.linspace(len(stems) // 4, len(stems) - 1, 3)]
             render(DATA / name, run, picks, shares, args.out / f"{name}.png")
-    write_text_atomic(args.out / "real_scans.json", json.dumps(report, indent=1))
+    write_json_atomic(args.out / "real_scans.json", report)
     print("| check | scan labels | belief labels |\n|---|---|---|")
     for name, frames in ((LABELLED, "frames 1-2"), (REVERSED, "backwards, frames 2-0")):
         odo = report[name]
