@@ -75,6 +75,7 @@ OUTPUT_FILES = (
     "poses_tum.txt",
     "metrics.json",
     "report.md",
+    "report.html",
     "figures",
     "config.yaml",
     ".tiles",

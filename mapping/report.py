@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from mapping.io.mesh_io import load_mesh
 from mapping.mesh_metrics import accuracy, completeness, ghost_area
-from mosmap_common import write_text_atomic
+from mosmap_common import strict_json, write_text_atomic
 
 MOS_ROWS = ("scan", "belief without delay", "belief with delay", "4DMOS-style")  # the paper's Table III
 MESH_NAMES = {"raw": "raw (all points)", "4dmos": "4DMOS-style", "belief": "belief (MapMOS)"}
@@ -63,20 +63,6 @@ def mesh_scores(meshes: dict, reference_path: Path, moving: np.ndarray, static: 
     return scores
 
 
-def strict_json(value):
-    """`value` with every NaN or infinite float replaced by None and numpy scalars and arrays made Python ones, so
-    that json.dumps(..., allow_nan=False) takes it (strict JSON)."""
-    if isinstance(value, dict):
-        return {key: strict_json(v) for key, v in value.items()}
-    if isinstance(value, list | tuple | np.ndarray):
-        return [strict_json(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def metrics_document(pipeline, meshes: dict, peak_mb: float) -> dict:
     """Everything metrics.json holds for a finished `StaticMapPipeline`, strict JSON (a score without counts and
     the rate of a stage of no time are null)."""
@@ -85,6 +71,7 @@ def metrics_document(pipeline, meshes: dict, peak_mb: float) -> dict:
     document = {
         "drive": pipeline.drive.name,
         "scans": processed,
+        "resumed_from_scan": pipeline.resumed_from,
         "skipped": state.skipped,
         "timings": stages,
         "peak_memory_mb": peak_mb,
@@ -114,10 +101,11 @@ def _cleaning_markdown(cleaning: dict, figure: str | None) -> list[str]:
     radius = f"{cleaning['radius_m']:.2f} m"
     if not cleaning["triangles"]:
         return parts + [f"No triangle of the raw mesh lies farther than {radius} from the cleaned (belief) mesh."]
+    crops = f"{len(cleaning['crops'])} squares of {cleaning['crop_size_m']:.0f} m, lettered on the overview"
     parts.append(
         f"{cleaning['triangles']} triangles of the raw mesh ({cleaning['area_m2']:.1f} m²) lie farther than {radius}"
-        f" from the cleaned (belief) mesh. The {len(cleaning['crops'])} squares of the drive with the most removed"
-        " area, lettered on the overview: the raw mesh with those triangles in red, beside the cleaned mesh."
+        f" from the cleaned (belief) mesh. Where they cover the most area ({crops}): the raw mesh with those"
+        " triangles in red, beside the cleaned mesh."
     )
     rows = [
         [c["label"], f"{c['centre_m'][0]:.0f}, {c['centre_m'][1]:.0f}", _f(c["removed_area_m2"])]
@@ -183,7 +171,8 @@ def report_markdown(metrics: dict, figures: dict[str, str], cleaning: dict | Non
     if "overview" in figures:
         parts += [
             "",
-            "## Meshes from above (on the belief mesh, the points kept out in red; the crops in blue)",
+            "## Meshes from above (red: on the raw mesh the triangles removed, on the belief's the points kept out;"
+            " blue: the crops)",
             "",
             f"![meshes]({figures['overview']})",
         ]
@@ -210,8 +199,8 @@ def write_figures(out: Path, metrics: dict, meshes: dict, removed: np.ndarray) -
             rf.render_cleaned_crops(out / FIGURES["cleaned"], raw, belief, cleaning)
             drawn["cleaned"] = FIGURES["cleaned"]
     if meshes:  # no merged mesh (outputs.merge_meshes): no mesh figure
-        boxes = cleaning["boxes"] if cleaning else np.zeros((0, 2, 2))
-        rf.render_overview(out / FIGURES["overview"], meshes, removed, boxes)
+        boxes, red = (cleaning["boxes"], cleaning["mask"]) if cleaning else (np.zeros((0, 2, 2)), None)
+        rf.render_overview(out / FIGURES["overview"], meshes, removed, boxes, red)
         drawn["overview"] = FIGURES["overview"]
     if metrics.get("moving_share"):
         share = metrics["moving_share"]
