@@ -1,5 +1,6 @@
 """Checkpoint round trip, clear errors for wrong files, weight averaging, MapMOS conversion and its CLI command."""
 
+import hashlib
 import itertools
 import re
 import sys
@@ -178,9 +179,14 @@ def test_averaging_weighs_every_weight_and_batch_norm_statistic_by_its_share(tmp
             assert torch.allclose(value, 0.25 * sa[key] + 0.75 * sb[key], atol=1e-6), key
         else:
             assert torch.equal(value, torch.maximum(sa[key], sb[key])), key
-    assert [(p["file"], p["share"], p["step"]) for p in provenance["averaged_from"]] == [
-        (str(a), 0.25, 10),
-        (str(b), 0.75, 20),
+    hashes = [hashlib.sha256(part.read_bytes()).hexdigest() for part in (a, b)]
+    assert provenance["averaged_from"] == [
+        {"file": "a.pt", "sha256": hashes[0], "share": 0.25},  # by name and hash: no folder of this machine
+        {"file": "b.pt", "sha256": hashes[1], "share": 0.75},
+    ]
+    assert [(r["file"], r["sha256"], r["step"]) for r in provenance["runs"]] == [
+        ("a.pt", hashes[0], 10),
+        ("b.pt", hashes[1], 20),
     ]
     assert provenance["train"] == ["d1", "d2", "d3"]
 

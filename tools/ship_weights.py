@@ -18,7 +18,8 @@ points) is higher, or, when the shipped weights miss the target, when it keeps O
 IoU. The verdict is printed (also with `--dry-run`); `--force REASON` ships a refused candidate, the
 reason and the overridden refusal recorded. Shipping
 writes mos/weights/default.pt (the weights, their MOS config and provenance) and mos/weights/default.json
-(training data, steps, wall time, the validation tables, the git commit).
+(`tools.provenance.weights_document`: the drives by what regenerates them, the runs behind the weights in one flat
+list with each checkpoint's name and hash, the validation tables, the git commit; no path of this machine).
 """
 
 import argparse
@@ -33,11 +34,12 @@ import numpy as np
 
 from mapping.io.semantic_kitti import SemanticKittiSequence
 from mapping.training_data import load_replayed
-from mos.checkpoint import load_checkpoint, network_from_state_dict, save_checkpoint
+from mos.checkpoint import checkpoint_ref, drive_record, load_checkpoint, network_from_state_dict, save_checkpoint
 from mos.metrics import MOVING, IoUCounts
 from mos.predictor import DEFAULT_WEIGHTS, ScanToMapMOS
-from mosmap_common import DataError, write_text_atomic
+from mosmap_common import DataError, write_json_atomic
 from tools.parity import DATA
+from tools.provenance import upgrade, weights_document
 from tools.real_scan_checks import LABELLED, labelled_check, run_folder
 
 FIRST_SCANS = 5
@@ -200,28 +202,26 @@ def ship(args: argparse.Namespace) -> None:
     if reason and (args.force is None or math.isnan(new_score)):
         raise SystemExit(f"not shipped: {reason}" + ("" if math.isnan(new_score) else " (--force ships it anyway)"))
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    document = {
-        "weights": DEFAULT_WEIGHTS.name,
-        "source": "mosmap train on simulated drives (tools/make_training_drives.py)",
-        "train_drives": provenance.get("train", []),
-        "averaged_from": provenance.get("averaged_from"),
-        "started_from": provenance.get("started_from"),
-        "forced": args.force if reason else None,
-        "overrode": reason,
-        "val_drives": [str(v) for v in args.val],
-        "steps": provenance.get("step"),
-        "epochs": provenance.get("epoch"),
-        "samples_seen": provenance.get("samples_seen"),
-        "wall_hours": round(provenance["wall_s"] / 3600, 2) if "wall_s" in provenance else None,
-        "train_config": provenance.get("train_config"),
-        "validation_during_training": provenance.get("validation"),
+    shipped = {
+        **upgrade(provenance),
         "validation": table,
-        "recall_by_behaviour": behaviours,
-        "real_check": real or "skipped (--no-real)",
         "git_commit": commit,
+        "shipped_from": checkpoint_ref(candidate),
     }
-    save_checkpoint(DEFAULT_WEIGHTS, network, config, {**provenance, "validation": table, "git_commit": commit})
-    write_text_atomic(DEFAULT_WEIGHTS.with_suffix(".json"), json.dumps(document, indent=1))
+    save_checkpoint(DEFAULT_WEIGHTS, network, config, shipped)
+    document = weights_document(
+        DEFAULT_WEIGHTS,
+        shipped,
+        git_commit=commit,
+        forced=args.force if reason else None,
+        overrode=reason,
+        val_drives=[drive_record(SemanticKittiSequence(v).folder) for v in args.val],
+        validation_during_training=provenance.get("validation"),
+        validation=table,
+        recall_by_behaviour=behaviours,
+        real_check=real or "skipped (--no-real)",
+    )
+    write_json_atomic(DEFAULT_WEIGHTS.with_suffix(".json"), document)
     print(f"wrote {DEFAULT_WEIGHTS} and {DEFAULT_WEIGHTS.with_suffix('.json')}")
 
 
