@@ -136,9 +136,10 @@ def drive_record(folder: str | Path) -> dict:
     """How provenance names the drive in sequence folder `folder`, without the machine's paths.
 
     A simulated drive (its agents.json): the sensor, seed, scans and layout that `mosmap simulate` regenerates it
-    from, and `simulator`, the name of the data folder `tools/make_training_drives.py DATA` wrote it into
-    (DATA/{train,val}/<sensor>-s<seed>-n<scans>/sequences/00; null for a drive simulated elsewhere), which names
-    the simulator's version. Any other drive: {"name": its folder relative to the real-scan folder (MOSMAP_DATA),
+    from, and `simulator`: the version its agents.json records (`mapping.simulation.drive.simulator_version`), or
+    for drives simulated before it did, the name of the data folder `tools/make_training_drives.py DATA` wrote it
+    into (DATA/{train,val}/<sensor>-s<seed>-n<scans>/sequences/00; null for a drive simulated elsewhere).
+    Any other drive: {"name": its folder relative to the real-scan folder (MOSMAP_DATA),
     or its last folders outside it}.
     """
     folder = Path(folder).resolve()
@@ -152,7 +153,7 @@ def drive_record(folder: str | Path) -> dict:
             "seed": seed,
             "scans": scans,
             "layout": document.get("layout"),
-            "simulator": up[3] if made else None,
+            "simulator": document.get("simulator") or (up[3] if made else None),
         }
     if folder.is_relative_to(DATA.resolve()):
         return {"name": folder.relative_to(DATA.resolve()).as_posix()}

@@ -29,12 +29,12 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from mos.checkpoint import lineage_entry, load_checkpoint, merged_drives, network_from_state_dict, save_checkpoint
+from mos.checkpoint import load_checkpoint, merged_drives, network_from_state_dict, runs_behind, save_checkpoint
 from mos.config import MOSConfig
 from mos.metrics import IGNORE, MOVING, STATIC_MOVABLE, IoUCounts
 from mos.network import MinkUNet14
 from mos.predictor import MAP_TIME, SCAN_TIME, ScanToMapMOS, normalized_age, point_logits
-from mosmap_common import within_range
+from mosmap_common import atomic_path, within_range
 
 LAST, BEST, STATE = "last.pt", "best.pt", "train_state.pt"
 
@@ -252,6 +252,10 @@ def train(
     `init_weights` starts from a mosmap checkpoint's weights with a fresh optimizer (and average). `on_step` gets a
     dict after every step (step, epoch, loss of that step or nan when skipped, samples_per_s) and after
     every validation (step, epoch, val), for progress display; on resume first the stored validation's.
+    Every checkpoint carries `provenance` (source; train_drives and val_drives, this run's drives as
+    `mos.checkpoint.drive_record` names them) with the counters, `train` (the drives of the whole lineage) and,
+    from `init_weights`, `started_from` (its name and hash) and `runs` (the flat lineage behind it, see
+    mos.checkpoint).
     """
     if resume and init_weights is not None:
         raise ValueError("resume continues train_state.pt's weights: init_weights would be ignored")
@@ -259,137 +263,191 @@ def train(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
-    network = MinkUNet14()
-    lineage = {}  # the weights this run started from: recorded in every checkpoint, kept across --resume
-    if init_weights is not None:
-        state_dict, _, started_from = load_checkpoint(init_weights)
-        network = network_from_state_dict(state_dict, str(init_weights))
-        lineage = {"started_from": lineage_entry(init_weights, started_from), "train": started_from.get("train", [])}
-    optimizer = torch.optim.Adam(network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=1, gamma=config.lr_gamma)
-    average = copy.deepcopy(network) if config.ema_decay is not None else None
-    kept = network if average is None else average  # the weights validated and checkpointed
-    state = {"step": 0, "epoch": 0, "epoch_step": 0, "best_iou": -1.0, "wall_s": 0.0, "samples": 0, "validation": None}
-    if resume:
-        saved = torch.load(out_dir / STATE, map_location="cpu", weights_only=False)
-        network.load_state_dict(saved["network"])
-        if average is not None:
-            average.load_state_dict(saved.get("average") or saved["network"])
-        optimizer.load_state_dict(saved["optimizer"])
-        scheduler.load_state_dict(saved["scheduler"])
-        state = {"validation": None, **saved["counters"]}
-        lineage = saved.get("lineage", {})
-        _show_validation(state["validation"], on_step)
-
-    provenance = dict(provenance or {})
-    if lineage:
-        provenance["started_from"] = lineage["started_from"]
-        provenance["train"] = merged_drives(provenance.get("train", []), lineage["train"])
+    network, started_from = _network(init_weights)
+    run = _Run(config, out_dir, network)
+    saved = run.resume() if resume else None
+    _show_validation(run.state["validation"], on_step)
+    run.lineage, run.provenance = _lineage(init_weights, started_from, saved, provenance)
     pairs = [(k, i) for k, source in enumerate(train_sources) for i in range(len(source))]
     if not pairs:
         raise ValueError("no training samples")
     epoch_samples = config.epoch_samples or len(pairs)
     steps_per_epoch = max(1, epoch_samples // config.batch_size)
     val_samples = [val_sources[k].sample(i) for k, i in spread_indices(val_sources, config.val_samples)]
-    started, last_checkpoint = time.monotonic(), time.monotonic()
-    wall_before = state["wall_s"]
-    record: dict = {}
-
-    def save(best: bool) -> None:
-        counters = {**state, "wall_s": wall_before + time.monotonic() - started}
-        validation = state["validation"] or {}
-        info = {
-            **provenance,
-            "step": state["step"],
-            "epoch": state["epoch"],
-            "wall_s": counters["wall_s"],
-            "samples_seen": state["samples"],
-            "train_config": config.model_dump(),
-            "validation": validation.get("metrics"),
-            "validated_at": {k: validation[k] for k in ("step", "epoch")} if validation else None,
-        }
-        save_checkpoint(out_dir / LAST, kept, config.mos, info)
-        if best:
-            save_checkpoint(out_dir / BEST, kept, config.mos, info)
-        payload = {
-            "network": network.state_dict(),
-            "average": None if average is None else average.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "counters": counters,
-            "lineage": lineage,
-        }
-        tmp = out_dir / (STATE + ".tmp")
-        torch.save(payload, tmp)
-        tmp.replace(out_dir / STATE)
-
-    def out_of_budget() -> bool:
-        if config.max_steps is not None and state["step"] >= config.max_steps:
-            return True
-        return config.max_hours is not None and time.monotonic() - started >= config.max_hours * 3600
-
-    while state["epoch"] < config.epochs and not out_of_budget():
+    run.started = run.last_checkpoint = time.monotonic()
+    state, record = run.state, {}
+    while state["epoch"] < config.epochs and not run.out_of_budget():
         order = np.random.default_rng([config.seed, state["epoch"]]).permutation(len(pairs))[:epoch_samples]
         network.train()
         losses, tick = [], time.monotonic()
-        while state["epoch_step"] < steps_per_epoch and not out_of_budget():
+        while state["epoch_step"] < steps_per_epoch and not run.out_of_budget():
             step = state["epoch_step"]
-            chosen = order[step * config.batch_size : (step + 1) * config.batch_size]
+            chosen = [pairs[j] for j in order[step * config.batch_size : (step + 1) * config.batch_size]]
             rng = np.random.default_rng([config.seed, state["epoch"], step])
-            batch = []
-            for j in chosen:
-                sample = train_sources[pairs[j][0]].sample(pairs[j][1], drive_start(rng, config.augment))
-                batch.append(augment(range_cropped(sample, config.mos), rng, config.augment))
-            batch = [s for s in batch if len(s.scan_xyz) and len(s.scan_xyz) + len(s.map_xyz) >= config.min_points]
-            loss = _train_step(network, optimizer, batch, config)
-            if loss is not None and average is not None:
-                update_average(average, network, config.ema_decay)
-            state["epoch_step"] += 1
-            state["step"] += 1
-            state["samples"] += len(chosen)
+            loss = run.step(_batch(train_sources, chosen, rng, config), len(chosen))
             if loss is not None:
                 losses.append(loss)
-            if on_step is not None:
-                elapsed = time.monotonic() - tick
-                on_step(
-                    {
-                        "step": state["step"],
-                        "epoch": state["epoch"],
-                        "loss": math.nan if loss is None else loss,
-                        "samples_per_s": len(chosen) / max(elapsed, 1e-9),
-                    }
-                )
+            _show_step(on_step, state, loss, len(chosen) / max(time.monotonic() - tick, 1e-9))
             tick = time.monotonic()
-            if time.monotonic() - last_checkpoint > config.checkpoint_minutes * 60:
-                save(False)
-                last_checkpoint = time.monotonic()
+            if run.checkpoint_due():
+                run.save(False)
         if state["epoch_step"] < steps_per_epoch:
             break
-        metrics = evaluate(ScanToMapMOS(config.mos, kept), val_samples)
-        network.train()
-        scheduler.step()
-        state["epoch"] += 1
-        state["epoch_step"] = 0
+        metrics, best = run.end_epoch(val_samples)
+        record = run.append_history(metrics, losses, best)
+        run.save(best)
+        _show_validation(state["validation"], on_step)
+    run.save(False)
+    return record
+
+
+class _Run:
+    """A training run's network, average, optimiser, schedule and counters, and the checkpoints they go into."""
+
+    def __init__(self, config: TrainConfig, out_dir: Path, network: MinkUNet14) -> None:
+        self.config, self.out_dir, self.network = config, out_dir, network
+        self.optimizer = torch.optim.Adam(network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=1, gamma=config.lr_gamma)
+        self.average = copy.deepcopy(network) if config.ema_decay is not None else None
+        self.kept = network if self.average is None else self.average  # the weights validated and checkpointed
+        self.state = dict(step=0, epoch=0, epoch_step=0, best_iou=-1.0, wall_s=0.0, samples=0, validation=None)
+        self.lineage: dict = {}  # train() sets these two from _lineage, and the clocks once the data is loaded
+        self.provenance: dict = {}
+        self.started = self.last_checkpoint = time.monotonic()
+
+    def resume(self) -> dict:
+        """Load weights, average, optimiser, schedule and counters from out_dir/train_state.pt; returns its contents."""
+        saved = torch.load(self.out_dir / STATE, map_location="cpu", weights_only=False)
+        self.network.load_state_dict(saved["network"])
+        if self.average is not None:
+            self.average.load_state_dict(saved.get("average") or saved["network"])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.scheduler.load_state_dict(saved["scheduler"])
+        self.state = {"validation": None, **saved["counters"]}
+        return saved
+
+    def out_of_budget(self) -> bool:
+        """Whether `max_steps` steps or `max_hours` hours are done."""
+        if self.config.max_steps is not None and self.state["step"] >= self.config.max_steps:
+            return True
+        return self.config.max_hours is not None and time.monotonic() - self.started >= self.config.max_hours * 3600
+
+    def checkpoint_due(self) -> bool:
+        """Whether `checkpoint_minutes` passed since the last checkpoint."""
+        return time.monotonic() - self.last_checkpoint > self.config.checkpoint_minutes * 60
+
+    def step(self, batch: list[Sample], drawn: int) -> float | None:
+        """Train on `batch` (then update the average) and count the step and its `drawn` samples; loss or None."""
+        loss = _train_step(self.network, self.optimizer, batch, self.config)
+        if loss is not None and self.average is not None:
+            update_average(self.average, self.network, self.config.ema_decay)
+        self.state["epoch_step"] += 1
+        self.state["step"] += 1
+        self.state["samples"] += drawn
+        return loss
+
+    def end_epoch(self, val_samples: Sequence[Sample]) -> tuple[dict, bool]:
+        """Validate the kept weights, step the schedule and count the epoch; returns (metrics, best scan IoU yet)."""
+        metrics = evaluate(ScanToMapMOS(self.config.mos, self.kept), val_samples)
+        self.network.train()
+        self.scheduler.step()
+        self.state["epoch"] += 1
+        self.state["epoch_step"] = 0
         iou = metrics["scan"]["iou"]
-        best = not math.isnan(iou) and iou > state["best_iou"]
+        best = not math.isnan(iou) and iou > self.state["best_iou"]
         if best:
-            state["best_iou"] = iou
-        state["validation"] = {"step": state["step"], "epoch": state["epoch"], "metrics": metrics}
+            self.state["best_iou"] = iou
+        self.state["validation"] = {"step": self.state["step"], "epoch": self.state["epoch"], "metrics": metrics}
+        return metrics, best
+
+    def append_history(self, metrics: dict, losses: list[float], best: bool) -> dict:
+        """The epoch's record (mean loss, learning rate, validation), appended to out_dir/history.jsonl."""
         record = {
-            "epoch": state["epoch"],
-            "step": state["step"],
+            "epoch": self.state["epoch"],
+            "step": self.state["step"],
             "train_loss": float(np.mean(losses)) if losses else math.nan,
-            "lr": scheduler.get_last_lr()[0],
+            "lr": self.scheduler.get_last_lr()[0],
             "validation": metrics,
             "best": best,
         }
-        with open(out_dir / "history.jsonl", "a") as history:
+        with open(self.out_dir / "history.jsonl", "a") as history:
             history.write(json.dumps(record) + "\n")
-        save(best)
-        last_checkpoint = time.monotonic()
-        _show_validation(state["validation"], on_step)
-    save(False)
-    return record
+        return record
+
+    def save(self, best: bool) -> None:
+        """Write last.pt (and best.pt) of the kept weights, then train_state.pt through a temporary file."""
+        counters = {**self.state, "wall_s": self.state["wall_s"] + time.monotonic() - self.started}
+        info = self.checkpoint_info(counters["wall_s"])
+        save_checkpoint(self.out_dir / LAST, self.kept, self.config.mos, info)
+        if best:
+            save_checkpoint(self.out_dir / BEST, self.kept, self.config.mos, info)
+        payload = {
+            "network": self.network.state_dict(),
+            "average": None if self.average is None else self.average.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "counters": counters,
+            "lineage": self.lineage,
+        }
+        with atomic_path(self.out_dir / STATE) as tmp:
+            torch.save(payload, tmp)
+        self.last_checkpoint = time.monotonic()
+
+    def checkpoint_info(self, wall_s: float) -> dict:
+        """The provenance last.pt and best.pt carry: the run's, its counters and the latest validation."""
+        validation = self.state["validation"] or {}
+        return {
+            **self.provenance,
+            "step": self.state["step"],
+            "epoch": self.state["epoch"],
+            "wall_s": wall_s,
+            "samples_seen": self.state["samples"],
+            "train_config": self.config.model_dump(),
+            "validation": validation.get("metrics"),
+            "validated_at": {k: validation[k] for k in ("step", "epoch")} if validation else None,
+        }
+
+
+def _network(init_weights: str | Path | None) -> tuple[MinkUNet14, dict | None]:
+    """A freshly initialised network, or `init_weights`' weights with that checkpoint's provenance."""
+    network = MinkUNet14()  # initialised (from the seeded generator) even when replaced
+    if init_weights is None:
+        return network, None
+    state_dict, _, started_from = load_checkpoint(init_weights)
+    return network_from_state_dict(state_dict, str(init_weights)), started_from
+
+
+def _lineage(
+    init_weights: str | Path | None, started_from: dict | None, saved: dict | None, provenance: dict | None
+) -> tuple[dict, dict]:
+    """(lineage, provenance): the weights this run started from, kept in train_state.pt, and what checkpoints record."""
+    lineage = {}  # the weights this run started from and the runs behind them: in every checkpoint, kept on --resume
+    if init_weights is not None:
+        runs = runs_behind(init_weights, started_from)
+        lineage = {
+            "started_from": {"file": runs[-1]["file"], "sha256": runs[-1]["sha256"]},
+            "runs": runs,
+            "train": started_from.get("train", []),
+        }
+    if saved is not None:
+        lineage = saved.get("lineage", {})
+    provenance = dict(provenance or {})  # train_drives, val_drives: this run's (mosmap train's drive_record)
+    provenance["train"] = merged_drives(provenance.get("train_drives", []), lineage.get("train", []))
+    if lineage:
+        provenance["started_from"] = lineage["started_from"]
+        provenance["runs"] = lineage.get("runs", [])  # a train_state.pt from before the flat lineage has none
+    return lineage, provenance
+
+
+def _batch(
+    sources: Sequence[SampleSource], chosen: list[tuple[int, int]], rng: np.random.Generator, config: TrainConfig
+) -> list[Sample]:
+    """The (source, sample) pairs `chosen`, drawn and augmented with `rng`, less those left with too few points."""
+    batch = []
+    for k, i in chosen:
+        sample = sources[k].sample(i, drive_start(rng, config.augment))
+        batch.append(augment(range_cropped(sample, config.mos), rng, config.augment))
+    return [s for s in batch if len(s.scan_xyz) and len(s.scan_xyz) + len(s.map_xyz) >= config.min_points]
 
 
 @torch.no_grad()
@@ -406,6 +464,13 @@ def _show_validation(validation: dict | None, on_step: Callable[[dict], None] | 
     """Hand a validation ({"step", "epoch", "metrics"}) to `on_step` as its (step, epoch, val) update."""
     if validation is not None and on_step is not None:
         on_step({"step": validation["step"], "epoch": validation["epoch"], "val": validation["metrics"]})
+
+
+def _show_step(on_step: Callable[[dict], None] | None, state: dict, loss: float | None, samples_per_s: float) -> None:
+    """Hand a step's (step, epoch, loss or nan when skipped, samples_per_s) update to `on_step`."""
+    if on_step is not None:
+        loss = math.nan if loss is None else loss
+        on_step({"step": state["step"], "epoch": state["epoch"], "loss": loss, "samples_per_s": samples_per_s})
 
 
 def _train_step(

@@ -1,5 +1,6 @@
 """MOS training: replayed samples match the pipeline's local map, the cache, and `mosmap train` end to end."""
 
+import hashlib
 import json
 import shutil
 
@@ -15,8 +16,9 @@ from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, moving_t
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.simulation import simulate
+from mapping.simulation.drive import simulator_version
 from mos import MOSConfig, ScanToMapMOS
-from mos.checkpoint import load_checkpoint, save_checkpoint
+from mos.checkpoint import drive_record, load_checkpoint, save_checkpoint
 from mos.metrics import IGNORE, MOVING, STATIC_MOVABLE, IoUCounts
 from mos.network import MinkUNet14
 from mos.train import AugmentConfig, TrainConfig, augment, train
@@ -230,7 +232,21 @@ def test_weight_average_is_what_is_checkpointed_and_it_resumes_recording_the_wei
     assert all(torch.equal(split[k], straight[k]) for k in straight)
     resumed = load_checkpoint(tmp_path / "split" / "last.pt")[2]  # resumed without init_weights
     assert resumed["step"] == 4 and resumed["train"] == ["old-drive"]
-    assert resumed["started_from"] == {"file": str(start), "source": "mosmap train", "step": 7}
+    sha256 = hashlib.sha256(start.read_bytes()).hexdigest()
+    assert resumed["started_from"] == {"file": "start.pt", "sha256": sha256}  # by name and hash, not its path
+    assert resumed["runs"] == [{"file": "start.pt", "sha256": sha256, "source": "mosmap train", "step": 7}]
+
+
+def test_a_run_resumed_right_after_an_epochs_checkpoint_ends_as_the_run_straight_through(replayed, tmp_path):
+    three = TINY.model_copy(update={"epoch_samples": 3, "max_steps": 3})  # stops as epoch 1 is validated and saved
+    five = three.model_copy(update={"max_steps": 5})
+    train([replayed], [replayed], tmp_path / "split", three)
+    assert torch.load(tmp_path / "split" / "train_state.pt", weights_only=False)["counters"]["epoch_step"] == 0
+    train([replayed], [replayed], tmp_path / "split", five, resume=True)
+    train([replayed], [replayed], tmp_path / "straight", five)
+    split, straight = _weights(tmp_path / "split" / "last.pt"), _weights(tmp_path / "straight" / "last.pt")
+    assert all(torch.equal(split[k], straight[k]) for k in straight)
+    assert (tmp_path / "split" / "history.jsonl").read_text() == (tmp_path / "straight" / "history.jsonl").read_text()
 
 
 def test_cli_trains_writes_config_and_refuses_a_missing_or_ambiguous_resume(drives, tmp_path):
@@ -244,6 +260,12 @@ def test_cli_trains_writes_config_and_refuses_a_missing_or_ambiguous_resume(driv
     assert result.exit_code == 0, result.output
     assert {"best.pt", "last.pt", "train_state.pt", "config.yaml", "history.jsonl"} <= {p.name for p in out.iterdir()}
     assert "crop_mean: 5.0" in (out / "config.yaml").read_text()
+    provenance = load_checkpoint(out / "last.pt")[2]  # drives by what regenerates them, not by this machine's paths
+    assert provenance["train_drives"] == provenance["train"] == [drive_record(drives / "a" / "sequences" / "00")]
+    simulator = simulator_version()
+    assert provenance["val_drives"] == [
+        {"sensor": "vlp32", "seed": 4, "scans": 6, "layout": "grid", "simulator": simulator}
+    ]
     resumed = runner.invoke(app, [*args[:-2], "--max-steps", "3", "--resume"])
     assert resumed.exit_code == 0, resumed.output
     assert "epoch 1 step 2: val IoU scan" in resumed.output  # the resumed run's last validation, shown at once

@@ -10,7 +10,7 @@ import re
 import pytest
 
 from mapping.simulation import simulate
-from mapping.simulation.drive import draw_layout
+from mapping.simulation.drive import draw_layout, simulator_version
 from mapping.simulation.layouts import LAYOUTS
 from mapping.simulation.sensors import SENSORS
 from mos import MOSConfig, checkpoint
@@ -150,11 +150,19 @@ def test_a_nested_schema_1_lineage_becomes_one_flat_list_by_name_without_paths(t
     assert absolute_paths(document) == []
 
 
-def test_drive_record_names_a_simulated_drive_by_sensor_seed_scans_layout_and_data_folder(tmp_path, monkeypatch):
+def test_drive_record_names_a_simulated_drive_by_sensor_seed_scans_layout_and_simulator(tmp_path, monkeypatch):
+    """The simulator's version from agents.json; for drives simulated before it was recorded, the data folder."""
     root = tmp_path / "sim-v9" / "train" / "vlp32-s6-n2"
     simulate(root, "vlp32", 2, seed=6)
-    expected = {"sensor": "vlp32", "seed": 6, "scans": 2, "layout": draw_layout(6), "simulator": "sim-v9"}
+    version = simulator_version()
+    assert version.startswith("mosmap ")
+    expected = {"sensor": "vlp32", "seed": 6, "scans": 2, "layout": draw_layout(6), "simulator": version}
     assert drive_record(root / "sequences" / "00") == expected
+    agents = root / "sequences" / "00" / "agents.json"
+    document = json.loads(agents.read_text())
+    del document["simulator"]
+    agents.write_text(json.dumps(document))
+    assert drive_record(root / "sequences" / "00") == {**expected, "simulator": "sim-v9"}
     (tmp_path / "elsewhere").mkdir()
     (root / "sequences" / "00").rename(tmp_path / "elsewhere" / "00")  # not where make_training_drives puts drives
     assert drive_record(tmp_path / "elsewhere" / "00") == {**expected, "simulator": None}

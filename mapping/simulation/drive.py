@@ -24,6 +24,7 @@ import contextlib
 import json
 import os
 import shutil
+import subprocess
 import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -189,6 +190,7 @@ def _agents_document(world: World, seed: int) -> dict:
         "scans": world.scans,
         "scan_period": world.sensor.period,
         "layout": world.layout,
+        "simulator": simulator_version(),
         "frame": (
             "world = LiDAR frame of pose 0; "
             "agent pose = Rz(yaw) Ry(pitch) Rx(roll) about the ground point under the box centre"
@@ -203,6 +205,30 @@ SCAN_FOLDERS = {"velodyne": ".bin", "labels": ".label", "timestamps": ".npy"}
 
 
 FORMAT = "mosmap synthetic drive 1"
+
+
+def simulator_version() -> str:
+    """What simulated a drive: mosmap's version and, in a git checkout, its commit (`+g<sha>`, `-dirty` when
+    it has local changes), so provenance can name the code that regenerates the drive."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        name = f"mosmap {version('mosmap')}"
+    except PackageNotFoundError:
+        name = "mosmap"
+    here = Path(__file__).parent
+    try:
+        sha = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True
+        )
+        dirty = subprocess.run(
+            ["git", "-C", str(here), "status", "--porcelain", "--", "."], capture_output=True, text=True
+        )
+    except OSError:
+        return name
+    if sha.returncode != 0:
+        return name
+    return f"{name}+g{sha.stdout.strip()}{'-dirty' if dirty.stdout.strip() else ''}"
 
 
 def _is_simulated(folder: Path) -> bool:
