@@ -17,6 +17,7 @@ from mosmap_common import atomic_path
 CLEANED_RADIUS_M = 0.2  # two TSDF voxels: a raw triangle farther than this from the cleaned mesh was removed
 CROP_SIZE_M = 25.0
 CROPS = 4
+CROP_MIN_SHARE = 0.1  # a crop with less than this share of the first crop's removed area is not shown
 CROP_LETTERS = "ABCDEFGH"
 CROP_PIXELS = 500  # a crop's side in image pixels (0.05 m for 25 m: half a TSDF voxel)
 OVERVIEW_PIXELS = 1200
@@ -41,7 +42,8 @@ def pick_crops(
     """Up to `count` non-overlapping squares of side `size` (m) over the most removed area: ((C,2,2) boxes as
     [[x_min, y_min], [x_max, y_max]], (C,) removed area m² in each), most first, from removed triangles'
     (N,2) xy centres and (N,) areas: the squares of a grid over the most area, each moved onto the area-weighted
-    centre of its cell, skipped where it would overlap one already chosen."""
+    centre of its cell, skipped where it would overlap one already chosen; crops under CROP_MIN_SHARE of the first
+    crop's area are left out (noise, not what the cleaning did)."""
     keep = areas > 0
     centres, areas = np.asarray(centres, np.float64)[keep], np.asarray(areas, np.float64)[keep]
     if len(areas) == 0:
@@ -62,6 +64,7 @@ def pick_crops(
     boxes = np.stack([chosen - size / 2, chosen + size / 2], axis=1)
     inside = np.array([box_area(centres, areas, box) for box in boxes])
     order = np.argsort(-inside, kind="stable")
+    order = order[inside[order] >= CROP_MIN_SHARE * inside[order[0]]]
     return boxes[order], inside[order]
 
 

@@ -111,7 +111,7 @@ def fake_pipeline(shares=((0, 0.05), (1, 0.25), (2, 0.10))):
         map_counts={"belief": {"static": 0, "static_kept": 0, "moving": 0, "moving_removed": 0}},
         moving_share=list(shares),
     )
-    return SimpleNamespace(state=state, drive=SimpleNamespace(name="street_7", static_mesh=None))
+    return SimpleNamespace(state=state, drive=SimpleNamespace(name="street_7", static_mesh=None), resumed_from=None)
 
 
 def test_metrics_document_is_strict_json():
