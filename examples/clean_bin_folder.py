@@ -29,6 +29,6 @@ try:
 except (FileExistsError, DataError) as error:
     parser.exit(2, f"error: {error}\n")
 metrics = StaticMapPipeline(drive, args.out, config).run(
-    progress=lambda done, total, hz: print(f"\rscan {done}/{total} ({hz:.2f} Hz)", end="", flush=True)
+    progress=lambda p: print(f"\rscan {p.done}/{p.total} ({p.hz:.2f} Hz)", end="", flush=True)
 )
 print(f"\n{metrics['scans']} scans -> {args.out / 'meshes' / 'belief.ply'}")

@@ -321,7 +321,10 @@ def _pipeline_config(config: str | None, overrides: dict[str, object], settings:
 @app.command(cls=Command)
 def run(
     data: Path = typer.Argument(
-        ..., metavar="DATA", help="A SemanticKITTI sequence folder or root, or a kiss-icp dataloader's input."
+        ...,
+        metavar="DATA",
+        help="A SemanticKITTI sequence folder or root, a DynamicMap folder (DIR/pcd), a ROS bag (.bag, .mcap, ROS 2 "
+        "folder), or a kiss-icp dataloader's input.",
     ),
     out: Path = typer.Option(
         ..., "--out", "-o", help="Output folder (meshes/, labels/, static_map.ply, report.md, ...)."
@@ -344,13 +347,24 @@ def run(
     n_scans: int | None = typer.Option(None, "-n", "--n-scans", min=1, help="Process at most N scans [data.n_scans]"),
     jump: int | None = typer.Option(None, "--jump", min=0, help="Start at scan K [data.first]"),
     dataloader: str | None = typer.Option(
-        None, "--dataloader", help="kiss-icp dataloader (generic, kitti, rosbag, mcap, ouster, ...) [data.dataloader]"
+        None,
+        "--dataloader",
+        help="rosbag or mcap (ROS 1/2 bags, mosmap's reader), or a kiss-icp dataloader (generic, kitti, ouster, ...) "
+        "[data.dataloader]",
     ),
     sequence: str | None = typer.Option(
         None, "--sequence", help="Sequence of a SemanticKITTI root or dataloader [data.sequence]"
     ),
+    topic: str | None = typer.Option(
+        None, "--topic", help="A bag's PointCloud2 or Livox CustomMsg topic (default: its only one) [data.topic]"
+    ),
     gt_poses: bool = typer.Option(
         None, "--gt-poses", help="Use the drive's ground-truth poses instead of KISS-ICP [data.gt_poses]"
+    ),
+    odometry: bool = typer.Option(
+        False,
+        "--odometry",
+        help="Register with KISS-ICP where the drive brings poses it prefers (DynamicMap VIEWPOINTs) [data.gt_poses]",
     ),
     mesh_format: str | None = typer.Option(None, "--mesh-format", help="ply, obj or glb [outputs.mesh_format]"),
     save_static_scans: bool = typer.Option(
@@ -382,12 +396,15 @@ def run(
     from mapping.pipeline import validation_message
     from mosmap_common import DataError
 
+    if odometry and gt_poses:
+        fail("--gt-poses takes the drive's poses and --odometry KISS-ICP's: pass one", status=2)
     overrides = {
         "data.dataloader": dataloader,
         "data.sequence": sequence,
+        "data.topic": topic,
         "data.first": jump,
         "data.n_scans": n_scans,
-        "data.gt_poses": gt_poses,
+        "data.gt_poses": False if odometry else gt_poses,
         "mos.weights": weights,
         "mos.allow_untrained": allow_untrained,
         "mos.device": device,

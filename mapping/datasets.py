@@ -1,11 +1,13 @@
-"""Drives as the pipeline reads them: SemanticKITTI sequences and every kiss-icp dataloader, one interface.
+"""Drives as the pipeline reads them: SemanticKITTI sequences, ROS bags, DynamicMap folders and every kiss-icp
+dataloader, one interface.
 
-`open_drive(path, dataloader=None, sequence=None)` returns a `Drive`: `len(drive)` scans, `drive.read(i)`
-gives (N,3) float64 sensor-frame points in file order (rows with NaN/inf included, the pipeline masks
-them) and per-point timestamps or None; `labels(i)` (SemanticKITTI only, for evaluation) the (N,)
+`open_drive(path, dataloader=None, sequence=None, topic=None, scan_period=0.1)` returns a `Drive`: `len(drive)`
+scans, `drive.read(i)` gives (N,3) float64 sensor-frame points in file order (rows with NaN/inf included, the
+pipeline masks them) and per-point timestamps or None; `labels(i)` (SemanticKITTI only, for evaluation) the (N,)
 uint32 labels of the same rows; `poses` (K,4,4) world <- sensor ground truth where the data has it;
 `scan_time(i)` scan i's time in seconds where the data has it (after `read(i)`), else None;
-`scan_name(i)` the stem the pipeline names per-scan outputs after.
+`scan_name(i)` the stem the pipeline names per-scan outputs after. A drive whose `prefers_given_poses` is true
+(DynamicMap) has its `poses` used rather than KISS-ICP's unless `data.gt_poses` says otherwise.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mapping.io.dynamicmap import DynamicMapDrive, is_dynamicmap_folder
+from mapping.io.rosbag import BagDrive, is_bag
 from mapping.io.semantic_kitti import SemanticKittiSequence, read_labels, read_scan, read_times, root_sequences
 from mosmap_common import DataError
 
@@ -140,16 +144,39 @@ class KissICPDrive:
         return None if poses is None else np.asarray(poses, dtype=np.float64)
 
 
-def open_drive(path: str | os.PathLike, dataloader: str | None = None, sequence: str | None = None):
-    """The drive at `path`: a kiss-icp dataloader by name, else a SemanticKITTI sequence folder or root."""
+BAG_DATALOADERS = ("rosbag", "mcap")  # read by mapping.io.rosbag, not kiss-icp's loaders of the same names
+
+
+def open_drive(
+    path: str | os.PathLike,
+    dataloader: str | None = None,
+    sequence: str | None = None,
+    topic: str | None = None,
+    scan_period: float = 0.1,
+):
+    """The drive at `path`: a bag for dataloader rosbag or mcap (`topic`, and `scan_period` to merge Livox
+    packets: mapping.io.rosbag), any other kiss-icp dataloader by name; without one a SemanticKITTI sequence
+    folder or root, a DynamicMap sequence folder (DIR/pcd/*.pcd) or a bag (.bag, .mcap, .db3, ROS 2 folder)."""
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file or folder")
+    recognised = _is_semantic_kitti(path) or is_dynamicmap_folder(path)
+    if dataloader in BAG_DATALOADERS or (dataloader is None and not recognised and is_bag(path)):
+        return BagDrive(path, topic, scan_period)
+    if topic is not None:
+        raise DataError(f"{path}: --topic {topic} is for bags (--dataloader rosbag or mcap)")
     if dataloader is not None:
         return KissICPDrive(path, dataloader, sequence)
-    if (path / "velodyne").is_dir() or (path / "sequences").is_dir():
+    if _is_semantic_kitti(path):
         return SemanticKittiDrive(path, sequence)
+    if is_dynamicmap_folder(path):
+        return DynamicMapDrive(path)
     raise DataError(
-        f"{path}: not a SemanticKITTI sequence (DIR/velodyne) or root (DIR/sequences/NN); "
-        "for other data name a kiss-icp dataloader with --dataloader (e.g. generic for a folder of .bin/.pcd/.ply)"
+        f"{path}: not a SemanticKITTI sequence (DIR/velodyne) or root (DIR/sequences/NN), a DynamicMap folder "
+        "(DIR/pcd/*.pcd) or a bag (.bag, .mcap, ROS 2 bag folder); for other data name a kiss-icp dataloader with "
+        "--dataloader (e.g. generic for a folder of .bin/.pcd/.ply)"
     )
+
+
+def _is_semantic_kitti(path: Path) -> bool:
+    return (path / "velodyne").is_dir() or (path / "sequences").is_dir()

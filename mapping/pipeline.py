@@ -94,10 +94,14 @@ class DataConfig(BaseModel):
 
     dataloader: str | None = Field(None, description="kiss-icp dataloader name; None: SemanticKITTI folder")
     sequence: str | None = Field(None, description="sequence of a SemanticKITTI root or multi-sequence dataloader")
+    topic: str | None = Field(None, description="a bag's point-cloud topic; None: its only one")
     first: int = Field(0, ge=0)
     n_scans: int | None = Field(None, ge=1)
     scan_period: float = Field(0.1, gt=0, description="seconds a scan: poses_tum.txt's times where the drive has none")
-    gt_poses: bool = Field(False, description="use the drive's ground-truth poses instead of KISS-ICP")
+    gt_poses: bool | None = Field(
+        None,
+        description="use the drive's poses instead of KISS-ICP; None: where the drive prefers its own (DynamicMap)",
+    )
 
 
 class MOSSection(BaseModel):
@@ -495,7 +499,8 @@ class StaticMapPipeline:
             raise DataError(
                 f"{self.drive.name}: no scans to process (the drive has {len(self.drive)}; check -n/--jump)"
             )
-        gt = self._ground_truth_poses() if c.data.gt_poses else None
+        given = c.data.gt_poses if c.data.gt_poses is not None else getattr(self.drive, "prefers_given_poses", False)
+        gt = self._ground_truth_poses() if given else None
         started, processed_before = time.perf_counter(), self.state.processed
         in_flight: deque[ScanRecord] = deque()
         overlap = c.mos.workers > 1 or self.baseline is not None
@@ -806,7 +811,7 @@ def run_drive(
     input raises DataError, an earlier run in `out` FileExistsError (unless `overwrite`)."""
     if resume and overwrite:
         raise ValueError("--resume continues the run in OUT and --overwrite replaces it: pass one")
-    drive = open_drive(data, config.data.dataloader, config.data.sequence)
+    drive = open_drive(data, config.data.dataloader, config.data.sequence, config.data.topic, config.data.scan_period)
     pipeline = StaticMapPipeline(drive, out, config)
     try:
         if resume is not False:

@@ -9,6 +9,7 @@ import pytest
 from mapping.io.mesh_io import load_mesh
 from mapping.io.semantic_kitti import read_labels
 from mapping.simulation import simulate
+from tests.bag_writers import write_livox_bag, write_pointcloud_bag
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,3 +58,26 @@ def test_livox_drive_uses_the_livox_odometry(drives, tmp_path):
     assert "voxel_size: 0.25" in (tmp_path / "config.yaml").read_text()
     label = sorted((tmp_path / "labels" / "belief").glob("*.label"))[0]
     assert len(read_labels(label)) == len(read_labels(drives["livox"] / "labels" / label.name))
+
+
+def test_ros2_bag_cleans_a_pointcloud2_bag(drives, tmp_path):
+    bag = write_pointcloud_bag(
+        tmp_path / "bag", drives["vlp32"], "mcap", topics=("/velodyne_points",), time_field="time"
+    )
+    out = _example("ros2_bag.py", bag, tmp_path / "out", "-n", 3, "--deskew").stdout
+    assert "3 scans of /velodyne_points" in out
+    assert "deskew: true" in (tmp_path / "out" / "config.yaml").read_text()
+    labels = sorted((tmp_path / "out" / "labels" / "belief").glob("*.label"))
+    assert [len(read_labels(p)) for p in labels] == [
+        len(read_labels(drives["vlp32"] / "labels" / p.name)) for p in labels
+    ]
+
+
+def test_livox_bag_merges_custommsg_packets_into_scans(drives, tmp_path):
+    bag = write_livox_bag(tmp_path / "bag", drives["livox"], "sqlite3", packets=4, package="livox_ros_driver2")
+    out = _example("livox_bag.py", bag, tmp_path / "out", "-n", 5).stdout
+    assert "5 Livox scans of /livox/lidar" in out
+    labels = sorted((tmp_path / "out" / "labels" / "belief").glob("*.label"))
+    assert [len(read_labels(p)) for p in labels] == [
+        len(read_labels(drives["livox"] / "labels" / p.name)) for p in labels
+    ]
