@@ -18,7 +18,15 @@ FORMAT = "mosmap-run-checkpoint-v1"
 FILE = ".checkpoint.pkl"
 # How a run executes, not what it computes: a resumed run may change these.
 EXECUTION_FIELDS = frozenset(
-    {"mos.workers", "mos.threads", "mos.device", "tsdf.threads", "odometry.max_num_threads", "outputs.report"}
+    {
+        "mos.workers",
+        "mos.threads",
+        "mos.device",
+        "tsdf.threads",
+        "odometry.max_num_threads",
+        "outputs.report",
+        "outputs.checkpoint_every",
+    }
 )
 
 
@@ -67,9 +75,10 @@ def _read(path: Path, with_state: bool) -> tuple[dict, dict | None]:
 def check_resumable(path: Path, header: dict, drive: dict, settings: dict) -> None:
     """DataError naming the checkpoint when it was written for another drive or with other settings."""
     if header["drive"] != drive:
+        was, now = header["drive"], drive
         raise DataError(
-            f"{path}: written for drive {header['drive']['name']} ({header['drive']['scans']} scans), not "
-            f"{drive['name']} ({drive['scans']} scans); resume with the same DATA"
+            f"{path}: written for drive {was['name']} ({was['scans']} scans, first scan {was['first_scan'][:12]}), "
+            f"not {now['name']} ({now['scans']} scans, first scan {now['first_scan'][:12]}); resume with the same DATA"
         )
     changed = sorted(
         k for k in settings.keys() | header["settings"].keys() if settings.get(k) != header["settings"].get(k)

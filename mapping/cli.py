@@ -423,7 +423,21 @@ def run(
         fail(validation_message(error))
     except (DataError, ValueError, OSError) as error:
         fail(error)
+    except KeyboardInterrupt:
+        fail(_interrupted(out), status=130)
     typer.echo(_summary(out, metrics))
+
+
+def _interrupted(out: Path) -> str:
+    """What a Ctrl-C left in OUT, and how to go on."""
+    from mapping.checkpoint import FILE, read_header
+
+    if not (out / FILE).is_file():
+        return f"interrupted before the first checkpoint: {out} holds nothing to resume; --overwrite starts again"
+    header = read_header(out / FILE)
+    return (
+        f"interrupted: {out} holds a checkpoint after {header['done']} of {header['scans']} scans; --resume continues"
+    )
 
 
 @app.command(cls=Command)
@@ -560,8 +574,13 @@ def _summary(out: Path, metrics: dict) -> str:
     lines = [
         f"{metrics['scans']} scans ({len(metrics['skipped'])} skipped), {metrics['timings']['total']['hz']:.2f} Hz"
     ]
+
+    def number(value) -> str:  # None: a score without moving points to count (null in metrics.json)
+        return "-" if value is None else f"{value:.1f}"
+
     for row, v in metrics["moving_object_segmentation"].items():
-        lines.append(f"  {row}: moving IoU {v['iou']:.1f} (precision {v['precision']:.1f}, recall {v['recall']:.1f})")
+        scores = (number(v[k]) for k in ("iou", "precision", "recall"))
+        lines.append("  {}: moving IoU {} (precision {}, recall {})".format(row, *scores))
     return "\n".join([*lines, f"wrote {out} (report: {out / 'report.md'})"])
 
 

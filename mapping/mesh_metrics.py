@@ -15,11 +15,26 @@ DEFAULT_SAMPLES = 100_000
 
 
 def sample_surface(mesh: trimesh.Trimesh, n: int = DEFAULT_SAMPLES, seed: int = 0) -> np.ndarray:
-    """n points (n,3) metres drawn uniformly by area from the mesh's triangles, reproducibly for a seed."""
+    """n points (n,3) metres drawn uniformly by area from the mesh's triangles, reproducibly for a seed and the same
+    triangles in any order (the mesher's threads order them differently from run to run)."""
     if len(mesh.faces) == 0 or mesh.area <= 0:
         raise ValueError("cannot sample a mesh without triangle area")
-    points, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    canonical = trimesh.Trimesh(**trimesh.triangles.to_kwargs(canonical_triangles(mesh.triangles)), process=False)
+    points, _ = trimesh.sample.sample_surface(canonical, n, seed=seed)
     return np.asarray(points, np.float64)
+
+
+def canonical_triangles(triangles: np.ndarray) -> np.ndarray:
+    """(F,3,3) triangles, each rolled to start at its lexicographically smallest corner (orientation kept), sorted."""
+
+    def before(a, b):
+        x, y = (a[:, 0] < b[:, 0]), (a[:, 0] == b[:, 0])
+        return x | (y & ((a[:, 1] < b[:, 1]) | ((a[:, 1] == b[:, 1]) & (a[:, 2] < b[:, 2]))))
+
+    c0, c1, c2 = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    first = np.where(before(c0, c1) & before(c0, c2), 0, np.where(before(c1, c2), 1, 2))
+    rolled = triangles[np.arange(len(triangles))[:, None], (first[:, None] + np.arange(3)) % 3]
+    return rolled[np.lexsort(rolled.reshape(len(rolled), 9).T[::-1])]
 
 
 def distance_to_surface(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:

@@ -18,14 +18,18 @@ results in scan order: the outputs do not depend on the overlap.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import resource
 import shutil
+import signal
+import threading
 import time
 import warnings
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,8 +46,10 @@ from mapping.checkpoint import FILE as CHECKPOINT_FILE
 from mapping.checkpoint import check_resumable, read_checkpoint, read_header, settings_of, write_checkpoint
 from mapping.datasets import open_drive
 from mapping.evaluation import add_scan
+from mapping.io.dynamicmap import pcd_header
 from mapping.io.mesh_io import save_mesh
 from mapping.io.ply import write_ply_chunks
+from mapping.io.point_stream import PointStream
 from mapping.io.poses import write_kitti_poses, write_tum_poses
 from mapping.io.semantic_kitti import MOVING_LABEL, STATIC_LABEL, moving_targets, write_labels, write_scan
 from mapping.local_map import LocalMap
@@ -76,6 +82,8 @@ OUTPUT_FILES = (
     "metrics.json",
     "report.md",
     "report.html",
+    "mosmap_output.pcd",
+    ".mosmap_output.pcd.body",
     "figures",
     "config.yaml",
     ".tiles",
@@ -207,8 +215,10 @@ class PipelineConfig(BaseModel):
         data = self.model_dump()
         for key, value in overrides.items():
             section, _, name = key.partition(".")
-            if name not in data.get(section, {}):
+            if section not in data:
                 raise ValueError(f"{key}: no such setting (sections: {', '.join(data)})")
+            if name not in data[section]:
+                raise ValueError(f"{key}: no such setting ({section} has {', '.join(data[section])})")
             data[section][name] = value
         return type(self).model_validate(data)
 
@@ -257,9 +267,10 @@ class ScanRecord:
     drops what only the network needed (`release_inputs`), the delay buffer holds it until `_finish`.
 
     rows (K,) index the input points the odometry kept; points (K,3) sensor frame and world (K,3) world frame,
-    metres; pose (4,4) world <- sensor; targets (K,) or None; labels (n_input,) ground truth of every input
-    point, or None; map_world / map_sensor (M,3): the local map before this scan; prediction and baseline_step:
-    futures of (result, seconds); scan_logits (K,) once fused.
+    metres; outside (D,3) world frame: the finite input points the odometry's range crop dropped (labelled
+    static, never seen by the network); pose (4,4) world <- sensor; targets (K,) or None; labels (n_input,)
+    ground truth of every input point, or None; map_world / map_sensor (M,3): the local map before this scan;
+    prediction and baseline_step: futures of (result, seconds); scan_logits (K,) once fused.
     """
 
     index: int
@@ -269,6 +280,7 @@ class ScanRecord:
     pose: np.ndarray
     points: np.ndarray | None
     world: np.ndarray
+    outside: np.ndarray
     targets: np.ndarray | None
     labels: np.ndarray | None
     map_world: np.ndarray | None
@@ -298,6 +310,28 @@ class InlineExecutor(Executor):
         except Exception as error:
             future.set_exception(error)
         return future
+
+
+@contextlib.contextmanager
+def interrupt_between_scans() -> Iterator[Callable[[], bool]]:
+    """Ctrl-C (SIGINT) sets a flag, read through the yielded function, that the scan loop checks between scans,
+    so a run stops where its state is whole and can write a checkpoint; a second Ctrl-C interrupts at once.
+    Outside the main thread (where signal handlers cannot be set) nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    hits = []
+
+    def handler(signum, frame):
+        if hits:
+            raise KeyboardInterrupt
+        hits.append(signum)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield lambda: bool(hits)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _timed(function: Callable, *args):
@@ -424,7 +458,7 @@ class StaticMapPipeline:
     # What a checkpoint holds (mapping.checkpoint): every attribute that changes from scan to scan.
     CHECKPOINTED = (
         "odometry", "local_map", "belief", "volumes", "static_map", "removed", "truth",
-        "waiting", "state", "poses", "times", "spills",
+        "waiting", "state", "poses", "times", "spills", "static_points",
     )  # fmt: skip
 
     def __init__(self, drive, out_dir: str | os.PathLike, config: PipelineConfig | None = None, predictor=None):
@@ -467,9 +501,12 @@ class StaticMapPipeline:
             for name, store in stores.items()
         }
         self.checkpoint = self.out / CHECKPOINT_FILE
+        # Every static point at full resolution, the DynamicMap benchmark's `<method>_output.pcd`.
+        self.static_points = PointStream(self.out / "mosmap_output.pcd")
         self.done = 0  # scans of scan_indices() taken so far: where a resumed run starts
         self.earlier_seconds = 0.0  # wall time of the runs before a resume
         self.resumed_from: int | None = None  # scans done at the checkpoint this run resumed from
+        self._first_scan: str | None = None  # SHA-256 of the first scan's points (`_identity`)
 
     def _volume(self) -> TSDFVolume:
         t = self.config.tsdf
@@ -511,18 +548,20 @@ class StaticMapPipeline:
                 return InlineExecutor()
             return ThreadPoolExecutor(workers, initializer=set_thread_count, initargs=(c.mos.threads,))
 
-        with pool(c.mos.workers) as mos, pool(1) as baseline:
+        with pool(c.mos.workers) as mos, pool(1) as baseline, interrupt_between_scans() as interrupted:
             for index in indices[self.done :]:
                 registered = self.register(index, None if gt is None else gt[index], mos, baseline)
                 self.done += 1
                 if registered is not None:
                     in_flight.append(registered)
-                every = c.outputs.checkpoint_every
-                checkpoint = every is not None and self.done % every == 0 and self.done < len(indices)
+                every, stop = c.outputs.checkpoint_every, interrupted()
+                checkpoint = every is not None and (self.done % every == 0 or stop) and self.done < len(indices)
                 while in_flight and (len(in_flight) >= c.mos.workers or self.done == len(indices) or checkpoint):
                     self.fuse(in_flight.popleft())
                 if checkpoint:
                     self._write_checkpoint(len(indices), self.earlier_seconds + time.perf_counter() - started)
+                if stop:
+                    raise KeyboardInterrupt
                 if progress is not None:
                     hz = (self.state.processed - processed_before) / (time.perf_counter() - started)
                     on_disk = sum(len(spill.on_disk) for spill in self.spills.values())
@@ -551,13 +590,25 @@ class StaticMapPipeline:
         self.state.timed("checkpoint", t)
 
     def _identity(self) -> dict:
-        """The drive and the settings a checkpoint must match to be resumed."""
-        drive = {"name": self.drive.name, "scans": len(self.drive)}
+        """The drive (name, scans and a SHA-256 of its first scan's points) and the settings a checkpoint must match
+        to be resumed."""
+        if self._first_scan is None:
+            points = self.drive.read(self.scan_indices()[0])[0] if len(self.scan_indices()) else np.zeros((0, 3))
+            self._first_scan = hashlib.sha256(np.ascontiguousarray(points, np.float64).tobytes()).hexdigest()
+        drive = {"name": self.drive.name, "scans": len(self.drive), "first_scan": self._first_scan}
         return {"drive": drive, "settings": settings_of(self.config)}
 
     def resume(self) -> dict:
         """Take the state of OUT's checkpoint; DataError naming it when it is missing, damaged, of another drive
         or other settings, or a tile file it lists is gone (nothing in OUT is changed then). Returns its header."""
+        if not self.checkpoint.is_file():
+            if (self.out / "metrics.json").is_file():
+                raise DataError(f"{self.out}: holds a finished run, nothing to resume; --overwrite starts again")
+            if any((self.out / name).exists() for name in OUTPUT_FILES):
+                raise DataError(
+                    f"{self.out}: holds a run interrupted before its first checkpoint (outputs.checkpoint_every), "
+                    "nothing to resume; --overwrite starts again"
+                )
         header, state = read_checkpoint(self.checkpoint)
         identity = self._identity()
         check_resumable(self.checkpoint, header, identity["drive"], identity["settings"])
@@ -567,6 +618,8 @@ class StaticMapPipeline:
             spill.check_files(self.checkpoint)
         for name in self.CHECKPOINTED:
             setattr(self, name, state[name])
+        self.static_points.path = self.out / "mosmap_output.pcd"
+        self.static_points.rewind()
         if self.baseline is not None:
             self.baseline.buffer = state["baseline"]
         self.done, self.earlier_seconds = header["done"], header["elapsed_s"]
@@ -603,9 +656,10 @@ class StaticMapPipeline:
         targets = None if labels is None else moving_targets(labels)[rows]
         map_world, map_stamps = self.local_map.points_and_timestamps()
         map_sensor = transform(map_world, np.linalg.inv(result.pose))
+        outside = transform(points[np.setdiff1d(finite, rows, assume_unique=True)], result.pose)
         scan = ScanRecord(
-            index, name, len(points), rows, result.pose, result.points, result.world_points(), targets, labels,
-            map_world, map_sensor,
+            index, name, len(points), rows, result.pose, result.points, result.world_points(), outside, targets,
+            labels, map_world, map_sensor,
         )  # fmt: skip
         scan.prediction = mos.submit(_timed, self.predictor.predict, result.points, map_sensor, map_stamps, index)
         if self.baseline is not None:
@@ -682,6 +736,7 @@ class StaticMapPipeline:
         self._visit(scan.position, "tsdf_belief", "static_map", "removed")
         self.volumes["belief"].integrate(scan.world[static], scan.position)
         self.static_map.add(scan.world[static])
+        self.static_points.append(self._drive_frame(np.concatenate([scan.world[static], scan.outside])))
         self.removed.add(scan.world[~static])
         t = self.state.timed("tsdf", t)
         for folder, labels in predicted.items():
@@ -700,6 +755,14 @@ class StaticMapPipeline:
         self._visit(scan.position, "tsdf_4dmos")
         self.volumes["4dmos"].integrate(world[~moving], scan.position)
         self._write_labels("4dmos", scan.name, predicted)
+
+    def _drive_frame(self, world: np.ndarray) -> np.ndarray:
+        """World points in the frame of the drive's own poses where the run takes them (a DynamicMap folder's
+        world, which its benchmark scores in); else as they are (the first scan's sensor frame)."""
+        poses = self.drive.poses
+        if not getattr(self.drive, "prefers_given_poses", False) or poses is None:
+            return world
+        return transform(world, poses[self.scan_indices()[0]])
 
     def _visit(self, position: np.ndarray, *stores: str) -> None:
         """Read back the tiles of these stores near `position` (3,) before they are updated from there."""
@@ -720,6 +783,7 @@ class StaticMapPipeline:
         out, c, t = self.out, self.config, time.perf_counter()
         tiles, read = self.spills["static_map"].everything()
         write_ply_chunks(out / "static_map.ply", (VoxelPoints.points_of(read(tile)) for tile in tiles))
+        self.static_points.finish(pcd_header(self.static_points.count))
         poses = np.array(self.poses)
         write_kitti_poses(out / "poses_kitti.txt", poses)
         write_tum_poses(out / "poses_tum.txt", poses, np.array(self.times))

@@ -101,7 +101,8 @@ def _cleaning_markdown(cleaning: dict, figure: str | None) -> list[str]:
     radius = f"{cleaning['radius_m']:.2f} m"
     if not cleaning["triangles"]:
         return parts + [f"No triangle of the raw mesh lies farther than {radius} from the cleaned (belief) mesh."]
-    crops = f"{len(cleaning['crops'])} squares of {cleaning['crop_size_m']:.0f} m, lettered on the overview"
+    n = len(cleaning["crops"])
+    crops = f"{n} square{'s' if n != 1 else ''} of {cleaning['crop_size_m']:.0f} m, lettered on the overview"
     parts.append(
         f"{cleaning['triangles']} triangles of the raw mesh ({cleaning['area_m2']:.1f} m²) lie farther than {radius}"
         f" from the cleaned (belief) mesh. Where they cover the most area ({crops}): the raw mesh with those"

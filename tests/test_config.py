@@ -35,7 +35,8 @@ def test_options_and_set_lay_over_a_preset_and_a_file(tmp_path):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--set", "tsdf.voxel=0.2"], "error: tsdf.voxel: no such setting (sections: data, odometry, mos"),
+        (["--set", "tsdf.voxel=0.2"], "error: tsdf.voxel: no such setting (tsdf has voxel_size, sdf_trunc,"),
+        (["--set", "voxel=0.2"], "error: voxel: no such setting (sections: data, odometry, mos"),
         (["--set", "tsdf.voxel_size"], "error: --set tsdf.voxel_size: expected SECTION.FIELD=VALUE"),
         (["--set", "tsdf.voxel_size=-1"], "error: tsdf.voxel_size: Input should be greater than 0"),
         (["--config", "velodyne"], "error: velodyne: neither a config file nor a preset (kitti-hdl64, livox, ouster)"),

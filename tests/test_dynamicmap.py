@@ -17,7 +17,6 @@ from mapping.io.dynamicmap import (
     read_pcd,
     read_pcd_header,
     viewpoint_pose,
-    write_dynamicmap_pcd,
     write_pcd,
 )
 from mapping.io.poses import read_kitti_poses
@@ -142,20 +141,30 @@ def test_viewpoints_and_poses_convert_both_ways():
     np.testing.assert_array_equal(viewpoint_pose((0, 0, 0, 1, 0, 0, 0)), np.eye(4))
 
 
-def test_the_benchmark_output_pcd_layout(tmp_path):
-    """`pcd_header(n)` then n x 3 little-endian float32: what Open3D (and PCL) read as the points."""
+def test_mosmap_output_pcd_holds_exactly_the_points_labels_map_calls_static(drive, dynamicmap, tmp_path):
+    """In the benchmark's layout (`pcd_header(n)`, n x 3 float32, what Open3D and PCL read) and the sequence's world
+    frame: every finite input point labels/map calls static, of every scan, and no other."""
     import open3d as o3d
 
-    points = np.random.default_rng(6).uniform(-50, 50, size=(1000, 3))
-    path = tmp_path / "mosmap_output.pcd"
-    write_dynamicmap_pcd(path, points)
+    from mapping.io.semantic_kitti import MOVING_LABEL, read_labels
+
+    mosmap_run(dynamicmap, tmp_path / "out", drive)
+    path = tmp_path / "out" / "mosmap_output.pcd"
     data = path.read_bytes()
-    header = pcd_header(1000)
-    assert data.startswith(header) and len(data) == len(header) + 1000 * 12
-    assert b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1000\nHEIGHT 1\n" in header
-    assert header.endswith(b"POINTS 1000\nDATA binary\n")
-    np.testing.assert_array_equal(np.frombuffer(data[len(header) :], "<f4").reshape(-1, 3), points.astype(np.float32))
-    np.testing.assert_allclose(np.asarray(o3d.io.read_point_cloud(str(path)).points), points, rtol=1e-6, atol=1e-5)
+    written = np.frombuffer(data[data.index(b"DATA binary\n") + 12 :], "<f4").reshape(-1, 3)
+    header = pcd_header(len(written))
+    assert data.startswith(header) and b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n" in header
+    np.testing.assert_array_equal(np.asarray(o3d.io.read_point_cloud(str(path)).points, np.float32), written)
+    expected = []
+    frames = DynamicMapDrive(dynamicmap)
+    for index in range(SCANS):
+        world = read_pcd(dynamicmap / "pcd" / f"{index:06d}.pcd")
+        static = read_labels(tmp_path / "out" / "labels" / "map" / f"{index:06d}.label") != MOVING_LABEL
+        expected.append(world[static & np.isfinite(world).all(axis=1)])
+    expected = np.concatenate(expected).astype(np.float32)
+    assert len(frames) == SCANS and len(written) == len(expected) > 10_000
+    order = [np.lexsort(points.T[::-1]) for points in (written, expected)]
+    np.testing.assert_allclose(written[order[0]], expected[order[1]], atol=2e-3)  # float32 through two frames
 
 
 def test_a_pcd_without_viewpoint_fails_in_one_line_naming_it(drive, tmp_path):

@@ -54,11 +54,14 @@ def test_sphere_against_larger_sphere():
     assert accuracy(inner, outer, n_samples=20_000)["mean_m"] == pytest.approx(0.05, abs=1.5e-3)
 
 
-def test_sampling_is_deterministic_per_seed():
+def test_sampling_is_deterministic_per_seed_and_triangle_order():
     mesh = trimesh.creation.icosphere(subdivisions=3)
     np.testing.assert_array_equal(sample_surface(mesh, 1000, seed=7), sample_surface(mesh, 1000, seed=7))
     assert not np.array_equal(sample_surface(mesh, 1000, seed=7), sample_surface(mesh, 1000, seed=8))
     assert chamfer_distance(mesh, mesh, n_samples=5000) < 1e-6
+    shuffled = np.roll(mesh.faces[np.random.default_rng(0).permutation(len(mesh.faces))], 1, axis=1)
+    same = trimesh.Trimesh(mesh.vertices, shuffled, process=False)  # the mesher's threads order faces as they like
+    np.testing.assert_array_equal(sample_surface(same, 1000, seed=7), sample_surface(mesh, 1000, seed=7))
 
 
 def test_ghost_area_counts_surface_only_moving_points_explain():

@@ -13,6 +13,7 @@ import pytest
 
 from mapping.checkpoint import FILE, read_header
 from mapping.datasets import open_drive
+from mapping.io.dynamicmap import read_pcd
 from mapping.pipeline import PipelineConfig, StaticMapPipeline, prepare_output, run_drive
 from mapping.simulation import simulate
 from mosmap_common import DataError
@@ -52,12 +53,12 @@ def _start(drive: Path, out: Path, resume: bool = False) -> subprocess.Popen:
     return subprocess.Popen(command, cwd=ROOT, stderr=subprocess.PIPE, text=True)
 
 
-def _kill_after_checkpoint(process: subprocess.Popen, checkpoint: Path, scans: int) -> int:
-    """SIGKILL `process` once its checkpoint holds at least `scans` scans; returns how many it held."""
+def _kill_after_checkpoint(process: subprocess.Popen, checkpoint: Path, scans: int, sig=signal.SIGKILL) -> int:
+    """Send `sig` to `process` once its checkpoint holds at least `scans` scans; returns how many it held."""
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:
         if checkpoint.is_file() and (done := read_header(checkpoint)["done"]) >= scans:
-            os.kill(process.pid, signal.SIGKILL)
+            os.kill(process.pid, sig)
             process.wait()
             return done
         assert process.poll() is None, process.stderr.read()
@@ -70,11 +71,16 @@ def _outputs(out: Path) -> dict[str, bytes]:
     return {str(path.relative_to(out)): path.read_bytes() for path in files}
 
 
-def test_a_run_killed_mid_drive_resumes_to_the_same_labels_poses_and_scores(drive, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "Ctrl-C"])
+def test_a_run_killed_mid_drive_resumes_to_the_same_labels_poses_and_scores(drive, tmp_path, sig):
+    """SIGKILL: from the last checkpoint. Ctrl-C: the run stops after the scan it is on and writes a checkpoint."""
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     assert _start(drive, whole).wait() == 0
-    done = _kill_after_checkpoint(_start(drive, killed), killed / FILE, 12)
+    done = _kill_after_checkpoint(process := _start(drive, killed), killed / FILE, 12, sig)
     assert 12 <= done < SCANS and not (killed / "metrics.json").exists()
+    if sig == signal.SIGINT:
+        assert "KeyboardInterrupt" in process.stderr.read()
+        assert read_header(killed / FILE)["done"] > done  # a checkpoint where it stopped, past the periodic one
     assert any((killed / ".tiles").rglob("*.npz"))  # the checkpoint lists tiles on disk
     process = _start(drive, killed, resume=True)
     assert process.wait() == 0, process.stderr.read()
@@ -82,10 +88,20 @@ def test_a_run_killed_mid_drive_resumes_to_the_same_labels_poses_and_scores(driv
     ours, theirs = _outputs(killed), _outputs(whole)
     assert len(ours) == 4 * SCANS + 2 and ours.keys() == theirs.keys()
     assert [name for name in ours if ours[name] != theirs[name]] == []  # byte for byte
+    # The static points to float32 rounding: KISS-ICP's threaded sums move poses by 1e-15 from run to run.
+    ours, theirs = (read_pcd(out / "mosmap_output.pcd") for out in (killed, whole))
+    assert len(ours) == len(theirs) > 100_000
+    np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-6)
     scores = [json.loads((out / "metrics.json").read_text()) for out in (killed, whole)]
     for key in ("moving_object_segmentation", "static_map", "scans"):
         assert scores[0][key] == scores[1][key]
     assert not (killed / FILE).exists() and not (killed / ".tiles").exists()
+    assert not (killed / ".mosmap_output.pcd.body").exists()
+    pipeline = StaticMapPipeline(
+        open_drive(drive), whole, PipelineConfig.model_validate(SETTINGS), OraclePredictor(drive)
+    )
+    with pytest.raises(DataError, match=r"holds a finished run, nothing to resume; --overwrite starts again"):
+        pipeline.resume()
 
 
 def test_a_plain_rerun_into_an_interrupted_run_names_resume(drive, tmp_path):
@@ -96,6 +112,11 @@ def test_a_plain_rerun_into_an_interrupted_run_names_resume(drive, tmp_path):
     config = PipelineConfig.model_validate({**SETTINGS, "odometry": {"max_range": 30.0}})
     with pytest.raises(DataError, match=r"other settings: odometry\.max_range=20\.0 \(now 30\.0\)"):
         run_drive(drive, out, config, resume=True)
+    other = simulate(tmp_path / "other" / "drive", "hdl64", SCANS, seed=9)  # same name and length, other scans
+    with pytest.raises(
+        DataError, match=r"written for drive .* first scan [0-9a-f]{12}\), not .*; resume with the same DATA"
+    ):
+        run_drive(other, out, PipelineConfig.model_validate(SETTINGS), resume=True)
 
 
 @pytest.mark.parametrize("damage", ["truncated", "missing", "missing tile"])
@@ -106,9 +127,9 @@ def test_a_damaged_or_missing_checkpoint_is_one_line_naming_the_file_and_nothing
     if damage == "truncated":
         checkpoint.write_bytes(checkpoint.read_bytes()[: checkpoint.stat().st_size // 2])
         named = checkpoint
-    elif damage == "missing":
+    elif damage == "missing":  # OUT then looks like a run interrupted before its first checkpoint
         checkpoint.unlink()
-        named = checkpoint
+        named = out
     else:
         named = next((out / ".tiles").rglob("*.npz"))
         named.unlink()

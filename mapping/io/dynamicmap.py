@@ -10,8 +10,8 @@ asks `mosmap run` to use them rather than KISS-ICP (`--odometry` registers the s
 
 A method's result for the benchmark is one PCD of the cleaned map's points in the sequence's world frame
 (`DIR/<method>_output.pcd`, the benchmark's `export_eval_pcd DIR <method>_output.pcd 0.05` labels every
-ground-truth point by its distance to them): `write_dynamicmap_pcd`, or `pcd_header(n)` followed by the points
-as (n,3) little-endian float32 rows.
+ground-truth point by its distance to them): `pcd_header(n)` followed by the points as (n,3) little-endian float32
+rows; `mosmap run` writes every run's static points so, OUT/mosmap_output.pcd.
 """
 
 from __future__ import annotations
@@ -184,19 +184,6 @@ def pcd_header(n_points: int, viewpoint=IDENTITY_VIEWPOINT) -> bytes:
         "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
         f"COUNT 1 1 1\nWIDTH {n_points}\nHEIGHT 1\nVIEWPOINT {view}\nPOINTS {n_points}\nDATA binary\n"
     ).encode("ascii")
-
-
-def write_dynamicmap_pcd(path: str | os.PathLike, points: np.ndarray, viewpoint=IDENTITY_VIEWPOINT) -> None:
-    """Write (N,3) points as the benchmark's output PCD (`pcd_header` then N x 3 little-endian float32), atomically.
-
-    The points must be in the sequence's world frame (the frame of pcd/*.pcd): the pipeline's world frame is its
-    first scan's sensor frame, so map them with that scan's pose, `transform(points, drive.poses[first])`."""
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
-    with atomic_path(path) as tmp, open(tmp, "wb") as file:
-        file.write(pcd_header(len(points), viewpoint))
-        file.write(np.ascontiguousarray(points, dtype="<f4").tobytes())
 
 
 def write_pcd(

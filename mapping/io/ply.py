@@ -2,10 +2,7 @@
 memory written chunk by chunk."""
 
 import os
-import shutil
-import tempfile
 from collections.abc import Iterable
-from pathlib import Path
 
 import numpy as np
 
@@ -48,21 +45,14 @@ def write_ply_points(path: str | os.PathLike, points: np.ndarray, colors: np.nda
 
 def write_ply_chunks(path: str | os.PathLike, chunks: Iterable[np.ndarray]) -> int:
     """Write the (N_i,3) point chunks as one binary PLY of float64 x, y, z, atomically, holding one chunk in
-    memory at a time (the body goes to a temporary file until the count is known); returns the point count."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    count = 0
-    with tempfile.TemporaryFile(dir=target.parent) as body:
-        for chunk in chunks:
-            chunk = np.asarray(chunk, dtype="<f8")
-            if chunk.ndim != 2 or chunk.shape[1] != 3:
-                raise ValueError(f"points must have shape (N,3), got {chunk.shape}")
-            body.write(np.ascontiguousarray(chunk).tobytes())
-            count += len(chunk)
-        header = "ply\nformat binary_little_endian 1.0\nelement vertex {}\n{}end_header\n"
-        properties = "".join(f"property double {axis}\n" for axis in "xyz")
-        body.seek(0)
-        with atomic_path(target) as tmp, open(tmp, "wb") as file:
-            file.write(header.format(count, properties).encode())
-            shutil.copyfileobj(body, file, 1 << 24)
-    return count
+    memory at a time (`PointStream`: the rows go to a body file until the count is known); returns the count."""
+    from mapping.io.point_stream import PointStream
+
+    stream = PointStream(path, "<f8")
+    stream.body.unlink(missing_ok=True)
+    for chunk in chunks:
+        stream.append(chunk)
+    properties = "".join(f"property double {axis}\n" for axis in "xyz")
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {stream.count}\n{properties}end_header\n"
+    stream.finish(header.encode())
+    return stream.count
