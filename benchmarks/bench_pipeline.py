@@ -43,9 +43,14 @@ DUFOMAP_PYTHON = Path(os.environ.get("MOSMAP_DUFOMAP_VENV", ROOT.parent / "dufom
 STAGES = ("read", "odometry", "local map", "mos", "belief", "tsdf", "baseline", "write", "checkpoint", "total")
 
 
-def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, memory_every: int = 0) -> dict:
+UNTILED = {"tile_size": 100_000.0, "checkpoint_every": None}  # every store in memory, no checkpoint
+
+
+def run(
+    drive_path: Path, out: Path, predictor, baselines: bool, workers: int, memory_every: int = 0, **outputs
+) -> dict:
     config = PipelineConfig.model_validate(
-        {"mos": {"workers": workers}, "outputs": {"baselines": baselines, "report": False}}
+        {"mos": {"workers": workers}, "outputs": {"baselines": baselines, "report": False, **outputs}}
     )
     prepare_output(out, config, overwrite=True)
     samples = []
@@ -67,6 +72,20 @@ def run(drive_path: Path, out: Path, predictor, baselines: bool, workers: int, m
         "peak_mb": metrics["peak_memory_mb"],
         "memory_mb": samples,
     }
+
+
+def untiled_comparison(drive: Path, out: Path, predictor, workers: int, repeats: int) -> None:
+    """Total seconds of the default config (tiles, checkpoints) and of UNTILED, alternating, `repeats` each:
+    medians and their ratio, printed."""
+    import statistics
+
+    seconds = {"tiled": [], "untiled": []}
+    for _ in range(repeats):
+        for name, outputs in (("tiled", {}), ("untiled", UNTILED)):
+            seconds[name].append(run(drive, out, predictor, False, workers, **outputs)["timings"]["total"]["seconds"])
+    tiled, untiled = (statistics.median(seconds[name]) for name in ("tiled", "untiled"))
+    print(f"kitti_traffic_78 tiled {seconds['tiled']} untiled {seconds['untiled']} s", file=sys.stderr)
+    print(f"kitti_traffic_78: tiled {tiled:.2f} s, untiled {untiled:.2f} s (medians), ratio {tiled / untiled:.3f}")
 
 
 def long_simulated_drive(folder: Path, scans: int) -> Path:
@@ -135,6 +154,9 @@ def main() -> None:
     parser.add_argument("--long-drive", type=Path, help="folder of the long drive (simulated there if missing)")
     parser.add_argument("--memory-only", action="store_true", help="skip the speed drives (needs --long)")
     parser.add_argument("--curve", type=Path, help="PNG of the long drive's resident memory against scans")
+    parser.add_argument(
+        "--untiled", type=int, default=0, help="also time kitti_traffic_78 N times each, tiled (default) and untiled"
+    )
     parser.add_argument("--baseline", type=Path, help="another checkout (with its own .venv) run on the same drives")
     parser.add_argument("--dufomap-python", type=Path, default=DUFOMAP_PYTHON, help="a venv's python with dufomap")
     args = parser.parse_args()
@@ -162,6 +184,8 @@ def main() -> None:
                         results[key]["dufomap"] = run_dufomap(
                             args.dufomap_python, path, work / "out" / "poses_kitti.txt"
                         )
+        if args.untiled:
+            untiled_comparison(DATA / "kitti_traffic_78", work / "out", predictor, max(args.workers), args.untiled)
         if args.long:
             long_drive = long_simulated_drive(args.long_drive or work / "long", args.long)
             workers = max(args.workers)

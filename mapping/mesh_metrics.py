@@ -19,22 +19,25 @@ def sample_surface(mesh: trimesh.Trimesh, n: int = DEFAULT_SAMPLES, seed: int = 
     triangles in any order (the mesher's threads order them differently from run to run)."""
     if len(mesh.faces) == 0 or mesh.area <= 0:
         raise ValueError("cannot sample a mesh without triangle area")
-    canonical = trimesh.Trimesh(**trimesh.triangles.to_kwargs(canonical_triangles(mesh.triangles)), process=False)
+    canonical = trimesh.Trimesh(mesh.vertices, canonical_faces(mesh), process=False)
     points, _ = trimesh.sample.sample_surface(canonical, n, seed=seed)
     return np.asarray(points, np.float64)
 
 
-def canonical_triangles(triangles: np.ndarray) -> np.ndarray:
-    """(F,3,3) triangles, each rolled to start at its lexicographically smallest corner (orientation kept), sorted."""
+def canonical_faces(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(F,3) the mesh's faces, each rolled to start at its lexicographically smallest corner (orientation kept),
+    sorted by their corners' coordinates: an order that does not depend on how the mesher listed them."""
 
     def before(a, b):
         x, y = (a[:, 0] < b[:, 0]), (a[:, 0] == b[:, 0])
         return x | (y & ((a[:, 1] < b[:, 1]) | ((a[:, 1] == b[:, 1]) & (a[:, 2] < b[:, 2]))))
 
-    c0, c1, c2 = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    corners = mesh.vertices[mesh.faces]
+    c0, c1, c2 = corners[:, 0], corners[:, 1], corners[:, 2]
     first = np.where(before(c0, c1) & before(c0, c2), 0, np.where(before(c1, c2), 1, 2))
-    rolled = triangles[np.arange(len(triangles))[:, None], (first[:, None] + np.arange(3)) % 3]
-    return rolled[np.lexsort(rolled.reshape(len(rolled), 9).T[::-1])]
+    faces = np.take_along_axis(mesh.faces, (first[:, None] + np.arange(3)) % 3, axis=1)
+    corners = mesh.vertices[faces].reshape(len(faces), 9)
+    return faces[np.lexsort(corners.T[::-1])]
 
 
 def distance_to_surface(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:

@@ -60,6 +60,7 @@ from mapping.tsdf.tiles import merge_tiles, mesh_tiles
 from mos.metrics import MOVING, STATIC, IoUCounts
 from mosmap_common import (
     DataError,
+    map_large_allocations,
     numba_is_threadsafe,
     release_free_memory,
     resident_mb,
@@ -69,8 +70,9 @@ from mosmap_common import (
     write_text_atomic,
 )
 
-# A merged mesh of more triangles is left as tiles alone: ~1 GB of PLY and as much memory to build it.
-MERGE_MAX_FACES = 20_000_000
+# A merged mesh of more triangles is left as tiles alone (about 1,000 scans of an HDL-64E drive at the defaults):
+# ~250 MB of PLY and about 1 GB of memory to build it beside the tiles.
+MERGE_MAX_FACES = 10_000_000
 PRESETS = Path(__file__).parent / "presets"  # NAME.yaml: settings for a kind of sensor, `--config NAME`
 OUTPUT_FILES = (
     "meshes",
@@ -462,6 +464,7 @@ class StaticMapPipeline:
     )  # fmt: skip
 
     def __init__(self, drive, out_dir: str | os.PathLike, config: PipelineConfig | None = None, predictor=None):
+        map_large_allocations()
         self.drive = drive
         self.out = Path(out_dir)
         self.config = config or PipelineConfig()
@@ -806,7 +809,7 @@ class StaticMapPipeline:
         out, c, tile_blocks = self.out, self.config, self.tile_blocks
         index, meshes = {"tile_size_m": tile_blocks * 8 * c.tsdf.voxel_size, "meshes": {}}, {}
         for name in self.volumes:
-            tiles, entries = [], []
+            tiles, entries, faces, merged = [], [], 0, c.outputs.merge_meshes
             stored, read = self.spills[f"tsdf_{name}"].everything()
 
             def blocks_of(tile, read=read):
@@ -820,9 +823,12 @@ class StaticMapPipeline:
                 bounds = tile.mesh.bounds.tolist()  # the tile's square, and up to a voxel beyond where cubes end
                 entries.append({"tile": list(tile.index), "file": str(path.relative_to(out / "meshes" / "tiles"))})
                 entries[-1].update(bounds=bounds, triangles=len(tile.mesh.faces))
-                tiles.append(tile.mesh)
-            faces = sum(len(m.faces) for m in tiles)
-            merged = c.outputs.merge_meshes and faces <= MERGE_MAX_FACES
+                faces += len(tile.mesh.faces)
+                merged = merged and faces <= MERGE_MAX_FACES
+                if merged:
+                    tiles.append(tile.mesh)
+                else:
+                    tiles.clear()  # a mesh too large to merge keeps no tile in memory
             index["meshes"][name] = {"merged": merged, "triangles": faces, "tiles": entries}
             if merged:
                 meshes[name] = merge_tiles(tiles)

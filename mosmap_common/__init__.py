@@ -144,17 +144,36 @@ def resident_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def _libc_function(name: str):
+    """A glibc function by name, or None (another C library, or none found)."""
+    import ctypes
+    import ctypes.util
+
+    library = ctypes.util.find_library("c")
+    return None if library is None else getattr(ctypes.CDLL(library), name, None)
+
+
 def release_free_memory() -> None:
     """Hand the C heap's free pages back to the system (glibc's malloc_trim; nothing elsewhere).
 
     A long run frees many scan-sized arrays (a few MB each, below glibc's mmap threshold once large arrays
     have raised it), and glibc keeps their pages: resident memory then climbs although the run's data does not.
     """
-    import ctypes
-    import ctypes.util
+    trim = _libc_function("malloc_trim")
+    if trim is not None:
+        trim(0)
 
-    name = ctypes.util.find_library("c")
-    if name is not None:
-        trim = getattr(ctypes.CDLL(name), "malloc_trim", None)
-        if trim is not None:
-            trim(0)
+
+MMAP_THRESHOLD = 1 << 20
+_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
+
+
+def map_large_allocations() -> None:
+    """Allocations of MMAP_THRESHOLD (1 MB) or more get pages of their own, handed back when freed (glibc's
+    mallopt; nothing elsewhere). By default glibc raises that threshold each time a large block is freed, up to
+    32 MB, and keeps the scan-sized arrays of the network and the stores in its heap: measured on a 150-scan
+    simulated hdl64 drive, resident memory during the scans peaked at 3,085 MB with the default and 2,133 MB with
+    this, at the same speed. Process-wide, and the same as MALLOC_MMAP_THRESHOLD_=1048576 in the environment."""
+    mallopt = _libc_function("mallopt")
+    if mallopt is not None:
+        mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
