@@ -2,7 +2,7 @@
 
     python -m benchmarks.bench_pipeline [--weights FILE] [--sim-scans 60] [--threads N] [--workers W ...]
                                         [--no-baselines] [--long 0] [--long-drive DIR] [--memory-only]
-                                        [--curve PNG]
+                                        [--curve PNG] [--untiled N]
                                         [--baseline CHECKOUT] [--dufomap-python PYTHON]
 
 Drives: the real ../shared/data/kitti_traffic_78 (HDL-64E, 78 scans; MOSMAP_DATA) and a simulated hdl64
@@ -15,6 +15,8 @@ every 100 scans) and samples the process's resident memory every 50 scans; `--lo
 drive in DIR (simulated there in a child process when DIR holds none, so the simulator's memory is not
 counted) for reruns; --memory-only runs just that drive (memory needs no quiet machine, speed does) and
 prints each sample to stderr as it is taken; `--curve PNG` draws the samples (resident MB against scans).
+`--untiled N` times kitti_traffic_78 N times with the default config and N times with every store in memory
+and no checkpoint (UNTILED), alternating, and prints the medians and their ratio (with --memory-only: only that).
 `--baseline CHECKOUT` also runs another checkout's `mosmap run` (its .venv, default config, no baselines) on
 each speed drive, and `--dufomap-python` DUFOMap (tools/dufomap_run.py in a venv with `pip install dufomap`;
 default $MOSMAP_DUFOMAP_VENV/bin/python, ../dufomap-venv beside the checkout) on the same scans with the poses
@@ -152,7 +154,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="scans predicted at once")
     parser.add_argument("--no-baselines", action="store_true", help="skip the runs with --baselines")
     parser.add_argument("--long-drive", type=Path, help="folder of the long drive (simulated there if missing)")
-    parser.add_argument("--memory-only", action="store_true", help="skip the speed drives (needs --long)")
+    parser.add_argument(
+        "--memory-only", action="store_true", help="skip the speed drives (with --long or --untiled: just those)"
+    )
     parser.add_argument("--curve", type=Path, help="PNG of the long drive's resident memory against scans")
     parser.add_argument(
         "--untiled", type=int, default=0, help="also time kitti_traffic_78 N times each, tiled (default) and untiled"
@@ -160,8 +164,8 @@ def main() -> None:
     parser.add_argument("--baseline", type=Path, help="another checkout (with its own .venv) run on the same drives")
     parser.add_argument("--dufomap-python", type=Path, default=DUFOMAP_PYTHON, help="a venv's python with dufomap")
     args = parser.parse_args()
-    if args.memory_only and not args.long:
-        parser.error("--memory-only needs --long N")
+    if args.memory_only and not (args.long or args.untiled):
+        parser.error("--memory-only needs --long N or --untiled N")
     mos = {"weights": args.weights, **({"threads": args.threads} if args.threads else {})}
     predictor = load_predictor(PipelineConfig.model_validate({"mos": mos}).mos)
     results = {}

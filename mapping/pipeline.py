@@ -60,7 +60,6 @@ from mapping.tsdf.tiles import merge_tiles, mesh_tiles
 from mos.metrics import MOVING, STATIC, IoUCounts
 from mosmap_common import (
     DataError,
-    map_large_allocations,
     numba_is_threadsafe,
     release_free_memory,
     resident_mb,
@@ -464,7 +463,6 @@ class StaticMapPipeline:
     )  # fmt: skip
 
     def __init__(self, drive, out_dir: str | os.PathLike, config: PipelineConfig | None = None, predictor=None):
-        map_large_allocations()
         self.drive = drive
         self.out = Path(out_dir)
         self.config = config or PipelineConfig()

@@ -162,18 +162,3 @@ def release_free_memory() -> None:
     trim = _libc_function("malloc_trim")
     if trim is not None:
         trim(0)
-
-
-MMAP_THRESHOLD = 1 << 20
-_M_MMAP_THRESHOLD = -3  # glibc's mallopt parameter
-
-
-def map_large_allocations() -> None:
-    """Allocations of MMAP_THRESHOLD (1 MB) or more get pages of their own, handed back when freed (glibc's
-    mallopt; nothing elsewhere). By default glibc raises that threshold each time a large block is freed, up to
-    32 MB, and keeps the scan-sized arrays of the network and the stores in its heap: measured on a 150-scan
-    simulated hdl64 drive, resident memory during the scans peaked at 3,085 MB with the default and 2,133 MB with
-    this, at the same speed. Process-wide, and the same as MALLOC_MMAP_THRESHOLD_=1048576 in the environment."""
-    mallopt = _libc_function("mallopt")
-    if mallopt is not None:
-        mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
