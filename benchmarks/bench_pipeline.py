@@ -98,16 +98,17 @@ def long_simulated_drive(folder: Path, scans: int) -> Path:
     return folder
 
 
-def memory_curve(path: Path, label: str, samples: list[tuple[int, float]]) -> None:
-    """Resident memory (MB) against scans done, one line, as a PNG."""
+def memory_curve(path: Path, series: dict[str, list[tuple[int, float]]]) -> None:
+    """Resident memory (GB) against scans done, a line for each labelled list of (scans, MB) samples, as a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    scans, mb = np.array(samples).T
     figure, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(scans, mb / 1024, label=label)
+    for label, samples in series.items():
+        scans, mb = np.array(samples).T
+        ax.plot(scans, mb / 1024, marker=".", label=label)
     ax.set(xlabel="scans", ylabel="resident memory (GB)", ylim=(0, None), title="mosmap run, default config")
     ax.grid(alpha=0.3)
     ax.legend()
@@ -196,7 +197,7 @@ def main() -> None:
             key = f"sim hdl64 {args.long} scans, {workers} at once"
             results[key] = run(long_drive, work / "out", predictor, False, workers, memory_every=50)
             if args.curve:
-                memory_curve(args.curve, key, results[key]["memory_mb"])
+                memory_curve(args.curve, {key: results[key]["memory_mb"]})
     print(json.dumps({"threads": torch.get_num_threads(), "drives": results}, indent=1))
     print("\n| drive | scans | " + " | ".join(f"{s} Hz" for s in STAGES) + " | peak MB |")
     print("|---|---|" + "---|" * (len(STAGES) + 1))
