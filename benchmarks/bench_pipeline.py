@@ -11,7 +11,7 @@ one after the other), once for each --workers count (scans predicted at once; de
 same run measures the overlap against one at a time). The mos and baseline stages are their worker
 threads' time, which overlaps the other stages: total Hz is the wall clock's. --long N also runs an
 N-scan simulated drive without baselines (default config: tiles leave memory for OUT/.tiles, a checkpoint
-every 100 scans) and samples the process's resident memory every 50 scans; `--long-drive DIR` keeps that
+every 300 scans) and samples the process's resident memory every 50 scans; `--long-drive DIR` keeps that
 drive in DIR (simulated there in a child process when DIR holds none, so the simulator's memory is not
 counted) for reruns; --memory-only runs just that drive (memory needs no quiet machine, speed does) and
 prints each sample to stderr as it is taken; `--curve PNG` draws the samples (resident MB against scans).

@@ -173,7 +173,7 @@ class OutputsSection(BaseModel):
         True, description=f"also write meshes/NAME.* merged from the tiles while under {MERGE_MAX_FACES:,} triangles"
     )
     checkpoint_every: int | None = Field(
-        100, ge=1, description="scans between the checkpoints `mosmap run --resume` continues from (None: none)"
+        300, ge=1, description="scans between the checkpoints `mosmap run --resume` continues from (None: none)"
     )
 
 

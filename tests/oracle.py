@@ -3,10 +3,13 @@
 Scan points are matched to their own scan's labelled points; map points (sensor frame of the current
 scan) are moved into the world with the current scan's ground-truth pose and matched to the labelled
 points of the scan they came from. Moving gets +LOGIT, static -LOGIT, points outside the crop 0.
+`mosmap_run` runs the CLI with it in place of the network.
 """
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
+from typer.testing import CliRunner
 
 from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving
 from mapping.odometry import transform
@@ -50,3 +53,28 @@ class OraclePredictor:
             _, source_moving, world_tree = self._scan(stamp)
             map_moving[rows] = source_moving[world_tree.query(world[rows])[1]]
         return self._logits(scan_moving, scan_points), self._logits(map_moving, map_points)
+
+
+# `mosmap run` with the oracle: quick settings (labels do not depend on either), label folders it compares.
+QUICK = ["--set", "outputs.report=false", "--set", "tsdf.voxel_size=0.2"]
+LABEL_FOLDERS = ("belief", "scan", "map")
+
+
+def mosmap_run(data, out, oracle_drive, *options: str):
+    """`mosmap run DATA --out OUT OPTIONS` with the oracle for the network; asserts it succeeded."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("mapping.pipeline.load_predictor", lambda section: OraclePredictor(oracle_drive))
+        from mapping.cli import app
+
+        result = CliRunner().invoke(app, ["run", str(data), "--out", str(out), *QUICK, *options])
+    assert result.exit_code == 0, result.output
+    return result
+
+
+def assert_same_labels(out, reference, scans: int) -> None:
+    """Every label file of `scans` scans in OUT/labels/{belief,scan,map} equals the reference run's, byte for byte."""
+    for folder in LABEL_FOLDERS:
+        ours = sorted((out / "labels" / folder).glob("*.label"))
+        assert [p.name for p in ours] == [f"{i:06d}.label" for i in range(scans)]
+        for path in ours:
+            assert path.read_bytes() == (reference / "labels" / folder / path.name).read_bytes(), (folder, path.name)

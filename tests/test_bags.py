@@ -25,28 +25,9 @@ from tests.bag_writers import (
     write_livox_bag,
     write_pointcloud_bag,
 )
-from tests.oracle import OraclePredictor
+from tests.oracle import LABEL_FOLDERS, assert_same_labels, mosmap_run
 
 SCANS = 6
-QUICK = ["--set", "outputs.report=false", "--set", "tsdf.voxel_size=0.2"]  # labels do not depend on either
-LABEL_FOLDERS = ("belief", "scan", "map")
-
-
-def mosmap_run(data, out, oracle_drive, *options: str) -> CliRunner:
-    """`mosmap run DATA --out OUT OPTIONS` with the oracle for the network; asserts it succeeded."""
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr("mapping.pipeline.load_predictor", lambda section: OraclePredictor(oracle_drive))
-        result = CliRunner().invoke(app, ["run", str(data), "--out", str(out), *QUICK, *options])
-    assert result.exit_code == 0, result.output
-    return result
-
-
-def assert_same_labels(out, reference, scans: int) -> None:
-    for folder in LABEL_FOLDERS:
-        ours = sorted((out / "labels" / folder).glob("*.label"))
-        assert [p.name for p in ours] == [f"{i:06d}.label" for i in range(scans)]
-        for path in ours:
-            assert path.read_bytes() == (reference / "labels" / folder / path.name).read_bytes(), (folder, path.name)
 
 
 def one_line_error(args: list[str]):

@@ -102,6 +102,19 @@ def test_batch_writes_what_run_writes_records_the_corrupt_drive_and_skips_finish
     assert second.output.count("skipped") >= 3
 
 
+def _killer(killed: list, after: int):
+    """A batch's on_update that SIGKILLs the street drive's first attempt once it has done `after` scans (not all)
+    and records how many it had done in `killed`."""
+
+    def kill(progress):
+        running = progress.running.get("street")
+        if not killed and running and running["attempt"] == 1 and after <= running["done"] < running["total"]:
+            os.kill(running["pid"], signal.SIGKILL)
+            killed.append(running["done"])
+
+    return kill
+
+
 def test_a_killed_worker_is_retried_and_a_half_done_drive_starts_over(campaign, tmp_path):
     root, drives, weights = campaign
     out = tmp_path / "out"
@@ -110,14 +123,7 @@ def test_a_killed_worker_is_retried_and_a_half_done_drive_starts_over(campaign, 
     stale.write_bytes(b"\x00" * 8)
     config = PipelineConfig.model_validate({**yaml.safe_load(CONFIG), "mos": {"weights": weights}})
     killed = []
-
-    def kill_the_first_attempt(progress):
-        running = progress.running.get("street")
-        if not killed and running and running["attempt"] == 1 and 1 <= running["done"] < running["total"]:
-            os.kill(running["pid"], signal.SIGKILL)
-            killed.append(running["pid"])
-
-    (row,) = run_batch(name_drives([drives["street"]]), out, config, local_cpus=1, on_update=kill_the_first_attempt)
+    (row,) = run_batch(name_drives([drives["street"]]), out, config, local_cpus=1, on_update=_killer(killed, 1))
     assert killed
     assert row["status"] == "done" and row["attempts"] == 2, row
     assert row["errors"][0].startswith("WorkerCrashedError")
@@ -132,16 +138,7 @@ def test_a_worker_killed_after_a_checkpoint_is_retried_from_it_to_the_same_label
     settings["outputs"] = {**settings["outputs"], "checkpoint_every": 2}
     config = PipelineConfig.model_validate(settings)
     killed = []
-
-    def kill_after_the_first_checkpoint(progress):
-        running = progress.running.get("street")
-        if not killed and running and running["attempt"] == 1 and 3 <= running["done"] < running["total"]:
-            os.kill(running["pid"], signal.SIGKILL)
-            killed.append(running["done"])
-
-    (row,) = run_batch(
-        name_drives([drives["street"]]), out, config, local_cpus=1, on_update=kill_after_the_first_checkpoint
-    )
+    (row,) = run_batch(name_drives([drives["street"]]), out, config, local_cpus=1, on_update=_killer(killed, 3))
     assert killed and row["status"] == "done" and row["attempts"] == 2, row
     metrics = json.loads((out / "street" / "metrics.json").read_text())
     assert 2 <= metrics["resumed_from_scan"] <= killed[0]

@@ -25,20 +25,9 @@ from mapping.odometry import transform
 from mapping.pipeline import PipelineConfig
 from mapping.simulation import simulate
 from mosmap_common import DataError
-from tests.oracle import OraclePredictor
+from tests.oracle import assert_same_labels, mosmap_run
 
 SCANS = 6
-QUICK = ["--set", "outputs.report=false", "--set", "tsdf.voxel_size=0.2"]  # labels do not depend on either
-LABEL_FOLDERS = ("belief", "scan", "map")
-
-
-def mosmap_run(data, out, oracle_drive, *options: str):
-    """`mosmap run DATA --out OUT OPTIONS` with the oracle for the network; asserts it succeeded."""
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr("mapping.pipeline.load_predictor", lambda section: OraclePredictor(oracle_drive))
-        result = CliRunner().invoke(app, ["run", str(data), "--out", str(out), *QUICK, *options])
-    assert result.exit_code == 0, result.output
-    return result
 
 
 def write_dynamicmap_folder(drive, folder, **pcd):
@@ -66,11 +55,7 @@ def test_mosmap_run_on_a_dynamicmap_folder_takes_its_viewpoints(drive, dynamicma
     mosmap_run(drive, tmp_path / "folder", drive, "--gt-poses")
     mosmap_run(dynamicmap, tmp_path / "dynamicmap", drive)
     assert PipelineConfig.from_yaml(tmp_path / "dynamicmap" / "config.yaml").data.gt_poses is None  # its own
-    for folder in LABEL_FOLDERS:
-        ours = sorted((tmp_path / "dynamicmap" / "labels" / folder).glob("*.label"))
-        assert [p.name for p in ours] == [f"{i:06d}.label" for i in range(SCANS)]
-        for path in ours:
-            assert path.read_bytes() == (tmp_path / "folder" / "labels" / folder / path.name).read_bytes()
+    assert_same_labels(tmp_path / "dynamicmap", tmp_path / "folder", SCANS)
     np.testing.assert_allclose(
         read_kitti_poses(tmp_path / "dynamicmap" / "poses_kitti.txt"),
         read_kitti_poses(tmp_path / "folder" / "poses_kitti.txt"),
