@@ -106,8 +106,9 @@ def test_shipping_writes_strict_schema_2_provenance_without_this_machines_paths(
     assert document["train_drives"] == [
         {"sensor": "hdl64", "seed": 2000, "scans": 150, "layout": draw_layout(2000), "simulator": "sim-v9"}
     ]
+    simulated = json.loads((val / "sequences" / "00" / "agents.json").read_text())["simulator"]  # this checkout's
     assert document["val_drives"] == [
-        {"sensor": "vlp32", "seed": 900002, "scans": 2, "layout": draw_layout(900002), "simulator": "sim-v9"}
+        {"sensor": "vlp32", "seed": 900002, "scans": 2, "layout": draw_layout(900002), "simulator": simulated}
     ]
     assert document["validation"]["vlp32"]["false_positive_rate"] is None
     assert document["validation_during_training"] == {"scan": {"iou": None}}

@@ -16,7 +16,6 @@ from mapping.io.semantic_kitti import SemanticKittiSequence, is_moving, moving_t
 from mapping.local_map import LocalMap
 from mapping.odometry import Odometry, OdometryConfig, transform
 from mapping.simulation import simulate
-from mapping.simulation.drive import simulator_version
 from mos import MOSConfig, ScanToMapMOS
 from mos.checkpoint import drive_record, load_checkpoint, save_checkpoint
 from mos.metrics import IGNORE, MOVING, STATIC_MOVABLE, IoUCounts
@@ -262,7 +261,8 @@ def test_cli_trains_writes_config_and_refuses_a_missing_or_ambiguous_resume(driv
     assert "crop_mean: 5.0" in (out / "config.yaml").read_text()
     provenance = load_checkpoint(out / "last.pt")[2]  # drives by what regenerates them, not by this machine's paths
     assert provenance["train_drives"] == provenance["train"] == [drive_record(drives / "a" / "sequences" / "00")]
-    simulator = simulator_version()
+    simulator = json.loads((drives / "b" / "sequences" / "00" / "agents.json").read_text())["simulator"]
+    assert simulator.startswith("mosmap ")
     assert provenance["val_drives"] == [
         {"sensor": "vlp32", "seed": 4, "scans": 6, "layout": "grid", "simulator": simulator}
     ]
