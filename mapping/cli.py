@@ -550,19 +550,16 @@ def _print_batch_table(rows: list[dict]) -> None:
     errors = [Column("error")] if inline else []
     table = Table(Column("drive", no_wrap=True), Column("status", no_wrap=True), *figures, *errors, box=box.SIMPLE_HEAD)
 
-    def number(value, digits: int) -> str:
-        return "-" if value is None else f"{value:.{digits}f}"
-
     for row in rows:
         table.add_row(
             Text(row["drive"]),
             row["status"],
             str(row["attempts"]),
             "-" if row["scans"] is None else str(row["scans"]),
-            number(row["hz"], 2),
-            number(row["wall_s"], 1),
-            number(row["cpu_s"], 1),
-            number(row["peak_memory_mb"], 0),
+            _number(row["hz"], 2),
+            _number(row["wall_s"], 1),
+            _number(row["cpu_s"], 1),
+            _number(row["peak_memory_mb"], 0),
             *([Text(row["error"] or "")] if inline else []),
         )
     console.print(table)
@@ -570,16 +567,17 @@ def _print_batch_table(rows: list[dict]) -> None:
         console.print(Text(f"{row['drive']}: {row['error']}"), soft_wrap=True)
 
 
+def _number(value: float | None, digits: int = 1) -> str:
+    """A figure for a table or summary line; "-" for None (a score without points to count, null in JSON)."""
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
 def _summary(out: Path, metrics: dict) -> str:
     lines = [
         f"{metrics['scans']} scans ({len(metrics['skipped'])} skipped), {metrics['timings']['total']['hz']:.2f} Hz"
     ]
-
-    def number(value) -> str:  # None: a score without moving points to count (null in metrics.json)
-        return "-" if value is None else f"{value:.1f}"
-
     for row, v in metrics["moving_object_segmentation"].items():
-        scores = (number(v[k]) for k in ("iou", "precision", "recall"))
+        scores = (_number(v[k]) for k in ("iou", "precision", "recall"))
         lines.append("  {}: moving IoU {} (precision {}, recall {})".format(row, *scores))
     return "\n".join([*lines, f"wrote {out} (report: {out / 'report.md'})"])
 

@@ -73,6 +73,8 @@ from mosmap_common import (
 # ~250 MB of PLY and about 1 GB of memory to build it beside the tiles.
 MERGE_MAX_FACES = 10_000_000
 PRESETS = Path(__file__).parent / "presets"  # NAME.yaml: settings for a kind of sensor, `--config NAME`
+TILES = ".tiles"  # OUT/.tiles/STORE/: the tiles the sensor has left (mapping.spill)
+DYNAMICMAP_OUTPUT = "mosmap_output.pcd"  # every static point, the DynamicMap benchmark's `<method>_output.pcd`
 OUTPUT_FILES = (
     "meshes",
     "labels",
@@ -83,11 +85,11 @@ OUTPUT_FILES = (
     "metrics.json",
     "report.md",
     "report.html",
-    "mosmap_output.pcd",
-    ".mosmap_output.pcd.body",
+    DYNAMICMAP_OUTPUT,
+    PointStream(DYNAMICMAP_OUTPUT).body.name,
     "figures",
     "config.yaml",
-    ".tiles",
+    TILES,
     CHECKPOINT_FILE,
 )
 # Every this many scans the stores write out the tiles the sensor has left (mapping.spill).
@@ -497,13 +499,12 @@ class StaticMapPipeline:
         keep = c.outputs.checkpoint_every is not None
         self.spills = {
             name: TileSpill(
-                store, self.out / ".tiles" / name, side, c.odometry.max_range + c.tsdf.sdf_trunc + cell[name], keep
+                store, self.out / TILES / name, side, c.odometry.max_range + c.tsdf.sdf_trunc + cell[name], keep
             )
             for name, store in stores.items()
         }
         self.checkpoint = self.out / CHECKPOINT_FILE
-        # Every static point at full resolution, the DynamicMap benchmark's `<method>_output.pcd`.
-        self.static_points = PointStream(self.out / "mosmap_output.pcd")
+        self.static_points = PointStream(self.out / DYNAMICMAP_OUTPUT)
         self.done = 0  # scans of scan_indices() taken so far: where a resumed run starts
         self.earlier_seconds = 0.0  # wall time of the runs before a resume
         self.resumed_from: int | None = None  # scans done at the checkpoint this run resumed from
@@ -525,9 +526,9 @@ class StaticMapPipeline:
             metrics = self._run(progress)
         except BaseException:
             if not self.checkpoint.exists():
-                shutil.rmtree(self.out / ".tiles", ignore_errors=True)  # nothing could resume from them
+                shutil.rmtree(self.out / TILES, ignore_errors=True)  # nothing could resume from them
             raise
-        shutil.rmtree(self.out / ".tiles", ignore_errors=True)
+        shutil.rmtree(self.out / TILES, ignore_errors=True)
         self.checkpoint.unlink(missing_ok=True)
         return metrics
 
@@ -580,7 +581,7 @@ class StaticMapPipeline:
 
     def _write_checkpoint(self, total: int, elapsed_s: float) -> None:
         """Every changing attribute (CHECKPOINTED, and the 4DMOS-style buffer) to OUT/.checkpoint.pkl; then the
-        tiles the previous checkpoint needed and this one does not are deleted. Booked under "write"."""
+        tiles the previous checkpoint needed and this one does not are deleted. Booked under "checkpoint"."""
         t = time.perf_counter()
         state = {name: getattr(self, name) for name in self.CHECKPOINTED}
         state["baseline"] = None if self.baseline is None else self.baseline.buffer
@@ -613,14 +614,15 @@ class StaticMapPipeline:
         header, state = read_checkpoint(self.checkpoint)
         identity = self._identity()
         check_resumable(self.checkpoint, header, identity["drive"], identity["settings"])
-        spills = state["spills"]
-        for name, spill in spills.items():
-            spill.folder = self.out / ".tiles" / name
+        for name, spill in state["spills"].items():
+            spill.folder = self.out / TILES / name
             spill.check_files(self.checkpoint)
+        state["static_points"].path = self.out / DYNAMICMAP_OUTPUT
+        state["static_points"].rewind()  # checks before it cuts; then nothing below can fail
+        for spill in state["spills"].values():
+            spill.drop_unlisted()
         for name in self.CHECKPOINTED:
             setattr(self, name, state[name])
-        self.static_points.path = self.out / "mosmap_output.pcd"
-        self.static_points.rewind()
         if self.baseline is not None:
             self.baseline.buffer = state["baseline"]
         self.done, self.earlier_seconds = header["done"], header["elapsed_s"]

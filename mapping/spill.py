@@ -77,7 +77,7 @@ def square_distance(tiles: np.ndarray, side: float, position: np.ndarray) -> np.
 
 class TileSpill:
     """The tiles of one store on disk under `folder`; `visit(position)` before updating the store from there,
-    `leave(position)` to write out what is far; `tiles()` every tile's data at the end, memory or disk."""
+    `leave(position)` to write out what is far; `everything()` every tile's data at the end, memory or disk."""
 
     def __init__(self, store: SpillableStore, folder: Path, side: float, reach: float, keep_recalled: bool = False):
         if not side > 0 or not reach > 0:
@@ -99,13 +99,15 @@ class TileSpill:
         self.stale.clear()
 
     def check_files(self, checkpoint: Path) -> None:
-        """After a resume: every tile file the checkpoint lists must exist (DataError naming it); the others (read
-        back before it, or written after it) are deleted."""
-        listed = set(self.on_disk.values())
-        self.stale.clear()
-        for name in listed:
+        """Before a resume: every tile file the checkpoint lists must exist (DataError naming it)."""
+        for name in self.on_disk.values():
             if not (self.folder / name).is_file():
                 raise DataError(f"{self.folder / name}: missing, and {checkpoint} needs it; rerun with --overwrite")
+
+    def drop_unlisted(self) -> None:
+        """On a resume: delete the tile files the checkpoint does not list (read back before it, written after it)."""
+        self.stale.clear()
+        listed = set(self.on_disk.values())
         if self.folder.is_dir():
             for path in self.folder.iterdir():
                 if path.name not in listed:

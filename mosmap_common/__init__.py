@@ -144,21 +144,17 @@ def resident_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _libc_function(name: str):
-    """A glibc function by name, or None (another C library, or none found)."""
-    import ctypes
-    import ctypes.util
-
-    library = ctypes.util.find_library("c")
-    return None if library is None else getattr(ctypes.CDLL(library), name, None)
-
-
 def release_free_memory() -> None:
     """Hand the C heap's free pages back to the system (glibc's malloc_trim; nothing elsewhere).
 
     A long run frees many scan-sized arrays (a few MB each, below glibc's mmap threshold once large arrays
     have raised it), and glibc keeps their pages: resident memory then climbs although the run's data does not.
     """
-    trim = _libc_function("malloc_trim")
-    if trim is not None:
-        trim(0)
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is not None:
+        trim = getattr(ctypes.CDLL(name), "malloc_trim", None)
+        if trim is not None:
+            trim(0)

@@ -143,47 +143,49 @@ def read_pcd(path: str | os.PathLike, header: PcdHeader | None = None) -> np.nda
 
 def viewpoint_pose(viewpoint) -> np.ndarray:
     """(4,4) world <- sensor of a PCD VIEWPOINT tx ty tz qw qx qy qz (the quaternion normalised)."""
+    from scipy.spatial.transform import Rotation
+
     tx, ty, tz, w, x, y, z = (float(v) for v in viewpoint)
     norm = np.sqrt(w * w + x * x + y * y + z * z)
     if not np.isfinite(norm) or norm < 1e-9:
         raise ValueError(f"VIEWPOINT quaternion {w} {x} {y} {z} is not a rotation")
-    w, x, y, z = w / norm, x / norm, y / norm, z / norm
     pose = np.eye(4)
-    pose[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ]
+    pose[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
     pose[:3, 3] = tx, ty, tz
     return pose
 
 
 def pose_viewpoint(pose: np.ndarray) -> tuple[float, ...]:
     """The VIEWPOINT tx ty tz qw qx qy qz of a (4,4) world <- sensor pose (qw >= 0)."""
-    r = np.asarray(pose, np.float64)[:3, :3]
-    trace = np.trace(r)
-    if trace > 0:
-        s = 2.0 * np.sqrt(1.0 + trace)
-        q = (0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s)
-    else:
-        i = int(np.argmax(np.diag(r)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
-        q = [(r[k, j] - r[j, k]) / s, 0.0, 0.0, 0.0]
-        q[1 + i], q[1 + j], q[1 + k] = 0.25 * s, (r[j, i] + r[i, j]) / s, (r[k, i] + r[i, k]) / s
-    q = np.array(q) * (1 if q[0] >= 0 else -1)
-    return (*(float(v) for v in np.asarray(pose)[:3, 3]), *(float(v) for v in q / np.linalg.norm(q)))
+    from scipy.spatial.transform import Rotation
+
+    pose = np.asarray(pose, np.float64)
+    x, y, z, w = Rotation.from_matrix(pose[:3, :3]).as_quat()
+    sign = 1.0 if w >= 0 else -1.0
+    return (*(float(v) for v in pose[:3, 3]), *(sign * float(v) for v in (w, x, y, z)))
 
 
-def pcd_header(n_points: int, viewpoint=IDENTITY_VIEWPOINT) -> bytes:
-    """The header of a binary PCD of `n_points` x y z float32 points: the benchmark's output layout (its
-    pcdpy3.save_pcd for (N,3) data; PCL's loadPCDFile<PointXYZI> reads it, intensity left 0). The data that
-    follows it: n_points rows of 3 little-endian float32, x y z, 12 bytes a point, nothing after."""
-    view = " ".join(repr(float(v)) for v in viewpoint)
-    return (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
-        f"COUNT 1 1 1\nWIDTH {n_points}\nHEIGHT 1\nVIEWPOINT {view}\nPOINTS {n_points}\nDATA binary\n"
-    ).encode("ascii")
+def pcd_header(
+    n_points: int, viewpoint=IDENTITY_VIEWPOINT, columns=(("x", "f4"), ("y", "f4"), ("z", "f4")), data="binary"
+) -> bytes:
+    """The header of a PCD of `n_points` rows of float `columns` ((name, numpy kind) pairs) stored as `data`, with
+    the VIEWPOINT tx ty tz qw qx qy qz (None: no VIEWPOINT line). The defaults are the benchmark's output layout
+    (its pcdpy3.save_pcd for (N,3) data; PCL's loadPCDFile<PointXYZI> reads it, intensity left 0): n_points rows
+    of 3 little-endian float32, x y z, 12 bytes a point, nothing after."""
+    lines = [
+        "# .PCD v0.7 - Point Cloud Data file format",
+        "VERSION 0.7",
+        "FIELDS " + " ".join(name for name, _ in columns),
+        "SIZE " + " ".join(kind[1] for _, kind in columns),
+        "TYPE " + " ".join("F" for _ in columns),
+        "COUNT " + " ".join("1" for _ in columns),
+        f"WIDTH {n_points}",
+        "HEIGHT 1",
+        *([] if viewpoint is None else ["VIEWPOINT " + " ".join(repr(float(v)) for v in viewpoint)]),
+        f"POINTS {n_points}",
+        f"DATA {data}",
+    ]
+    return ("\n".join(lines) + "\n").encode("ascii")
 
 
 def write_pcd(
@@ -203,22 +205,8 @@ def write_pcd(
         records[axis] = points[:, i]
     if intensity is not None:
         records["intensity"] = intensity
-    size = " ".join(kind[1] for _, kind in columns)
-    lines = [
-        "# .PCD v0.7 - Point Cloud Data file format",
-        "VERSION 0.7",
-        "FIELDS " + " ".join(name for name, _ in columns),
-        "SIZE " + size,
-        "TYPE " + " ".join("F" for _ in columns),
-        "COUNT " + " ".join("1" for _ in columns),
-        f"WIDTH {len(points)}",
-        "HEIGHT 1",
-        *([] if viewpoint is None else ["VIEWPOINT " + " ".join(repr(float(v)) for v in viewpoint)]),
-        f"POINTS {len(points)}",
-        f"DATA {data}",
-    ]
     with atomic_path(path) as tmp, open(tmp, "wb") as file:
-        file.write(("\n".join(lines) + "\n").encode("ascii"))
+        file.write(pcd_header(len(points), viewpoint, columns, data))
         if data == "binary":
             file.write(records.tobytes())
         else:
